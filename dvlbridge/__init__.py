@@ -1,0 +1,3 @@
+"""dvlbridge: keep an AUV navigating when its Doppler velocity log loses beams."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,52 @@
+"""The ``dvlbridge`` command line.
+
+``dvlbridge [options]`` runs the bridge; ``dvlbridge SUBCOMMAND ...`` runs a
+tool. Subcommand modules are imported only when used, so running the bridge
+never imports the training or plotting code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: name -> (module, one-line help). The module defines add_arguments() and run().
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "decode": ("dvlbridge.commands.decode", "print the ensembles of a PD0 file as JSON lines"),
+}
+#: The module behind plain ``dvlbridge [options]``.
+DEFAULT_COMMAND = ("dvlbridge.commands.run", "run the bridge")
+
+
+def _epilog() -> str:
+    lines = ["subcommands (dvlbridge SUBCOMMAND --help for their options):"]
+    lines += [f"  {name:<10} {text}" for name, (_, text) in SUBCOMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in SUBCOMMANDS:
+        name = args.pop(0)
+        module_name, text = SUBCOMMANDS[name]
+        prog = f"dvlbridge {name}"
+        epilog = None
+    else:
+        module_name, text = DEFAULT_COMMAND
+        prog, epilog = "dvlbridge", _epilog()
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description=text,
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    module.add_arguments(parser)
+    code: int = module.run(parser.parse_args(args))
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

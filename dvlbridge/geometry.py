@@ -1,0 +1,184 @@
+"""Beam geometry, least-squares velocity, the 3-beam solution and rotations.
+
+Every beam matrix ``B`` here is a *forward model*: ``beams = B @ v``, where
+``v`` is the vehicle's velocity over ground expressed in the matrix's own
+frame and each beam value is the component of ``v`` along that beam's outward
+unit vector (transducer -> bottom). Two layouts are provided:
+
+* :func:`paper_beam_matrix` -- Cohen & Klein eq. 1: azimuths
+  psi_i = 45 + 90 (i - 1) degrees, pitch alpha, rows
+  ``[cos psi sin alpha, sin psi sin alpha, cos alpha]``. Frame: the DVL/body
+  frame of the Snapir recordings, x forward, y starboard, z down.
+* :func:`janus_beam_matrix` -- the Teledyne RDI Janus convention of PD0:
+  beam 1 port, beam 2 starboard, beam 3 forward, beam 4 aft. Frame: the RDI
+  instrument frame, X toward beam 2, Y toward beam 3, Z up along the
+  instrument axis (the beams point down, -Z).
+
+PD0 beam velocities are "positive toward the transducer" for the bottom's
+motion relative to the instrument. The bottom moves at -v relative to the
+vehicle, so the PD0 value -(-v . e) = v . e: the same number as the forward
+model above, and PD0 beam values go into :func:`least_squares` unchanged.
+RDI's own beam -> instrument transform (:func:`rdi_instrument_matrix`) gives
+the *bottom's* velocity, hence the vehicle's velocity is its negative.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+Layout = Literal["paper", "janus"]
+
+N_BEAMS = 4
+
+
+def paper_beam_matrix(alpha_deg: float = 20.0) -> Array:
+    """Cohen & Klein eq. 1, frame x fwd / y stbd / z down; beam i at azimuth 45 + 90 (i-1)."""
+    a = math.radians(alpha_deg)
+    rows = []
+    for i in range(N_BEAMS):
+        psi = math.radians(45.0 + 90.0 * i)
+        rows.append([math.cos(psi) * math.sin(a), math.sin(psi) * math.sin(a), math.cos(a)])
+    return np.array(rows)
+
+
+def janus_beam_matrix(beam_angle_deg: float, convex: bool = True) -> Array:
+    """RDI Janus, RDI instrument frame (X -> beam 2, Y -> beam 3, Z up).
+
+    Rows are the outward beam unit vectors; a concave head crosses the beams,
+    which flips their horizontal components.
+    """
+    t = math.radians(beam_angle_deg)
+    s = math.sin(t) * (1.0 if convex else -1.0)
+    c = math.cos(t)
+    return np.array([[-s, 0.0, -c], [s, 0.0, -c], [0.0, s, -c], [0.0, -s, -c]])
+
+
+def rdi_instrument_matrix(beam_angle_deg: float, convex: bool = True) -> Array:
+    """TRDI's beam -> instrument transform (rows x, y, z, error velocity).
+
+    Applied to PD0 beam velocities it gives the bottom's (or water's) velocity
+    relative to the instrument, in the RDI instrument frame: the vehicle's
+    velocity is the negative of its first three rows.
+    """
+    t = math.radians(beam_angle_deg)
+    c = 1.0 if convex else -1.0
+    a = 1.0 / (2.0 * math.sin(t))
+    b = 1.0 / (4.0 * math.cos(t))
+    d = a / math.sqrt(2.0)
+    return np.array(
+        [
+            [c * a, -c * a, 0.0, 0.0],
+            [0.0, 0.0, -c * a, c * a],
+            [b, b, b, b],
+            [d, d, -d, -d],
+        ]
+    )
+
+
+def error_direction(matrix: Array) -> Array:
+    """Unit vector w with ``w @ matrix == 0``: the beam combination no velocity explains.
+
+    ``w @ beams`` is (proportional to) the error velocity. For both layouts it
+    pairs opposite beams: Janus b1 + b2 - b3 - b4, paper b1 - b2 + b3 - b4.
+    """
+    u, _, _ = np.linalg.svd(matrix)
+    w: Array = u[:, -1]
+    # Sign fixed so the first non-zero component is positive.
+    k = int(np.flatnonzero(np.abs(w) > 1e-12)[0])
+    return w if w[k] > 0 else -w
+
+
+@dataclass(frozen=True, eq=False)
+class BeamGeometry:
+    """A beam layout and the frame it resolves velocity in; pseudo-inverses cached per beam set."""
+
+    matrix: Array
+    layout: Layout
+    beam_angle_deg: float
+    _pinv: dict[tuple[bool, ...], Array] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def create(cls, layout: Layout, beam_angle_deg: float, convex: bool = True) -> BeamGeometry:
+        if layout == "paper":
+            matrix = paper_beam_matrix(beam_angle_deg)
+        elif layout == "janus":
+            matrix = janus_beam_matrix(beam_angle_deg, convex)
+        else:
+            raise ValueError(f"unknown beam layout {layout!r}")
+        return cls(matrix=matrix, layout=layout, beam_angle_deg=beam_angle_deg)
+
+    @property
+    def error(self) -> Array:
+        return error_direction(self.matrix)
+
+    def beams(self, velocity: Array) -> Array:
+        """Forward model: the four beam values a velocity produces."""
+        out: Array = self.matrix @ velocity
+        return out
+
+    def least_squares(self, beams: Array) -> Array:
+        """Velocity from the finite beams (paper eq. 5); needs at least three.
+
+        With exactly three beams this is RDI's 3-beam solution: the system is
+        square, so the error velocity is zero by construction.
+        """
+        valid = tuple(bool(x) for x in np.isfinite(beams))
+        if sum(valid) < 3:
+            raise ValueError(f"least squares needs 3 beams, got {sum(valid)}")
+        if valid not in self._pinv:
+            self._pinv[valid] = np.linalg.pinv(self.matrix[list(valid)]).astype(np.float64)
+        out: Array = self._pinv[valid] @ beams[list(valid)]
+        return out
+
+    def complete_three_beam(self, beams: Array) -> Array:
+        """Fill one missing beam so that the error velocity is zero (RDI's 3-beam rule)."""
+        missing = np.flatnonzero(~np.isfinite(beams))
+        if len(missing) != 1:
+            raise ValueError(f"3-beam completion needs one missing beam, got {len(missing)}")
+        k = int(missing[0])
+        w = self.error
+        out = beams.copy()
+        out[k] = 0.0
+        out[k] = -float(w @ out) / w[k]
+        return out
+
+    def covariance(self, beam_sigma: Array) -> Array:
+        """Velocity covariance for independent beam errors of std ``beam_sigma`` (4,)."""
+        pinv = np.linalg.pinv(self.matrix)
+        out: Array = pinv @ np.diag(np.square(beam_sigma)) @ pinv.T
+        return out
+
+
+def rotation_rpy(roll: float, pitch: float, yaw: float) -> Array:
+    """Rotation matrix from Euler angles (radians), aerospace Z-Y-X order.
+
+    Maps vectors from the rotated frame to the reference frame: with vehicle
+    roll/pitch/yaw it maps body (x fwd, y stbd, z down) to NED.
+    """
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> Array:
+    """:func:`rotation_rpy` with angles in degrees (mounting rotations come in degrees)."""
+    return rotation_rpy(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+
+
+def body_to_ned(velocity_body: Array, roll: float, pitch: float, yaw: float) -> Array:
+    """Rotate a body-frame velocity to NED with the vehicle attitude (radians)."""
+    out: Array = rotation_rpy(roll, pitch, yaw) @ velocity_body
+    return out

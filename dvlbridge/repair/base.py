@@ -1,0 +1,63 @@
+"""The estimator interface shared by every repair stage.
+
+Beam vectors are four values in m/s, in the beam convention of the configured
+:class:`~dvlbridge.geometry.BeamGeometry` (``beams = B @ v``). Beam indices
+are 0-based in code (beam 1 is index 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+
+#: Past beam vectors an estimator sees (the paper's N).
+HISTORY = 3
+
+
+@dataclass(frozen=True, eq=False)
+class RepairRequest:
+    """What an estimator gets: the last N complete beam vectors and the partial current one.
+
+    ``history`` is (N, 4), oldest first: measured or previously repaired
+    values. ``beams`` is (4,) with NaN at the two ``missing`` indices.
+    """
+
+    history: Array
+    beams: Array
+    missing: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        if self.history.ndim != 2 or self.history.shape[1] != 4:
+            raise ValueError(f"history must be (N, 4), got {self.history.shape}")
+        if self.beams.shape != (4,):
+            raise ValueError(f"beams must be (4,), got {self.beams.shape}")
+        a, b = self.missing
+        if not (0 <= a < b < 4):
+            raise ValueError(f"missing must be two sorted beam indices, got {self.missing}")
+        finite = np.isfinite(self.beams)
+        if finite[a] or finite[b] or int(finite.sum()) != 2:
+            raise ValueError("beams must be NaN exactly at the missing indices")
+
+    @property
+    def measured(self) -> tuple[int, int]:
+        a, b = (i for i in range(4) if i not in self.missing)
+        return a, b
+
+
+class Estimator(Protocol):
+    """A repair stage. ``estimate`` returns the full (4,) beam vector."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def beam_sigma(self) -> float:
+        """1-sigma error of an estimated beam, m/s (from validation metrics)."""
+        ...
+
+    def estimate(self, request: RepairRequest) -> Array: ...
