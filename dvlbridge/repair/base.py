@@ -61,3 +61,21 @@ class Estimator(Protocol):
         ...
 
     def estimate(self, request: RepairRequest) -> Array: ...
+
+
+class StageTimeoutError(Exception):
+    """A stage did not answer within the time it was given."""
+
+
+class StageBusyError(Exception):
+    """A stage is still working on an earlier request that ran out of time."""
+
+
+class StageRunner(Protocol):
+    """Runs one stage on one request within ``timeout_s`` seconds.
+
+    Returns the stage's (4,) output, raises :class:`StageTimeoutError` or
+    :class:`StageBusyError`, or lets the stage's own exception through.
+    """
+
+    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array: ...
