@@ -42,8 +42,8 @@ def _check_range(name: str, value: int, lo: int, hi: int) -> None:
 def _check_beams(name: str, values: tuple[int, ...], lo: int, hi: int) -> None:
     if len(values) != N_BEAMS:
         raise ValueError(f"{name} needs {N_BEAMS} values, got {len(values)}")
-    for v in values:
-        _check_range(name, v, lo, hi)
+    if min(values) < lo or max(values) > hi:
+        raise ValueError(f"{name}={values} outside [{lo}, {hi}]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,14 +239,38 @@ class BottomTrack:
 
 @dataclass(frozen=True, slots=True)
 class VelocityProfile:
-    """Water-profile velocity (id 0x0100): per cell, per beam, int16 mm/s."""
+    """Water-profile velocity (id 0x0100), kept as PD0 carries it.
 
-    cells: tuple[tuple[int, ...], ...]
+    ``data`` holds int16 little-endian mm/s, cell-major (cell 1 beams 1-4,
+    cell 2 ...). The bridge navigates on bottom track, so the profile stays
+    undecoded until someone asks (:meth:`mm_s`): decoding 80 cells of 4 beams
+    into Python ints would triple the decoder's cost per ensemble.
+    """
+
+    data: bytes
+    n_beams: int = N_BEAMS
 
     def __post_init__(self) -> None:
-        for cell in self.cells:
-            for v in cell:
-                _check_range("velocity", v, -32768, 32767)
+        if self.n_beams < 1 or len(self.data) % (2 * self.n_beams):
+            raise ValueError(f"{len(self.data)} bytes do not fill cells of {self.n_beams} beams")
+
+    @classmethod
+    def from_mm_s(cls, values: np.ndarray | list[list[int]]) -> VelocityProfile:
+        """Build from a (cells, beams) array of int mm/s (:data:`BAD_VELOCITY` = bad)."""
+        array = np.asarray(values)
+        if array.ndim != 2:
+            raise ValueError("velocity profile needs a (cells, beams) array")
+        if array.size and (array.min() < -32768 or array.max() > 32767):
+            raise ValueError("velocity outside int16")
+        return cls(array.astype("<i2").tobytes(), array.shape[1])
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.data) // (2 * self.n_beams)
+
+    def mm_s(self) -> np.ndarray:
+        """The profile as a (cells, beams) int16 array."""
+        return np.frombuffer(self.data, dtype="<i2").reshape(self.n_cells, self.n_beams)
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,8 +295,6 @@ class Ensemble:
     other_blocks: tuple[RawBlock, ...] = field(default=())
 
     def __post_init__(self) -> None:
-        if self.velocity is not None:
-            if len(self.velocity.cells) != self.fixed.n_cells:
-                raise ValueError("velocity profile cell count differs from the fixed leader")
-            if any(len(c) != self.fixed.n_beams for c in self.velocity.cells):
-                raise ValueError("velocity profile beam count differs from the fixed leader")
+        v = self.velocity
+        if v is not None and (v.n_beams, v.n_cells) != (self.fixed.n_beams, self.fixed.n_cells):
+            raise ValueError("velocity profile shape differs from the fixed leader")

@@ -31,7 +31,6 @@ import numpy as np
 
 from dvlbridge.errors import EncodeError
 from dvlbridge.frames import (
-    N_BEAMS,
     BottomTrack,
     Ensemble,
     FixedLeader,
@@ -59,6 +58,8 @@ VARIABLE_LEADER_BYTES = 65
 BOTTOM_TRACK_BYTES = 85  # WorkHorse/Navigator; Ocean Surveyor writes 81
 RESERVED_BYTES = 2
 CHECKSUM_BYTES = 2
+
+_NUMPY_SUM_FROM = 512
 
 # Minimum block lengths that carry the fields decoded here.
 _MIN_FIXED = 50  # through the system bandwidth; serial number and beam angle are optional
@@ -257,8 +258,10 @@ class Pd0Decoder:
         if end - pos < header:
             return _Probe.INCOMPLETE, 0, ""
         offsets = struct.unpack_from(f"<{n_types}H", buf, pos + 6)
-        if len(set(offsets)) != n_types or not all(
-            header <= o <= length - RESERVED_BYTES - 2 for o in offsets
+        if (
+            len(set(offsets)) != n_types
+            or min(offsets) < header
+            or max(offsets) > length - RESERVED_BYTES - 2
         ):
             return _Probe.INVALID, length, "offset table outside the ensemble"
         if end - pos < length + CHECKSUM_BYTES:
@@ -282,15 +285,22 @@ class Pd0Decoder:
             self._probe_from = q
 
 
+def _byte_sum(buf: bytes | bytearray, pos: int, length: int) -> int:
+    # numpy's fixed cost (~2 us) beats the builtin only on longer ensembles.
+    if length < _NUMPY_SUM_FROM:
+        return sum(memoryview(buf)[pos : pos + length])
+    return int(np.frombuffer(buf, dtype=np.uint8, count=length, offset=pos).sum())
+
+
 def _checksum_ok(buf: bytearray, pos: int, length: int) -> bool:
-    total = int(np.frombuffer(buf, dtype=np.uint8, count=length, offset=pos).sum())
+    total = _byte_sum(buf, pos, length)
     expected = buf[pos + length] | (buf[pos + length + 1] << 8)
     return (total & 0xFFFF) == expected
 
 
 def checksum(data: bytes) -> int:
     """PD0 checksum of an ensemble's first N bytes: their sum mod 65536."""
-    return int(np.frombuffer(data, dtype=np.uint8).sum()) & 0xFFFF
+    return _byte_sum(data, 0, len(data)) & 0xFFFF
 
 
 # -- parsing --------------------------------------------------------------
@@ -380,19 +390,23 @@ def _parse_variable(b: memoryview) -> VariableLeader:
     )
 
 
+_BT_BEAMS = struct.Struct("<4H4h4B4B4B")  # bytes 16-43: range, velocity, corr, amplitude, % good
+
+
 def _parse_bottom_track(b: memoryview) -> BottomTrack:
     _need(b, _MIN_BOTTOM_TRACK, "bottom track")
     (pings,) = struct.unpack_from("<H", b, 2)
-    range_low = struct.unpack_from("<4H", b, 16)
-    high = tuple(b[77:81]) if len(b) >= 81 else (0,) * N_BEAMS
-    pg = tuple(b[40:44])
+    f = _BT_BEAMS.unpack_from(b, 16)
+    r = f[0:4]
+    h = struct.unpack_from("<4B", b, 77) if len(b) >= 81 else (0, 0, 0, 0)
+    pg = f[16:20]
     if max(pg) > 100:
         raise _MalformedError(f"bottom-track percent good {max(pg)} > 100")
     return BottomTrack(
-        velocity_mm_s=struct.unpack_from("<4h", b, 24),
-        range_cm=tuple(lo | (hi << 16) for lo, hi in zip(range_low, high, strict=True)),
-        correlation=tuple(b[32:36]),
-        eval_amplitude=tuple(b[36:40]),
+        velocity_mm_s=f[4:8],
+        range_cm=(r[0] | h[0] << 16, r[1] | h[1] << 16, r[2] | h[2] << 16, r[3] | h[3] << 16),
+        correlation=f[8:12],
+        eval_amplitude=f[12:16],
         percent_good=pg,
         pings_per_ensemble=pings,
     )
@@ -401,8 +415,7 @@ def _parse_bottom_track(b: memoryview) -> BottomTrack:
 def _parse_velocity(b: memoryview, fixed: FixedLeader) -> VelocityProfile:
     n = fixed.n_cells * fixed.n_beams
     _need(b, 2 + 2 * n, "velocity")
-    values = np.frombuffer(b, dtype="<i2", count=n, offset=2).reshape(fixed.n_cells, fixed.n_beams)
-    return VelocityProfile(tuple(tuple(row) for row in values.tolist()))
+    return VelocityProfile(bytes(b[2 : 2 + 2 * n]), fixed.n_beams)
 
 
 # -- encoding -------------------------------------------------------------
@@ -460,8 +473,7 @@ def _bottom_track_bytes(bt: BottomTrack) -> bytes:
 
 
 def _velocity_bytes(p: VelocityProfile) -> bytes:
-    flat = [v for cell in p.cells for v in cell]
-    return struct.pack(f"<H{len(flat)}h", ID_VELOCITY, *flat)
+    return struct.pack("<H", ID_VELOCITY) + p.data
 
 
 def encode(ensemble: Ensemble) -> bytes:
