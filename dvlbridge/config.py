@@ -1,0 +1,302 @@
+"""The bridge's configuration: frozen dataclasses, one validation pass.
+
+Precedence, highest first: command line, ``DVLBRIDGE_<SECTION>_<KEY>``
+environment variables (e.g. ``DVLBRIDGE_SERIAL_PORT``,
+``DVLBRIDGE_REPAIR_ORDER=average,libeamsnet``), the TOML file, the defaults
+below. ``systemd/dvlbridge.toml`` documents every key with its default.
+
+Every source is merged into one table of raw values first; :func:`load`
+then converts and checks all of them and raises a single
+:class:`~dvlbridge.errors.ConfigError` listing every problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_type_hints
+
+from dvlbridge.errors import ConfigError
+
+ENV_PREFIX = "DVLBRIDGE_"
+#: Environment variable naming the config file when ``--config`` is not given.
+ENV_CONFIG_FILE = "DVLBRIDGE_CONFIG"
+#: The sentinel string for values taken from the instrument (beam angle, convex).
+AUTO = "auto"
+
+Check = Callable[[Any], str | None]
+
+
+def _between(lo: float, hi: float) -> Check:
+    def check(value: Any) -> str | None:
+        return None if lo <= value <= hi else f"must be between {lo:g} and {hi:g}"
+
+    return check
+
+
+def _one_of(*choices: str) -> Check:
+    def check(value: Any) -> str | None:
+        return None if value in choices else f"must be one of {', '.join(choices)}"
+
+    return check
+
+
+def _not_empty(value: Any) -> str | None:
+    return None if value else "must not be empty"
+
+
+def _opt(default: Any, check: Check | None = None, doc: str = "") -> Any:
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    port: str = _opt("", doc="device path or pyserial URL of the DVL")
+    baud: int = _opt(115_200, _between(300, 4_000_000))
+    reconnect_max_s: float = _opt(2.0, _between(0.05, 60.0), "cap of the reconnect backoff")
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    url: str = _opt("udpout:127.0.0.1:14550", _not_empty)
+    system_id: int = _opt(1, _between(1, 255))
+    component_id: int = _opt(197, _between(1, 255))
+    heartbeat_hz: float = _opt(1.0, _between(0.1, 10.0))
+    target_system: int = _opt(1, _between(1, 255), "the autopilot (ATTITUDE requests)")
+    target_component: int = _opt(1, _between(0, 255))
+    vision_position_delta: bool = _opt(False)
+    odometry: bool = _opt(False)
+    distance_sensor: bool = _opt(False)
+
+
+@dataclass(frozen=True)
+class AttitudeConfig:
+    source: Literal["autopilot", "dvl"] = _opt("autopilot", _one_of("autopilot", "dvl"))
+    stale_s: float = _opt(0.5, _between(0.01, 10.0))
+    request_hz: float = _opt(20.0, _between(1.0, 100.0))
+
+
+@dataclass(frozen=True)
+class DvlConfig:
+    layout: Literal["paper", "janus"] = _opt("paper", _one_of("paper", "janus"))
+    beam_angle_deg: float | None = _opt(None, _between(1.0, 60.0), "None: from the fixed leader")
+    convex: bool | None = _opt(None, doc="None: from the fixed leader")
+    mounting_roll_deg: float = _opt(0.0, _between(-180.0, 180.0))
+    mounting_pitch_deg: float = _opt(0.0, _between(-90.0, 90.0))
+    mounting_yaw_deg: float = _opt(0.0, _between(-360.0, 360.0))
+    beam_sigma_m_s: float = _opt(0.002, _between(1e-5, 1.0), "1-sigma noise of a measured beam")
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    order: tuple[str, ...] = _opt(("missbeamnet", "libeamsnet", "average"))
+    budget_ms: float = _opt(10.0, _between(0.1, 1000.0))
+    models_dir: str = _opt("", doc="empty: the models shipped with dvlbridge")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    format: Literal["auto", "json", "console"] = _opt("auto", _one_of("auto", "json", "console"))
+    level: str = _opt("info", _one_of("debug", "info", "warning", "error"))
+    stats_interval_s: float = _opt(10.0, _between(0.1, 3600.0))
+
+
+@dataclass(frozen=True)
+class Config:
+    serial: SerialConfig = field(default_factory=SerialConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    attitude: AttitudeConfig = field(default_factory=AttitudeConfig)
+    dvl: DvlConfig = field(default_factory=DvlConfig)
+    repair: RepairConfig = field(default_factory=RepairConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    #: The file the configuration came from (kept for SIGHUP reloads).
+    source_file: Path | None = None
+
+    @property
+    def budget_s(self) -> float:
+        return self.repair.budget_ms / 1000.0
+
+    @property
+    def models_path(self) -> Path | None:
+        return Path(self.repair.models_dir) if self.repair.models_dir else None
+
+
+SECTIONS: dict[str, type[Any]] = {
+    f.name: f.default_factory  # type: ignore[misc]
+    for f in dataclasses.fields(Config)
+    if f.name != "source_file"
+}
+
+#: Command-line destinations (argparse ``dest``) -> (section, key).
+CLI_KEYS: dict[str, tuple[str, str]] = {
+    "port": ("serial", "port"),
+    "baud": ("serial", "baud"),
+    "mavlink": ("mavlink", "url"),
+    "budget_ms": ("repair", "budget_ms"),
+    "attitude": ("attitude", "source"),
+    "log_format": ("log", "format"),
+    "log_level": ("log", "level"),
+}
+
+#: section -> key -> (value, where it came from, whether it is text to parse)
+Raw = dict[str, dict[str, tuple[Any, str, bool]]]
+
+
+def _convert(value: Any, hint: Any, from_text: bool) -> Any:
+    """Convert one raw value to the field's type; raises ValueError with a reason."""
+    text = hint if isinstance(hint, str) else repr(hint)
+    optional = "None" in text
+    if optional and (value is None or (isinstance(value, str) and value.lower() == AUTO)):
+        return None
+    if "bool" in text:
+        if isinstance(value, bool):
+            return value
+        if from_text and isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if from_text and isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError("must be true or false" + (" or auto" if optional else ""))
+    if "tuple" in text:
+        if from_text and isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+            raise ValueError("must be a list of strings")
+        return tuple(value)
+    if "float" in text:
+        if isinstance(value, bool):
+            raise ValueError("must be a number")
+        if from_text and isinstance(value, str):
+            try:
+                value = float(value)
+            except ValueError:
+                raise ValueError("must be a number" + (" or auto" if optional else "")) from None
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            raise ValueError("must be a finite number" + (" or auto" if optional else ""))
+        return float(value)
+    if "int" in text:
+        if from_text and isinstance(value, str):
+            try:
+                value = int(value, 0)
+            except ValueError:
+                raise ValueError("must be an integer") from None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError("must be an integer")
+        return value
+    if not isinstance(value, str):
+        raise ValueError("must be a string")
+    return value
+
+
+def _from_toml(path: Path, raw: Raw, problems: list[str]) -> None:
+    try:
+        with path.open("rb") as f:
+            table = tomllib.load(f)
+    except OSError as err:
+        problems.append(f"config file {path}: {err.strerror or err}")
+        return
+    except tomllib.TOMLDecodeError as err:
+        problems.append(f"config file {path}: {err}")
+        return
+    for section, body in table.items():
+        if section not in SECTIONS:
+            problems.append(f"{path}: unknown section [{section}]")
+            continue
+        if not isinstance(body, dict):
+            problems.append(f"{path}: {section} must be a table [{section}]")
+            continue
+        for key, value in body.items():
+            raw[section][key] = (value, str(path), False)
+
+
+def _from_env(env: Mapping[str, str], raw: Raw, problems: list[str]) -> None:
+    names = {
+        f"{ENV_PREFIX}{section}_{f.name}".upper(): (section, f.name)
+        for section, cls in SECTIONS.items()
+        for f in dataclasses.fields(cls)
+    }
+    for name, value in env.items():
+        if not name.startswith(ENV_PREFIX) or name == ENV_CONFIG_FILE:
+            continue
+        if name not in names:
+            problems.append(f"unknown environment variable {name}")
+            continue
+        section, key = names[name]
+        raw[section][key] = (value, f"env {name}", True)
+
+
+def load(
+    cli: Mapping[str, Any] | None = None,
+    env: Mapping[str, str] | None = None,
+    config_file: Path | None = None,
+) -> Config:
+    """Merge defaults, the file, the environment and the command line; validate once.
+
+    ``cli`` maps argparse destinations (see :data:`CLI_KEYS`) to values, None
+    meaning "not given". ``env`` defaults to :data:`os.environ`. The file is
+    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none.
+    """
+    env = os.environ if env is None else env
+    cli = cli or {}
+    problems: list[str] = []
+    raw: Raw = {section: {} for section in SECTIONS}
+    if config_file is None and env.get(ENV_CONFIG_FILE):
+        config_file = Path(env[ENV_CONFIG_FILE])
+    if config_file is not None:
+        _from_toml(config_file, raw, problems)
+    _from_env(env, raw, problems)
+    for dest, (section, key) in CLI_KEYS.items():
+        if cli.get(dest) is not None:
+            raw[section][key] = (cli[dest], f"--{dest.replace('_', '-')}", False)
+
+    sections: dict[str, Any] = {}
+    for section, cls in SECTIONS.items():
+        hints = get_type_hints(cls)
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        values: dict[str, Any] = {}
+        for key, (value, origin, from_text) in raw[section].items():
+            where = f"{section}.{key} ({origin})"
+            if key not in known:
+                problems.append(f"unknown key {section}.{key} ({origin})")
+                continue
+            try:
+                converted = _convert(value, hints[key], from_text)
+            except ValueError as err:
+                problems.append(f"{where}: {err}, got {value!r}")
+                continue
+            check = known[key].metadata.get("check")
+            reason = check(converted) if check is not None and converted is not None else None
+            if reason:
+                problems.append(f"{where}: {reason}, got {value!r}")
+                continue
+            values[key] = converted
+        sections[section] = cls(**values)
+
+    config = Config(**sections, source_file=config_file)
+    problems += _cross_checks(config)
+    if problems:
+        raise ConfigError(problems)
+    return config
+
+
+def _cross_checks(config: Config) -> list[str]:
+    problems = []
+    if not config.serial.port:
+        problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
+    if not config.repair.order:
+        problems.append("repair.order must name at least one stage")
+    if len(set(config.repair.order)) != len(config.repair.order):
+        problems.append(f"repair.order names a stage twice: {list(config.repair.order)}")
+    if config.mavlink.url.split(":", 1)[0] not in ("udpout", "udpin", "udp", "tcp"):
+        # anything else must be a serial device, optionally "device,baud"
+        device = config.mavlink.url.split(",", 1)[0]
+        if not device.startswith("/"):
+            problems.append(
+                f"mavlink.url {config.mavlink.url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, "
+                "tcp:HOST:PORT or a serial device path[,baud]"
+            )
+    return problems

@@ -1,0 +1,233 @@
+"""Velocity estimates -> MAVLink 2 bytes, and autopilot bytes -> attitude (pure).
+
+pymavlink is used sans-IO: a ``MAVLink(None, ...)`` object from the
+explicitly chosen v2.0 dialect packs messages into bytes (so the
+VISION_SPEED_ESTIMATE extensions, covariance and reset_counter, are always
+on the wire) and parses what the autopilot sends. Nothing here opens a
+socket or reads a clock: times are arguments.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from dvlbridge.velocity import Attitude, VelocityEstimate
+
+#: A velocity sigma (m/s, RMS per axis) at which VISION_POSITION_DELTA confidence reaches 0 %.
+CONFIDENCE_ZERO_SIGMA = 0.1
+#: VISION_POSITION_DELTA is only sent between estimates closer than this (s).
+MAX_DELTA_GAP_S = 2.0
+#: STATUSTEXT text field length.
+STATUSTEXT_LEN = 50
+#: DISTANCE_SENSOR limits (cm): what a bottom-tracking DVL can range.
+DISTANCE_MIN_CM = 20
+DISTANCE_MAX_CM = 20_000
+
+MSG_ID_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+SEVERITY_WARNING = mavlink2.MAV_SEVERITY_WARNING
+SEVERITY_INFO = mavlink2.MAV_SEVERITY_INFO
+
+
+def confidence(estimate: VelocityEstimate) -> float:
+    """0-100 % from the velocity sigma: linear from 100 % at 0 to 0 % at CONFIDENCE_ZERO_SIGMA."""
+    return float(np.clip(100.0 * (1.0 - estimate.sigma / CONFIDENCE_ZERO_SIGMA), 0.0, 100.0))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def odometry_velocity_covariance(covariance: np.ndarray) -> list[float]:
+    """ODOMETRY's 21-element upper triangle of the 6x6 (vx, vy, vz, rates) covariance.
+
+    The velocity block is filled; the unknown angular-rate variances are NaN.
+    """
+    full = np.zeros((6, 6))
+    full[:3, :3] = covariance
+    full[3:, 3:] = np.nan * np.eye(3)
+    return [float(full[i, j]) for i in range(6) for j in range(i, 6)]
+
+
+class MavlinkEncoder:
+    """Packs the bridge's messages as one MAVLink 2 system/component."""
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.system_id = system_id
+        self.component_id = component_id
+        self._previous: VelocityEstimate | None = None
+
+    def _pack(self, msg: Any) -> bytes:
+        data: bytes = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return data
+
+    def heartbeat(self, active: bool) -> bytes:
+        return self._pack(
+            mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink2.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink2.MAV_STATE_ACTIVE if active else mavlink2.MAV_STATE_STANDBY,
+                3,
+            )
+        )
+
+    def statustext(self, severity: int, text: str) -> bytes:
+        raw = text.encode("ascii", "replace")[:STATUSTEXT_LEN]
+        return self._pack(mavlink2.MAVLink_statustext_message(severity, raw))
+
+    def request_interval(
+        self, target_system: int, target_component: int, msg_id: int, rate_hz: float
+    ) -> bytes:
+        """MAV_CMD_SET_MESSAGE_INTERVAL asking the autopilot to stream ``msg_id``."""
+        return self._pack(
+            mavlink2.MAVLink_command_long_message(
+                target_system,
+                target_component,
+                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                0,
+                float(msg_id),
+                1e6 / rate_hz,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            )
+        )
+
+    def vision_speed_estimate(self, estimate: VelocityEstimate, reset_counter: int) -> bytes:
+        v = estimate.velocity_ned
+        cov = [float(c) for c in estimate.covariance_ned.reshape(9)]
+        return self._pack(
+            mavlink2.MAVLink_vision_speed_estimate_message(
+                estimate.usec, float(v[0]), float(v[1]), float(v[2]), cov, reset_counter % 256
+            )
+        )
+
+    def vision_position_delta(self, estimate: VelocityEstimate) -> bytes | None:
+        """Body-frame position and angle change since the previous estimate (ArduSub's input).
+
+        None for the first estimate after a gap: there is no delta to report.
+        Call :meth:`forget` at discontinuities.
+        """
+        previous, self._previous = self._previous, estimate
+        if previous is None:
+            return None
+        dt_us = estimate.usec - previous.usec
+        if not 0 < dt_us <= MAX_DELTA_GAP_S * 1e6:
+            return None
+        dt = dt_us / 1e6
+        # trapezoid over the interval, in the current body frame
+        position = (estimate.body.velocity + previous.body.velocity) * 0.5 * dt
+        a, b = estimate.attitude, previous.attitude
+        angles = [_wrap(a.roll - b.roll), _wrap(a.pitch - b.pitch), _wrap(a.yaw - b.yaw)]
+        return self._pack(
+            mavlink2.MAVLink_vision_position_delta_message(
+                estimate.usec, dt_us, angles, [float(p) for p in position], confidence(estimate)
+            )
+        )
+
+    def forget(self) -> None:
+        """A discontinuity: the next position delta has no predecessor."""
+        self._previous = None
+
+    def odometry(self, estimate: VelocityEstimate, reset_counter: int) -> bytes:
+        """PX4's input: body-frame (FRD) velocity, position unknown (NaN)."""
+        v = estimate.body.velocity
+        nan = math.nan
+        return self._pack(
+            mavlink2.MAVLink_odometry_message(
+                estimate.usec,
+                mavlink2.MAV_FRAME_LOCAL_FRD,
+                mavlink2.MAV_FRAME_BODY_FRD,
+                nan,
+                nan,
+                nan,
+                quaternion(estimate.attitude),
+                float(v[0]),
+                float(v[1]),
+                float(v[2]),
+                nan,
+                nan,
+                nan,
+                [nan] * 21,
+                odometry_velocity_covariance(estimate.body.covariance),
+                reset_counter % 256,
+                mavlink2.MAV_ESTIMATOR_TYPE_VISION,
+                round(confidence(estimate)),
+            )
+        )
+
+    def distance_sensor(self, estimate: VelocityEstimate, time_boot_ms: int) -> bytes | None:
+        """Downward range from the bottom-track ranges; None without one."""
+        altitude = estimate.body.altitude_m
+        if altitude is None:
+            return None
+        cm = int(np.clip(round(altitude * 100.0), DISTANCE_MIN_CM, DISTANCE_MAX_CM))
+        return self._pack(
+            mavlink2.MAVLink_distance_sensor_message(
+                time_boot_ms % 2**32,
+                DISTANCE_MIN_CM,
+                DISTANCE_MAX_CM,
+                cm,
+                mavlink2.MAV_DISTANCE_SENSOR_ULTRASOUND,
+                0,
+                mavlink2.MAV_SENSOR_ROTATION_PITCH_270,
+                255,
+            )
+        )
+
+
+def quaternion(attitude: Attitude) -> list[float]:
+    """(w, x, y, z) of the Z-Y-X attitude."""
+    cr, sr = math.cos(attitude.roll / 2), math.sin(attitude.roll / 2)
+    cp, sp = math.cos(attitude.pitch / 2), math.sin(attitude.pitch / 2)
+    cy, sy = math.cos(attitude.yaw / 2), math.sin(attitude.yaw / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+@dataclass(frozen=True)
+class AutopilotAttitude:
+    """An ATTITUDE message from the autopilot."""
+
+    system_id: int
+    attitude: Attitude
+
+
+class MavlinkParser:
+    """Bytes from the MAVLink peer -> the messages the bridge uses; bad bytes are counted."""
+
+    def __init__(self, target_system: int) -> None:
+        self._mav = mavlink2.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.target_system = target_system
+
+    @property
+    def bad_frames(self) -> int:
+        return int(self._mav.total_receive_errors)
+
+    def feed(self, data: bytes) -> list[AutopilotAttitude]:
+        """Attitudes from the target system found in ``data``; everything else is ignored."""
+        messages: Sequence[Any] = self._mav.parse_buffer(data) or ()
+        out = []
+        for msg in messages:
+            if msg.get_type() != "ATTITUDE" or msg.get_srcSystem() != self.target_system:
+                continue
+            values = (msg.roll, msg.pitch, msg.yaw)
+            if all(math.isfinite(x) for x in values):
+                out.append(AutopilotAttitude(msg.get_srcSystem(), Attitude(*values, "autopilot")))
+        return out

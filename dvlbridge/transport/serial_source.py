@@ -1,0 +1,69 @@
+"""The DVL's serial port (a device path or any pyserial URL), and the reconnect backoff."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+
+import serial
+
+from dvlbridge.errors import TransportError
+
+#: How long one read blocks at most (s): bounds shutdown and reconnect latency.
+READ_TIMEOUT_S = 0.1
+#: Largest single read.
+READ_MAX = 4096
+
+
+class SerialSource:
+    """PD0 bytes from ``serial.serial_for_url``: ``/dev/ttyUSB0``, ``socket://host:port``, ..."""
+
+    def __init__(self, url: str, baud: int) -> None:
+        self.url = url
+        self.baud = baud
+        self._port: serial.SerialBase | None = None
+
+    @property
+    def name(self) -> str:
+        return self.url
+
+    def open(self) -> None:
+        self.close()
+        try:
+            self._port = serial.serial_for_url(self.url, baudrate=self.baud, timeout=READ_TIMEOUT_S)
+        except (serial.SerialException, OSError, ValueError) as err:
+            raise TransportError(f"cannot open {self.url}: {err}") from err
+
+    def read(self) -> bytes:
+        port = self._port
+        if port is None:
+            raise TransportError(f"{self.url} is not open")
+        try:
+            waiting = port.in_waiting
+            data: bytes = port.read(min(max(1, waiting), READ_MAX))
+        except (serial.SerialException, OSError, TypeError, AttributeError) as err:
+            # TypeError/AttributeError: pyserial touching a descriptor closed under it
+            raise TransportError(f"{self.url}: {err}") from err
+        return data
+
+    def close(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            with contextlib.suppress(serial.SerialException, OSError):  # already gone
+                port.close()
+
+
+@dataclass
+class Backoff:
+    """Capped exponential backoff: initial, doubled per failure, at most ``cap`` seconds."""
+
+    initial: float = 0.05
+    cap: float = 2.0
+    _next: float = field(default=0.0, init=False)
+
+    def next_delay(self) -> float:
+        self._next = min(self.cap, max(self.initial, self._next * 2.0))
+        return self._next
+
+    def reset(self) -> None:
+        self._next = 0.0
