@@ -195,7 +195,10 @@ class BottomTrack:
         range_m: np.ndarray | tuple[float, ...],
         **kwargs: object,
     ) -> BottomTrack:
-        """Build from m/s and m; a NaN velocity becomes a missing beam (bad, 0 % good)."""
+        """Build from m/s and m; a NaN velocity becomes a missing beam (bad, 0 % good).
+
+        A NaN range becomes 0 cm, PD0's "no detection" (the inverse of :meth:`range_m`).
+        """
         vel: list[int] = []
         good: list[int] = []
         for v in velocity_m_s:
@@ -208,7 +211,7 @@ class BottomTrack:
             else:
                 vel.append(BAD_VELOCITY)
                 good.append(0)
-        ranges = tuple(max(0, round(float(r) * 100.0)) for r in range_m)
+        ranges = tuple(max(0, round(float(r) * 100.0)) if math.isfinite(r) else 0 for r in range_m)
         kwargs.setdefault("percent_good", tuple(good))
         return cls(velocity_mm_s=tuple(vel), range_cm=ranges, **kwargs)  # type: ignore[arg-type]
 

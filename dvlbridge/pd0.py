@@ -319,6 +319,8 @@ def _parse(data: bytes) -> Ensemble:
     view = memoryview(data)
     for off in offsets:
         block = view[off : off + extent[off]]
+        if len(block) < 2:
+            raise _MalformedError(f"block at offset {off} too short for its id")
         block_id = block[0] | (block[1] << 8)
         if block_id == ID_FIXED_LEADER:
             fixed = _parse_fixed(block)
@@ -488,6 +490,17 @@ def encode(ensemble: Ensemble) -> bytes:
     blocks.extend(struct.pack("<H", b.block_id) + b.payload for b in ensemble.other_blocks)
     if ensemble.bottom_track is not None:
         blocks.append(_bottom_track_bytes(ensemble.bottom_track))
+    return assemble(blocks)
+
+
+def assemble(blocks: list[bytes]) -> bytes:
+    """Frame data blocks (each starting with its id) as one ensemble: header, offsets, checksum.
+
+    The blocks are written as given, so this also builds ensembles the encoder
+    never would (short or unknown blocks), for tests and fuzzing.
+    """
+    if not 1 <= len(blocks) <= 255:
+        raise EncodeError(f"an ensemble holds 1-255 data types, got {len(blocks)}")
     header_len = 6 + 2 * len(blocks)
     offsets = []
     pos = header_len
