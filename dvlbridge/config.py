@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
 from dvlbridge.errors import ConfigError
+from dvlbridge.repair.chain import STAGE_NAMES
 
 ENV_PREFIX = "DVLBRIDGE_"
 #: Environment variable naming the config file when ``--config`` is not given.
@@ -289,6 +290,9 @@ def _cross_checks(config: Config) -> list[str]:
         problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
     if not config.repair.order:
         problems.append("repair.order must name at least one stage")
+    unknown = [name for name in config.repair.order if name not in STAGE_NAMES]
+    if unknown:
+        problems.append(f"repair.order: unknown stages {unknown} (valid: {', '.join(STAGE_NAMES)})")
     if len(set(config.repair.order)) != len(config.repair.order):
         problems.append(f"repair.order names a stage twice: {list(config.repair.order)}")
     if config.mavlink.url.split(":", 1)[0] not in ("udpout", "udpin", "udp", "tcp"):

@@ -1,0 +1,473 @@
+"""The bridge's behaviour over in-memory transports: one message per ensemble, outages,
+stale-ensemble dropping, reconnects, attitude source and fallback, reload, systemd notify,
+and MAVLink peers that are absent or refuse."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from dvlbridge import config as config_module
+from dvlbridge.config import Config
+from dvlbridge.daemon import Bridge, Sources, sd_notify, watchdog_interval
+from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
+from dvlbridge.geometry import BeamGeometry, body_to_ned
+from dvlbridge.pd0 import encode
+from dvlbridge.repair.chain import RepairFailure, RepairResult
+from dvlbridge.transport.loopback import LoopbackEndpoint, LoopbackSource
+from dvlbridge.transport.mavlink_endpoints import TcpClient, UdpIn, UdpOut, open_endpoint
+
+T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
+V = np.array([1.5, 0.2, 0.05])
+PAPER = BeamGeometry.create("paper", 20.0)
+
+
+def pd0(n: int, drop: tuple[int, ...] = (), heading_cdeg: int = 4500) -> bytes:
+    beams = np.round(PAPER.beams(V), 3)
+    beams[list(drop)] = np.nan
+    return encode(
+        Ensemble(
+            FixedLeader(beam_angle_byte=20),
+            VariableLeader(
+                ensemble_number=n, time=T0 + timedelta(seconds=n), heading_cdeg=heading_cdeg
+            ),
+            BottomTrack.from_si(beams, [10.0] * 4),
+        )
+    )
+
+
+def make_config(tmp_path: Path, **env: str) -> Config:
+    values = {
+        "DVLBRIDGE_REPAIR_ORDER": "average",
+        "DVLBRIDGE_REPAIR_MODELS_DIR": str(tmp_path),
+        "DVLBRIDGE_REPAIR_BUDGET_MS": "500",
+    }
+    values.update(env)
+    return config_module.load({"port": "loop", "attitude": "dvl"}, env=values)
+
+
+class Harness:
+    """A bridge on a loopback source and endpoint; the test is the DVL and the autopilot."""
+
+    def __init__(self, config: Config, **kwargs: Any) -> None:
+        self.source = LoopbackSource()
+        self.endpoint = LoopbackEndpoint()
+        self.bridge = Bridge(
+            config,
+            sources=Sources(lambda c: self.source, lambda c: self.endpoint),
+            **kwargs,
+        )
+        self.parser = mavlink2.MAVLink(None)
+        self.messages: list[Any] = []
+        self.autopilot = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def collect(self) -> list[Any]:
+        self.endpoint.peer.setblocking(False)
+        while True:
+            try:
+                data = self.endpoint.peer.recv(65_536)
+            except BlockingIOError:
+                return self.messages
+            self.messages += self.parser.parse_buffer(data) or []
+
+    def of_type(self, name: str) -> list[Any]:
+        return [m for m in self.collect() if m.get_type() == name]
+
+    def send_attitude(self, roll: float, pitch: float, yaw: float) -> None:
+        msg = mavlink2.MAVLink_attitude_message(0, roll, pitch, yaw, 0, 0, 0)
+        self.endpoint.peer.send(msg.pack(self.autopilot))
+
+    async def feed(self, *chunks: bytes, gap: float = 0.03) -> None:
+        for chunk in chunks:
+            self.source.push(chunk)
+            await asyncio.sleep(gap)
+        await asyncio.sleep(0.2)
+
+
+def run_with(harness: Harness, script: Callable[[Harness], Awaitable[None]]) -> None:
+    async def main() -> None:
+        task = asyncio.create_task(harness.bridge.run())
+        await asyncio.sleep(0.05)
+        try:
+            await script(harness)
+        finally:
+            harness.bridge.stop()
+            await asyncio.wait_for(task, 5)
+
+    asyncio.run(main())
+
+
+def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+
+    async def script(h: Harness) -> None:
+        await h.feed(
+            *(pd0(n) for n in range(1, 5)),
+            pd0(5, drop=(0, 1)),  # repaired by the average stage
+            pd0(6, drop=(2,)),  # 3-beam solution
+            pd0(7, drop=(0, 1, 2)),  # no velocity
+            pd0(8, drop=(0, 1, 2, 3)),  # no velocity
+            pd0(9),
+        )
+
+    run_with(h, script)
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    assert len(vse) == 7  # nine ensembles, two without velocity
+    usecs = [m.usec for m in vse]
+    assert usecs == sorted(usecs) and len(set(usecs)) == 7
+    truth = body_to_ned(V, 0.0, 0.0, np.radians(45.0))
+    for m in vse:
+        np.testing.assert_allclose([m.x, m.y, m.z], truth, atol=0.01)
+        assert not all(c == 0.0 for c in m.covariance)
+    var = [m.covariance[0] + m.covariance[4] + m.covariance[8] for m in vse]
+    assert var[4] > 10 * var[3]  # repaired: its stage's error, much larger than measured
+    assert var[3] < var[5] < var[4]  # 3 beams: a little larger than 4
+    assert [m.reset_counter for m in vse] == [0] * 6 + [1]  # the outage is a discontinuity
+    texts = [m.text for m in h.of_type("STATUSTEXT")]
+    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    assert h.of_type("HEARTBEAT")
+    stats = h.bridge.stats
+    assert stats.ensembles == 9 and stats.velocities_sent == 7
+    assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
+    assert stats.no_velocity == {"too_few_beams": 2}
+
+
+def test_dropped_and_corrupt_bytes_are_counted_not_fatal(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+    bad = bytearray(pd0(2))
+    bad[40] ^= 0xFF
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), b"\x7f\x7fnoise", bytes(bad), pd0(3)[:50], pd0(3)[50:], pd0(4))
+
+    run_with(h, script)
+    assert [m.usec > 0 for m in h.of_type("VISION_SPEED_ESTIMATE")] == [True] * 3
+    assert h.bridge._decoder.stats.checksum_errors >= 1
+
+
+class SlowChain:
+    """A chain that takes 0.3 s per repair: ensembles pile up behind it."""
+
+    names = ("slow",)
+    unavailable = ()
+
+    def repair(self, request: Any) -> RepairResult | RepairFailure:
+        time.sleep(0.3)
+        beams = request.beams.copy()
+        beams[list(request.missing)] = PAPER.beams(V)[list(request.missing)]
+        return RepairResult(beams, "slow", 0.3, 0.01, ())
+
+
+def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+    h.bridge.chain = SlowChain()  # type: ignore[assignment]
+
+    async def script(h: Harness) -> None:
+        await h.feed(*(pd0(n) for n in range(1, 4)), gap=0.05)
+        await h.feed(*(pd0(n, drop=(0, 3)) for n in range(4, 10)), gap=0.02)
+        await asyncio.sleep(1.0)
+
+    run_with(h, script)
+    assert h.bridge.stats.queue_dropped >= 2
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    assert len(vse) == 9 - h.bridge.stats.queue_dropped
+    # the newest ensemble always survives: the last message is ensemble 9's
+    assert h.bridge.stats.stages["slow"] == len(vse) - 3
+
+
+def test_port_vanishes_and_returns(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), pd0(2))
+        h.source.unplug()
+        await asyncio.sleep(0.3)
+        h.source.replug()
+        await asyncio.sleep(0.5)  # backoff: at most a few hundred ms here
+        await h.feed(pd0(3), pd0(4))
+
+    run_with(h, script)
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    assert len(vse) == 4
+    assert [m.reset_counter for m in vse] == [0, 0, 1, 1]
+    assert h.bridge.stats.reconnects == 1 and h.source.opens == 2
+
+
+def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None:
+    config = config_module.load(
+        {"port": "loop", "attitude": "autopilot"},
+        env={**_env(tmp_path), "DVLBRIDGE_ATTITUDE_STALE_S": "0.3"},
+    )
+    h = Harness(config)
+    yaw = np.radians(120.0)
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1))  # no ATTITUDE yet: the DVL's heading (45)
+        h.send_attitude(0.0, 0.0, yaw)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(2))  # fresh autopilot attitude (120)
+        await asyncio.sleep(0.4)
+        await h.feed(pd0(3))  # stale: back to the DVL's
+
+    run_with(h, script)
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    got = [np.array([m.x, m.y, m.z]) for m in vse]
+    np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
+    np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, yaw), atol=0.01)
+    np.testing.assert_allclose(got[2], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
+    assert h.bridge.stats.attitude_fallbacks == 2
+    requests = h.of_type("COMMAND_LONG")
+    assert requests and requests[0].command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert requests[0].param1 == mavlink2.MAVLINK_MSG_ID_ATTITUDE
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    return {
+        "DVLBRIDGE_REPAIR_ORDER": "average",
+        "DVLBRIDGE_REPAIR_MODELS_DIR": str(tmp_path),
+        "DVLBRIDGE_REPAIR_BUDGET_MS": "500",
+    }
+
+
+def test_optional_messages(tmp_path: Path) -> None:
+    config = make_config(
+        tmp_path,
+        DVLBRIDGE_MAVLINK_VISION_POSITION_DELTA="true",
+        DVLBRIDGE_MAVLINK_ODOMETRY="true",
+        DVLBRIDGE_MAVLINK_DISTANCE_SENSOR="true",
+    )
+    h = Harness(config)
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), pd0(2), pd0(3))
+
+    run_with(h, script)
+    assert len(h.of_type("VISION_POSITION_DELTA")) == 2  # none for the first
+    assert len(h.of_type("ODOMETRY")) == 3
+    assert [m.current_distance for m in h.of_type("DISTANCE_SENSOR")] == [1000] * 3
+
+
+def test_optional_messages_off_by_default(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), pd0(2))
+
+    run_with(h, script)
+    types = {m.get_type() for m in h.collect()}
+    assert types == {"HEARTBEAT", "VISION_SPEED_ESTIMATE"}
+
+
+def test_sighup_reloads_and_bad_reload_keeps_running(tmp_path: Path) -> None:
+    orders = iter(["average,constrained", "nonsense"])
+
+    def reload() -> Config:
+        return make_config(tmp_path, DVLBRIDGE_REPAIR_ORDER=next(orders))
+
+    h = Harness(make_config(tmp_path), reload=reload)
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1))
+        os.kill(os.getpid(), signal.SIGHUP)
+        await asyncio.sleep(0.3)
+        assert h.bridge.chain.names == ("average", "constrained")
+        os.kill(os.getpid(), signal.SIGHUP)  # an invalid file: the running config stays
+        await asyncio.sleep(0.3)
+        assert h.bridge.chain.names == ("average", "constrained")
+        await h.feed(pd0(2))
+
+    run_with(h, script)
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    assert [m.reset_counter for m in vse] == [0, 1]
+
+
+def test_sigterm_stops_quickly(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+
+    async def main() -> float:
+        task = asyncio.create_task(h.bridge.run())
+        await asyncio.sleep(0.1)
+        start = time.monotonic()
+        os.kill(os.getpid(), signal.SIGTERM)
+        await asyncio.wait_for(task, 2)
+        return time.monotonic() - start
+
+    assert asyncio.run(main()) < 1.0
+
+
+def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "notify"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(2.0)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(path))
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    h = Harness(make_config(tmp_path))
+
+    async def script(h: Harness) -> None:
+        await asyncio.sleep(0.5)
+
+    run_with(h, script)
+    got = []
+    sock.setblocking(False)
+    while True:
+        try:
+            got.append(sock.recv(100).decode())
+        except BlockingIOError:
+            break
+    sock.close()
+    assert got[0] == "READY=1"
+    assert got.count("WATCHDOG=1") >= 3  # every 0.1 s for 0.5 s
+    assert got[-1] == "STOPPING=1"
+
+
+def test_sd_notify_helpers() -> None:
+    assert sd_notify("READY=1", {}) is False
+    assert watchdog_interval({}) is None
+    assert watchdog_interval({"WATCHDOG_USEC": "3000000"}) == 1.5
+    assert watchdog_interval({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"}) is None
+
+
+# -- MAVLink peers that are absent, refuse, or come late ------------------------------
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_udpout_to_nobody_never_raises() -> None:
+    ep = open_endpoint(f"udpout:127.0.0.1:{free_port()}")
+    assert isinstance(ep, UdpOut)
+    ep.maintain()
+    results = [ep.send(b"x" * 60) for _ in range(200)]
+    assert ep.receive() == b""
+    assert ep.stats.sent + ep.stats.dropped == 200
+    assert ep.stats.dropped >= 1 and not all(results)  # ICMP refusals show up as drops
+    ep.close()
+
+
+def test_udpout_receives_replies_udpin_answers_last_sender() -> None:
+    port = free_port()
+    server = open_endpoint(f"udpin:127.0.0.1:{port}")
+    assert isinstance(server, UdpIn)
+    server.maintain()
+    assert server.send(b"nobody yet") is False  # no peer has spoken
+    client = open_endpoint(f"udpout:127.0.0.1:{port}")
+    assert client.send(b"hello")
+    time.sleep(0.05)
+    assert server.receive() == b"hello"
+    assert server.send(b"reply")
+    time.sleep(0.05)
+    assert client.receive() == b"reply"
+    server.close()
+    client.close()
+
+
+def test_tcp_client_absent_server_then_appears_then_goes() -> None:
+    port = free_port(socket.SOCK_STREAM)
+    ep = open_endpoint(f"tcp:127.0.0.1:{port}")
+    assert isinstance(ep, TcpClient)
+    for _ in range(5):
+        ep.maintain()
+        assert ep.send(b"lost") is False
+        time.sleep(0.02)
+    assert ep.stats.dropped == 5
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", port))
+    server.listen()
+    deadline = time.monotonic() + 2
+    while ep.fileno() is None and time.monotonic() < deadline:
+        ep.maintain()
+        time.sleep(0.02)
+    conn, _ = server.accept()
+    assert ep.send(b"data")
+    assert conn.recv(10) == b"data"
+    conn.sendall(b"back")
+    time.sleep(0.05)
+    assert ep.receive() == b"back"
+    conn.close()
+    server.close()
+    time.sleep(0.05)
+    assert ep.receive() == b""
+    assert ep.fileno() is None  # noticed the server went away
+    ep.close()
+
+
+def test_tcp_buffer_is_bounded() -> None:
+    """A server that accepts but never reads: the buffer stops growing, messages drop."""
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    ep = TcpClient("127.0.0.1", server.getsockname()[1])
+    deadline = time.monotonic() + 2
+    while ep.fileno() is None and time.monotonic() < deadline:
+        ep.maintain()
+        time.sleep(0.01)
+    conn, _ = server.accept()
+    for _ in range(200_000):
+        ep.send(b"y" * 100)
+        if ep.stats.dropped:
+            break
+    assert ep.stats.dropped > 0
+    assert len(ep._out) <= 65_536
+    conn.close()
+    server.close()
+    ep.close()
+
+
+def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
+    """Real UDP endpoint pointed at a closed port, then a listener appears there."""
+    port = free_port()
+    config = config_module.load(
+        {"port": "loop", "attitude": "dvl", "mavlink": f"udpout:127.0.0.1:{port}"},
+        env=_env(tmp_path),
+    )
+    source = LoopbackSource()
+    bridge = Bridge(
+        config, sources=Sources(lambda c: source, lambda c: open_endpoint(c.mavlink.url))
+    )
+    received: list[Any] = []
+
+    async def main() -> None:
+        task = asyncio.create_task(bridge.run())
+        for n in range(1, 6):
+            source.push(pd0(n))
+            await asyncio.sleep(0.02)
+        listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        listener.bind(("127.0.0.1", port))
+        listener.setblocking(False)
+        await asyncio.sleep(0.1)
+        for n in range(6, 9):
+            source.push(pd0(n))
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.1)
+        parser = mavlink2.MAVLink(None)
+        while True:
+            try:
+                received.extend(parser.parse_buffer(listener.recv(65_536)) or [])
+            except BlockingIOError:
+                break
+        listener.close()
+        bridge.stop()
+        await asyncio.wait_for(task, 5)
+
+    asyncio.run(main())
+    assert bridge.stats.velocities_sent == 8
+    assert len([m for m in received if m.get_type() == "VISION_SPEED_ESTIMATE"]) == 3
+    assert threading.active_count() < 20

@@ -1,0 +1,219 @@
+"""The pure velocity path: beams -> body velocity -> NED, covariance, history, clock mapping."""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+
+from dvlbridge.config import DvlConfig
+from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
+from dvlbridge.geometry import BeamGeometry, rotation_rpy, rotation_rpy_deg
+from dvlbridge.velocity import (
+    MEASURED,
+    THREE_BEAM,
+    Attitude,
+    BodyVelocity,
+    MeasurementClock,
+    NoVelocity,
+    PendingRepair,
+    VelocitySolver,
+    to_ned,
+)
+
+T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
+V = np.array([1.2, -0.3, 0.08])
+PAPER = BeamGeometry.create("paper", 20.0)
+
+
+def ensemble(
+    n: int,
+    beams: np.ndarray,
+    *,
+    seconds: float | None = None,
+    heading_cdeg: int = 0,
+    fixed: FixedLeader | None = None,
+    bottom: bool = True,
+) -> Ensemble:
+    bt = BottomTrack.from_si(beams, [10.0, 10.5, 11.0, 11.5]) if bottom else None
+    when = T0 + timedelta(seconds=n if seconds is None else seconds)
+    return Ensemble(
+        fixed or FixedLeader(beam_angle_byte=20),
+        VariableLeader(ensemble_number=n, time=when, heading_cdeg=heading_cdeg),
+        bt,
+    )
+
+
+def beams_of(
+    v: np.ndarray, drop: tuple[int, ...] = (), geometry: BeamGeometry = PAPER
+) -> np.ndarray:
+    b = np.round(geometry.beams(v), 3)  # PD0 carries mm/s
+    b[list(drop)] = np.nan
+    return b
+
+
+def solved(step: object) -> BodyVelocity:
+    assert isinstance(step, BodyVelocity), step
+    return step
+
+
+def test_four_beams_least_squares_and_covariance() -> None:
+    solver = VelocitySolver(DvlConfig(beam_sigma_m_s=0.003))
+    out = solved(solver.begin(ensemble(1, beams_of(V))))
+    assert out.stage == MEASURED and out.n_valid == 4
+    np.testing.assert_allclose(out.velocity, V, atol=2e-3)
+    np.testing.assert_allclose(out.covariance, PAPER.covariance(np.full(4, 0.003)), rtol=1e-9)
+    assert out.altitude_m == pytest.approx(10.75)
+    assert solver.history.shape == (1, 4)
+
+
+def test_three_beams_rdi_solution_fills_history() -> None:
+    solver = VelocitySolver(DvlConfig())
+    four = solved(solver.begin(ensemble(1, beams_of(V))))
+    three = solved(solver.begin(ensemble(2, beams_of(V, drop=(2,)))))
+    assert three.stage == THREE_BEAM and three.n_valid == 3
+    np.testing.assert_allclose(three.velocity, V, atol=3e-3)
+    assert np.all(np.isfinite(three.beams))
+    assert abs(float(PAPER.error @ three.beams)) < 1e-12  # zero error velocity by construction
+    # one beam fewer: a larger (and still honest) covariance
+    assert np.trace(three.covariance) > np.trace(four.covariance)
+    np.testing.assert_allclose(solver.history[-1], three.beams)
+
+
+def test_two_beams_go_to_repair_with_the_history() -> None:
+    solver = VelocitySolver(DvlConfig(beam_sigma_m_s=0.002))
+    for n in range(1, 5):
+        solver.begin(ensemble(n, beams_of(V)))
+    step = solver.begin(ensemble(5, beams_of(V, drop=(0, 3))))
+    assert isinstance(step, PendingRepair)
+    assert step.request.missing == (0, 3)
+    assert step.request.history.shape == (3, 4)  # the last three, oldest first
+    repaired = step.request.beams.copy()
+    repaired[[0, 3]] = step.request.history[:, [0, 3]].mean(axis=0)
+    out = solver.finish(step, repaired, "average", 0.02)
+    assert out.stage == "average" and out.n_valid == 2 and out.beam_sigma == 0.02
+    np.testing.assert_allclose(out.velocity, V, atol=3e-3)
+    sigma = np.array([0.02, 0.002, 0.002, 0.02])
+    np.testing.assert_allclose(out.covariance, PAPER.covariance(sigma), rtol=1e-9)
+    measured = solved(VelocitySolver(DvlConfig()).begin(ensemble(9, beams_of(V))))
+    assert np.trace(out.covariance) > 10 * np.trace(measured.covariance)
+    np.testing.assert_allclose(solver.history[-1], repaired)  # the outage protocol
+
+
+def test_short_history_is_passed_as_is() -> None:
+    solver = VelocitySolver(DvlConfig())
+    solver.begin(ensemble(1, beams_of(V)))
+    step = solver.begin(ensemble(2, beams_of(V, drop=(1, 2))))
+    assert isinstance(step, PendingRepair) and step.request.history.shape == (1, 4)
+
+
+def test_fewer_than_two_beams_no_velocity_and_history_emptied() -> None:
+    solver = VelocitySolver(DvlConfig())
+    solver.begin(ensemble(1, beams_of(V)))
+    assert solver.begin(ensemble(2, beams_of(V, drop=(0, 1, 2)))) is NoVelocity.TOO_FEW_BEAMS
+    assert solver.history.shape == (0, 4)
+    assert solver.begin(ensemble(3, np.full(4, np.nan))) is NoVelocity.TOO_FEW_BEAMS
+
+
+def test_repair_failure_empties_history() -> None:
+    solver = VelocitySolver(DvlConfig())
+    solver.begin(ensemble(1, beams_of(V)))
+    assert solver.repair_failed() is NoVelocity.REPAIR_FAILED
+    assert solver.history.shape == (0, 4)
+
+
+def test_clock_gap_empties_history() -> None:
+    solver = VelocitySolver(DvlConfig())
+    solver.begin(ensemble(1, beams_of(V), seconds=0))
+    solver.begin(ensemble(2, beams_of(V), seconds=1))
+    solver.begin(ensemble(3, beams_of(V), seconds=5))  # 4 s later
+    assert solver.history.shape == (1, 4)
+    solver.begin(ensemble(4, beams_of(V), seconds=4))  # backwards
+    assert solver.history.shape == (1, 4)
+
+
+@pytest.mark.parametrize(
+    ("make", "reason"),
+    [
+        (lambda: ensemble(1, beams_of(V), bottom=False), NoVelocity.NO_BOTTOM_TRACK),
+        (
+            lambda: ensemble(1, beams_of(V), fixed=FixedLeader(coord_transform=0x18)),
+            NoVelocity.NOT_BEAM_COORDINATES,
+        ),
+        (
+            # beam-angle bits "other" and byte 58 zero: nothing says the angle
+            lambda: ensemble(1, beams_of(V), fixed=FixedLeader(system_config=0x430B)),
+            NoVelocity.NO_BEAM_ANGLE,
+        ),
+    ],
+)
+def test_unusable_ensembles(make: object, reason: NoVelocity) -> None:
+    assert VelocitySolver(DvlConfig()).begin(make()) is reason  # type: ignore[operator]
+
+
+def test_configured_beam_angle_overrides_fixed_leader() -> None:
+    g30 = BeamGeometry.create("paper", 30.0)
+    out = solved(
+        VelocitySolver(DvlConfig(beam_angle_deg=30.0)).begin(ensemble(1, beams_of(V, geometry=g30)))
+    )
+    np.testing.assert_allclose(out.velocity, V, atol=3e-3)
+
+
+def test_janus_head_with_mounting_gives_body_velocity() -> None:
+    """An RDI head looking down with beam 3 forward: roll 180, yaw 90 from instrument to body."""
+    janus = BeamGeometry.create("janus", 20.0, convex=True)
+    mounting = rotation_rpy_deg(180.0, 0.0, 90.0)
+    instrument_v = mounting.T @ V
+    config = DvlConfig(layout="janus", mounting_roll_deg=180.0, mounting_yaw_deg=90.0)
+    out = solved(VelocitySolver(config).begin(ensemble(1, beams_of(instrument_v, geometry=janus))))
+    np.testing.assert_allclose(out.velocity, V, atol=3e-3)
+    # covariance is rotated with it: its trace is invariant
+    cov_instrument = janus.covariance(np.full(4, config.beam_sigma_m_s))
+    assert np.trace(out.covariance) == pytest.approx(np.trace(cov_instrument))
+    np.testing.assert_allclose(out.covariance, mounting @ cov_instrument @ mounting.T)
+
+
+def test_to_ned_with_dvl_attitude() -> None:
+    out = solved(VelocitySolver(DvlConfig()).begin(ensemble(1, beams_of(V), heading_cdeg=9000)))
+    assert out.dvl_attitude == Attitude(0.0, 0.0, math.pi / 2, "dvl")
+    est = to_ned(out, out.dvl_attitude, usec=123)
+    # heading east: forward is east, starboard is south
+    np.testing.assert_allclose(
+        est.velocity_ned, [-out.velocity[1], out.velocity[0], out.velocity[2]], atol=1e-12
+    )
+    r = rotation_rpy(0.0, 0.0, math.pi / 2)
+    np.testing.assert_allclose(est.covariance_ned, r @ out.covariance @ r.T)
+    assert est.usec == 123
+    assert est.sigma == pytest.approx(math.sqrt(np.trace(out.covariance) / 3))
+
+
+def test_clock_offset_is_the_minimum_delay() -> None:
+    clock = MeasurementClock()
+    rtc0 = T0
+    base = 1_700_000_000_000_000
+    delays = [40_000, 25_000, 60_000, 30_000]
+    out = []
+    for i, d in enumerate(delays):
+        rtc = rtc0 + timedelta(seconds=i)
+        arrival = base + i * 1_000_000 + d
+        usec, jump = clock.map(rtc, arrival)
+        assert not jump
+        assert usec <= arrival  # never in the future
+        out.append(usec)
+    # after the 25 ms sample, every mapping uses that offset
+    assert out[2] - out[1] == 1_000_000 and out[3] - out[2] == 1_000_000
+    assert out[0] == base + 40_000
+
+
+def test_clock_stays_increasing_and_restarts_on_jumps() -> None:
+    clock = MeasurementClock()
+    base = 1_700_000_000_000_000
+    u1, _ = clock.map(T0, base)
+    u2, jump = clock.map(T0, base + 10)  # the same RTC twice
+    assert jump and u2 > u1
+    _, jump = clock.map(T0 + timedelta(hours=1), base + 20)  # RTC leaps
+    assert jump
+    u4, jump = clock.map(T0 + timedelta(hours=1, seconds=1), base + 1_000_020)
+    assert not jump and u4 == base + 1_000_020
