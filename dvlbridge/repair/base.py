@@ -23,8 +23,10 @@ HISTORY = 3
 class RepairRequest:
     """What an estimator gets: the last N complete beam vectors and the partial current one.
 
-    ``history`` is (N, 4), oldest first: measured or previously repaired
-    values. ``beams`` is (4,) with NaN at the two ``missing`` indices.
+    ``history`` is (n, 4), oldest first, 0 <= n: measured or previously
+    repaired values (fewer than N right after start; a stage that needs more
+    raises :class:`NotEnoughHistoryError`). ``beams`` is (4,) with NaN at
+    the two ``missing`` indices.
     """
 
     history: Array
@@ -79,3 +81,12 @@ class StageRunner(Protocol):
     """
 
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array: ...
+
+
+class NotEnoughHistoryError(Exception):
+    """A stage needs more past beam vectors than the request holds."""
+
+    def __init__(self, stage: str, needed: int, got: int) -> None:
+        super().__init__(f"{stage} needs {needed} history rows, got {got}")
+        self.needed = needed
+        self.got = got

@@ -1,0 +1,62 @@
+"""``dvlbridge train``: train the repair networks, export ONNX and the manifest.
+
+Needs the ``train`` extra (PyTorch), imported only here, when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dvlbridge.resources import models_dir
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: the shipped models/)"
+    )
+    parser.add_argument("--epochs", type=int, default=100, help="epochs (default 100)")
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="stop each network after this many steps"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of data noise and weights")
+    parser.add_argument(
+        "--networks",
+        default="missbeamnet,libeamsnet,constrainednet",
+        help="comma-separated networks to train (default: all)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        from dvlbridge.training.trainer import NETWORKS, TrainConfig, train  # noqa: PLC0415
+    except ImportError as err:
+        sys.stderr.write(
+            f"dvlbridge train needs the 'train' extra (pip install 'dvlbridge[train]'): {err}\n"
+        )
+        return 2
+    networks = tuple(n for n in args.networks.split(",") if n)
+    unknown = [n for n in networks if n not in NETWORKS]
+    if unknown or not networks:
+        sys.stderr.write(f"unknown networks {unknown}; choose from {', '.join(NETWORKS)}\n")
+        return 2
+    if args.epochs < 1 or (args.max_steps is not None and args.max_steps < 1):
+        sys.stderr.write("--epochs and --max-steps must be positive\n")
+        return 2
+    out = models_dir() if args.out is None else args.out
+    config = TrainConfig(
+        out=out, epochs=args.epochs, max_steps=args.max_steps, seed=args.seed, networks=networks
+    )
+    manifest = train(config)
+    summary = {
+        name: {"beam_sigma": round(entry["beam_sigma"], 6), **entry["validation"]["mean"]}
+        for name, entry in manifest["stages"].items()
+    }
+    sys.stderr.write(
+        f"wrote {out} in {manifest['wall_time_s']} s; validation (mean over pairs):\n"
+        + json.dumps(summary, indent=2)
+        + "\n"
+    )
+    return 0

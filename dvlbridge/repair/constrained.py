@@ -1,0 +1,68 @@
+"""Model-based repair that keeps the two measured beams as exact constraints.
+
+Two measured beams are two linear equations ``A v = y`` in the three
+velocity components, so the velocity lies on the line ``v = v_p + t n``:
+``v_p = pinv(A) y`` (the point of the line nearest the origin) and ``n`` the
+unit null direction of ``A`` (``n`` is orthogonal to ``v_p``). Only the
+scalar ``t``, the velocity along ``n``, is unknown. It is taken from the most
+recent velocity (the least-squares solution of the last complete history
+row): ``t = n . v_{k-1}``, the orthogonal projection of the constant-velocity
+prediction onto the line. (On validation trajectories the constant-velocity
+prediction beat linear extrapolation, the mean of the window, and a
+projection weighted by the acceleration covariance.) The missing beams are
+then the forward model of the repaired velocity, so the four beams agree
+exactly with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.base import Array, NotEnoughHistoryError, RepairRequest
+
+
+@dataclass(frozen=True)
+class ConstraintLine:
+    """``v = v_p + t n`` for one missing pair: ``v_p = solve @ measured_beams``."""
+
+    solve: Array  # (3, 2) pseudo-inverse of the measured rows
+    direction: Array  # (3,) unit null direction n
+
+
+def constraint_line(matrix: Array, missing: tuple[int, int]) -> ConstraintLine:
+    measured = [i for i in range(matrix.shape[0]) if i not in missing]
+    rows = matrix[measured]
+    n = np.cross(rows[0], rows[1])
+    n = n / np.linalg.norm(n)
+    solve = np.linalg.pinv(rows).astype(np.float64)
+    return ConstraintLine(solve=solve, direction=n)
+
+
+@dataclass(frozen=True, eq=False)
+class ConstrainedEstimator:
+    """Measured beams as exact constraints, the free component from the last velocity."""
+
+    geometry: BeamGeometry
+    beam_sigma: float
+    name: str = "constrained"
+    _lines: dict[tuple[int, int], ConstraintLine] = field(default_factory=dict, repr=False)
+
+    def line(self, missing: tuple[int, int]) -> ConstraintLine:
+        if missing not in self._lines:
+            self._lines[missing] = constraint_line(self.geometry.matrix, missing)
+        return self._lines[missing]
+
+    def estimate(self, request: RepairRequest) -> Array:
+        if len(request.history) < 1:
+            raise NotEnoughHistoryError(self.name, 1, 0)
+        line = self.line(request.missing)
+        previous = self.geometry.least_squares(request.history[-1])
+        v_p = line.solve @ request.beams[list(request.measured)]
+        velocity = v_p + float(line.direction @ previous) * line.direction
+        out = request.beams.copy()
+        missing = list(request.missing)
+        out[missing] = self.geometry.matrix[missing] @ velocity
+        return out

@@ -1,0 +1,113 @@
+"""A repair network run by onnxruntime (MissBeamNet, LiBeamsNet, the constrained net).
+
+Every exported network has the interface described in the manifest:
+inputs ``history`` (batch, N, 4), ``current`` (batch, 4, 0 at the missing
+beams), ``pair`` (batch, 6, one-hot) and output ``missing`` (batch, 2). The
+session is created once, single-threaded on the CPU provider; the file's
+sha256 and the graph's inputs and outputs are checked against the manifest
+at load time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from dvlbridge.errors import ModelError
+from dvlbridge.repair.base import Array, NotEnoughHistoryError, RepairRequest
+from dvlbridge.repair.dataset import PAIRS
+from dvlbridge.repair.manifest import beam_sigma, sha256_file, stage_entry
+
+INPUTS = ("history", "current", "pair")
+OUTPUT = "missing"
+
+
+def expected_shapes(history: int) -> dict[str, list[int | str]]:
+    return {
+        "history": ["batch", history, 4],
+        "current": ["batch", 4],
+        "pair": ["batch", len(PAIRS)],
+        OUTPUT: ["batch", 2],
+    }
+
+
+def _fixed(shape: Any) -> list[int | None]:
+    """Shape with symbolic dimensions as None (onnxruntime gives str or None for them)."""
+    return [d if isinstance(d, int) else None for d in shape]
+
+
+def _check_graph(session: ort.InferenceSession, history: int) -> None:
+    wanted = expected_shapes(history)
+    found = {a.name: a.shape for a in (*session.get_inputs(), *session.get_outputs())}
+    names = sorted(found)
+    if names != sorted(wanted):
+        raise ModelError(f"graph has inputs/outputs {names}, expected {sorted(wanted)}")
+    for name, shape in wanted.items():
+        if _fixed(found[name]) != _fixed(shape):
+            raise ModelError(f"{name} has shape {found[name]}, expected {shape}")
+
+
+def open_session(path: Path) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+        )
+    except Exception as err:  # onnxruntime raises its own untyped failures
+        raise ModelError(f"{path}: onnxruntime cannot load it: {err}") from err
+
+
+@dataclass(frozen=True, eq=False)
+class OnnxEstimator:
+    """One exported network; build with :meth:`load`."""
+
+    name: str
+    beam_sigma: float
+    history: int
+    session: ort.InferenceSession
+
+    @classmethod
+    def load(cls, name: str, models_dir: Path, manifest: dict[str, Any]) -> OnnxEstimator:
+        """Load stage ``name``; :class:`ModelError` says why it cannot be used."""
+        entry = stage_entry(manifest, name)
+        history = manifest.get("history")
+        if not isinstance(history, int) or history < 1:
+            raise ModelError(f"invalid history {history!r} in the manifest")
+        file = entry.get("file")
+        if not isinstance(file, str):
+            raise ModelError(f"no model file named for {name}")
+        path = models_dir / file
+        try:
+            digest = sha256_file(path)
+        except OSError as err:
+            raise ModelError(f"{path}: {err.strerror or err}") from err
+        if digest != entry.get("sha256"):
+            raise ModelError(f"{path}: sha256 {digest} does not match the manifest")
+        session = open_session(path)
+        _check_graph(session, history)
+        return cls(name=name, beam_sigma=beam_sigma(entry), history=history, session=session)
+
+    def estimate(self, request: RepairRequest) -> Array:
+        if len(request.history) < self.history:
+            raise NotEnoughHistoryError(self.name, self.history, len(request.history))
+        missing = list(request.missing)
+        current = request.beams.astype(np.float32)
+        current[missing] = 0.0
+        pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
+        pair[0, PAIRS.index(request.missing)] = 1.0
+        feeds = {
+            "history": request.history[None, -self.history :].astype(np.float32),
+            "current": current[None],
+            "pair": pair,
+        }
+        (result,) = self.session.run([OUTPUT], feeds)
+        out = request.beams.copy()
+        out[missing] = np.asarray(result, dtype=np.float64).reshape(-1)[:2]
+        return out

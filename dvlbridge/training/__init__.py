@@ -1,0 +1,1 @@
+"""Training of the repair networks (PyTorch; imported only by ``dvlbridge train``)."""

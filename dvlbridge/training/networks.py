@@ -1,0 +1,263 @@
+"""The repair networks as PyTorch modules, with their normalisation inside the graph.
+
+Every network has the same exported interface, so one runtime class serves
+them all:
+
+* ``history`` (batch, N, 4): the N past beam vectors, m/s, oldest first;
+* ``current`` (batch, 4): the current beams, m/s, 0 at the missing two;
+* ``pair`` (batch, 6): one-hot of the missing pair, in the order of
+  :data:`dvlbridge.repair.dataset.PAIRS`;
+* output ``missing`` (batch, 2): the two missing beams, m/s, in index order.
+
+One model is told which pair is missing instead of one model per pair: the
+six pairs share the dynamics to learn, every window trains every model, and
+two files replace twelve. Each network predicts a change from the last
+value (beam nets) or from the constrained estimate (constrained net), scaled
+by the training data's one-step beam change, so it starts near a sound
+baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dvlbridge.repair.base import Array
+from dvlbridge.repair.constrained import constraint_line
+from dvlbridge.repair.dataset import PAIRS
+
+INPUT_NAMES = ("history", "current", "pair")
+OUTPUT_NAME = "missing"
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Beam mean (4,), beam std and one-step beam-change std (m/s), from training windows."""
+
+    beam_mean: tuple[float, float, float, float]
+    beam_std: float
+    step_std: float
+
+    @classmethod
+    def fit(cls, history: Array, current: Array) -> Normalisation:
+        beams = np.concatenate([history.reshape(-1, 4), current])
+        steps = current - history[:, -1, :]
+        mean = beams.mean(axis=0)
+        return cls(
+            beam_mean=(float(mean[0]), float(mean[1]), float(mean[2]), float(mean[3])),
+            beam_std=float(beams.std()),
+            step_std=float(steps.std()),
+        )
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def _selection() -> Tensor:
+    """(6, 4, 2): column j of pair p picks that pair's j-th missing beam."""
+    sel = torch.zeros(len(PAIRS), 4, 2)
+    for p, (a, b) in enumerate(PAIRS):
+        sel[p, a, 0] = 1.0
+        sel[p, b, 1] = 1.0
+    return sel
+
+
+class RepairNet(nn.Module):
+    """Shared front end: normalises inputs and selects the missing beams of the pair."""
+
+    mean: Tensor
+    sel: Tensor
+
+    def __init__(self, norm: Normalisation) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(norm.beam_mean, dtype=torch.float32))
+        self.beam_std = norm.beam_std
+        self.step_std = norm.step_std
+        self.register_buffer("sel", _selection())
+
+    def forward(self, history: Tensor, current: Tensor, pair: Tensor) -> Tensor:
+        sel = torch.einsum("bp,pij->bij", pair, self.sel)
+        measured = 1.0 - sel.sum(dim=2)
+        last = history[:, -1, :]
+        steps = torch.cat(
+            [(history - self.mean) / self.beam_std, (history - last[:, None, :]) / self.step_std],
+            dim=2,
+        )
+        change = (current - last) * measured / self.step_std
+        return self.head(history, current * measured, pair, sel, steps=steps, change=change)
+
+    def head(
+        self,
+        history: Tensor,
+        current: Tensor,
+        pair: Tensor,
+        sel: Tensor,
+        *,
+        steps: Tensor,
+        change: Tensor,
+    ) -> Tensor:
+        raise NotImplementedError
+
+
+class BeamNet(RepairNet):
+    """Beam-space networks: missing = last value + step_std * features -> FC."""
+
+    def __init__(self, norm: Normalisation, features: nn.Module, width: int, hidden: int) -> None:
+        super().__init__(norm)
+        self.features = features
+        self.fc = nn.Sequential(
+            nn.Linear(width + 4 + len(PAIRS), hidden), nn.ReLU(), nn.Linear(hidden, 2)
+        )
+
+    def head(
+        self,
+        history: Tensor,
+        current: Tensor,
+        pair: Tensor,
+        sel: Tensor,
+        *,
+        steps: Tensor,
+        change: Tensor,
+    ) -> Tensor:
+        base = torch.einsum("bi,bij->bj", history[:, -1, :], sel)
+        delta: Tensor = self.fc(torch.cat([self.features(steps), change, pair], dim=1))
+        return base + delta * self.step_std
+
+
+class _LstmFeatures(nn.Module):
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(input_size=8, hidden_size=hidden, batch_first=True)
+
+    def forward(self, steps: Tensor) -> Tensor:
+        out, _ = self.lstm(steps)
+        last: Tensor = out[:, -1, :]
+        return last
+
+
+class _ConvFeatures(nn.Module):
+    def __init__(self, history: int, width: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv1d(8, 6, kernel_size=2),
+            nn.ReLU(),
+            nn.Flatten(),
+            nn.Dropout(0.2),
+            nn.Linear(6 * (history - 1), width),
+            nn.ReLU(),
+            nn.Linear(width, width),
+            nn.ReLU(),
+        )
+
+    def forward(self, steps: Tensor) -> Tensor:
+        out: Tensor = self.net(steps.transpose(1, 2))
+        return out
+
+
+def missbeamnet(norm: Normalisation, history: int) -> BeamNet:
+    """MissBeamNet: LSTM (hidden 500) over the past beams, + current beams -> FC."""
+    del history  # the LSTM takes any length
+    return BeamNet(norm, _LstmFeatures(500), width=500, hidden=128)
+
+
+def libeamsnet(norm: Normalisation, history: int) -> BeamNet:
+    """LiBeamsNet: Conv1d (6 filters, size 2), flatten, dropout 0.2, FC; current beams last."""
+    return BeamNet(norm, _ConvFeatures(history, 64), width=64, hidden=32)
+
+
+def pair_frame(n: Array) -> Array:
+    """Rows u1, u2, n: u1 the forward axis projected on the plane normal to n, u2 = n x u1."""
+    axis = np.array([1.0, 0.0, 0.0])
+    u1 = axis - (axis @ n) * n
+    if np.linalg.norm(u1) < 1e-6:
+        u1 = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    u1 = u1 / np.linalg.norm(u1)
+    return np.stack([u1, np.cross(n, u1), n])
+
+
+class ConstrainedNet(RepairNet):
+    """The constrained estimator plus a learned correction of the free component t.
+
+    The graph computes the constraint line ``v_p + t n`` of the pair, the
+    constant-velocity ``t0 = n . v_{k-1}``, and adds ``dt`` from an MLP over
+    the two recent velocity changes and the measured change of the in-plane
+    components, all expressed in the pair's own frame (u1, u2 spanning the
+    measured plane, n): the same physics then reads the same for every
+    pair. The last layer starts at zero, so an untrained net is the
+    constrained estimator.
+    """
+
+    solve: Tensor
+    direction: Tensor
+    frame: Tensor
+    matrix: Tensor
+    pinv: Tensor
+
+    def __init__(self, norm: Normalisation, matrix: Array, hidden: int = 64) -> None:
+        super().__init__(norm)
+        lines = [constraint_line(matrix, pair) for pair in PAIRS]
+        solve = np.zeros((len(PAIRS), 3, 4))
+        for p, (pair, line) in enumerate(zip(PAIRS, lines, strict=True)):
+            measured = [i for i in range(4) if i not in pair]
+            solve[p][:, measured] = line.solve
+        as_tensor = torch.tensor
+        self.register_buffer("solve", as_tensor(solve, dtype=torch.float32))
+        self.register_buffer(
+            "direction", as_tensor(np.stack([ln.direction for ln in lines]), dtype=torch.float32)
+        )
+        self.register_buffer(
+            "frame",
+            as_tensor(np.stack([pair_frame(ln.direction) for ln in lines]), dtype=torch.float32),
+        )
+        self.register_buffer("matrix", as_tensor(matrix, dtype=torch.float32))
+        self.register_buffer("pinv", as_tensor(np.linalg.pinv(matrix), dtype=torch.float32))
+        # A beam change of step_std is a velocity change of about this much.
+        self.velocity_step = norm.step_std * float(np.linalg.norm(np.linalg.pinv(matrix), 2))
+        self.mlp = nn.Sequential(
+            nn.Linear(8 + len(PAIRS), hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, 1),
+        )
+        last = self.mlp[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+
+    def head(
+        self,
+        history: Tensor,
+        current: Tensor,
+        pair: Tensor,
+        sel: Tensor,
+        *,
+        steps: Tensor,
+        change: Tensor,
+    ) -> Tensor:
+        velocity = history @ self.pinv.T  # (batch, N, 3)
+        n = pair @ self.direction  # (batch, 3)
+        v_p = torch.einsum("bp,pij,bj->bi", pair, self.solve, current)
+        last = velocity[:, -1, :]
+        t0 = (n * last).sum(dim=1, keepdim=True)
+        scale = self.velocity_step
+        frame = torch.einsum("bp,pij->bij", pair, self.frame)
+
+        def local(x: Tensor) -> Tensor:
+            return torch.einsum("bij,bj->bi", frame, x) / scale
+
+        features = torch.cat(
+            [
+                local(v_p + t0 * n - last)[:, :2],
+                local(last - velocity[:, -2, :]),
+                local(velocity[:, -2, :] - velocity[:, -3, :]),
+                pair,
+            ],
+            dim=1,
+        )
+        t = t0 + self.mlp(features) * scale
+        beams = (v_p + t * n) @ self.matrix.T
+        return torch.einsum("bi,bij->bj", beams, sel)

@@ -1,0 +1,340 @@
+"""Training loop, ONNX export and manifest of the repair networks."""
+
+from __future__ import annotations
+
+import copy
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import onnx
+import torch
+from torch import Tensor
+
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.average import AverageEstimator
+from dvlbridge.repair.base import HISTORY, Estimator
+from dvlbridge.repair.constrained import ConstrainedEstimator
+from dvlbridge.repair.dataset import (
+    PAIRS,
+    VALIDATION_FRACTION,
+    Windows,
+    paper_geometry,
+    snapir_recordings,
+    split,
+    windows,
+)
+from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
+from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
+from dvlbridge.repair.onnxstage import INPUTS, OUTPUT, OnnxEstimator, expected_shapes, open_session
+from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
+from dvlbridge.training.networks import (
+    ConstrainedNet,
+    Normalisation,
+    RepairNet,
+    libeamsnet,
+    missbeamnet,
+)
+
+NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
+    "missbeamnet": lambda norm, geometry, n: missbeamnet(norm, n),
+    "libeamsnet": lambda norm, geometry, n: libeamsnet(norm, n),
+    "constrainednet": lambda norm, geometry, n: ConstrainedNet(norm, geometry.matrix),
+}
+OPSET = 17
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    out: Path
+    epochs: int = 100
+    lr: float = 1e-3
+    lr_step_epochs: int = 50
+    lr_gamma: float = 0.1
+    batch: int = 4
+    seed: int = 0
+    max_steps: int | None = None
+    networks: tuple[str, ...] = tuple(NETWORKS)
+    trajectories: tuple[int, ...] = TRAIN_TRAJECTORIES
+    validation_fraction: float = VALIDATION_FRACTION
+    history: int = HISTORY
+    beam_model: BeamModel = field(default_factory=BeamModel)
+
+
+@dataclass(frozen=True, eq=False)
+class Batch:
+    history: Tensor
+    current: Tensor
+    pair: Tensor
+    target: Tensor
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+    def rows(self, index: Tensor) -> Batch:
+        return Batch(self.history[index], self.current[index], self.pair[index], self.target[index])
+
+
+def make_batch(data: Windows, pair_index: np.ndarray[Any, np.dtype[np.int64]]) -> Batch:
+    """Windows with the given missing pair each: inputs as exported, target the measured beams."""
+    missing = np.array(PAIRS)[pair_index]  # (K, 2)
+    rows = np.arange(len(data))[:, None]
+    current = data.current.copy()
+    target = current[rows, missing]
+    current[rows, missing] = 0.0
+    one_hot = np.eye(len(PAIRS))[pair_index]
+
+    def f32(a: np.ndarray[Any, Any]) -> Tensor:
+        return torch.tensor(a, dtype=torch.float32)
+
+    return Batch(f32(data.history), f32(current), f32(one_hot), f32(target))
+
+
+def every_pair(data: Windows) -> Batch:
+    index = np.repeat(np.arange(len(PAIRS)), len(data))
+    tiled = Windows(
+        np.tile(data.history, (len(PAIRS), 1, 1)),
+        np.tile(data.current, (len(PAIRS), 1)),
+        np.tile(data.velocity, (len(PAIRS), 1)),
+    )
+    return make_batch(tiled, index)
+
+
+def _loss(net: RepairNet, batch: Batch, scale: float) -> Tensor:
+    out = net(batch.history, batch.current, batch.pair)
+    return torch.mean(torch.square((out - batch.target) / scale))
+
+
+def geometric_mean(values: Sequence[float]) -> float:
+    """The selection score over validation recordings: each recording weighs the same.
+
+    A pooled RMSE would be decided by the most agitated recording alone.
+    """
+    return float(np.exp(np.mean(np.log(values))))
+
+
+@dataclass
+class FitResult:
+    net: RepairNet
+    best_epoch: int
+    best_val_rmse: float
+    steps: int
+
+
+def fit(
+    name: str,
+    net: RepairNet,
+    *,
+    train: Windows,
+    val: Sequence[Batch],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    progress: TextIO,
+) -> FitResult:
+    """Adam with a step decay; keeps the weights of the epoch with the best validation score.
+
+    The score is the geometric mean over validation recordings of the RMSE
+    of the estimated beams against the measured ones (m/s).
+    """
+    scale = net.step_std
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.StepLR(
+        optimiser, step_size=config.lr_step_epochs, gamma=config.lr_gamma
+    )
+
+    def val_rmse() -> float:
+        net.eval()
+        with torch.no_grad():
+            value = geometric_mean([float(torch.sqrt(_loss(net, b, 1.0))) for b in val])
+        net.train()
+        return value
+
+    best = (0, val_rmse(), copy.deepcopy(net.state_dict()))
+    progress.write(f"{name}: {len(train)} windows, validation score {best[1]:.5f} m/s\n")
+    steps = 0
+    for epoch in range(1, config.epochs + 1):
+        started = time.perf_counter()
+        batch = make_batch(train, rng.integers(len(PAIRS), size=len(train)))
+        order = torch.from_numpy(rng.permutation(len(batch)))
+        total = 0.0
+        count = 0
+        for start in range(0, len(order), config.batch):
+            if config.max_steps is not None and steps >= config.max_steps:
+                break
+            loss = _loss(net, batch.rows(order[start : start + config.batch]), scale)
+            optimiser.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimiser.step()
+            steps += 1
+            total += loss.item()
+            count += 1
+        schedule.step()
+        rmse = val_rmse()
+        if rmse < best[1]:
+            best = (epoch, rmse, copy.deepcopy(net.state_dict()))
+        progress.write(
+            f"{name}: epoch {epoch}/{config.epochs} steps {steps} "
+            f"train loss {total / max(count, 1):.4f} val score {rmse:.5f} m/s "
+            f"(best {best[1]:.5f} @ {best[0]}) lr {optimiser.param_groups[0]['lr']:.0e} "
+            f"{time.perf_counter() - started:.1f} s\n"
+        )
+        progress.flush()
+        if config.max_steps is not None and steps >= config.max_steps:
+            break
+    net.load_state_dict(best[2])
+    net.eval()
+    return FitResult(net=net, best_epoch=best[0], best_val_rmse=best[1], steps=steps)
+
+
+def export(net: RepairNet, path: Path, history: int) -> None:
+    example = (
+        torch.zeros(1, history, 4),
+        torch.zeros(1, 4),
+        torch.nn.functional.one_hot(torch.tensor([0]), len(PAIRS)).float(),
+    )
+    batch = {0: "batch"}
+    torch.onnx.export(
+        net,
+        example,
+        str(path),
+        input_names=list(INPUTS),
+        output_names=[OUTPUT],
+        dynamic_axes={name: batch for name in (*INPUTS, OUTPUT)},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    onnx.checker.check_model(onnx.load(str(path)))
+
+
+def _report_json(report: StageReport) -> dict[str, Any]:
+    return {"beam_rmse": report.beam_rmse, **report.as_json()}
+
+
+def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
+    """Train, export and validate every network; write ``manifest.json``; return it."""
+    started = time.perf_counter()
+    torch.set_num_threads(1)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    geometry = paper_geometry()
+    parts = [
+        split(rec, config.validation_fraction)
+        for rec in snapir_recordings(config.trajectories, geometry, config.beam_model, config.seed)
+    ]
+    train_recs = [head for head, _ in parts]
+    val_recs = [tail for _, tail in parts]
+    train_windows = windows(train_recs, config.history)
+    val_batches = [every_pair(windows([rec], config.history)) for rec in val_recs]
+    norm = Normalisation.fit(train_windows.history, train_windows.current)
+    config.out.mkdir(parents=True, exist_ok=True)
+    shapes = expected_shapes(config.history)
+
+    def validate(stage: Estimator) -> tuple[float, dict[str, Any]]:
+        report = evaluate_stage(stage, val_recs, geometry)
+        score = geometric_mean(
+            [
+                float(
+                    np.sqrt(
+                        np.mean(
+                            np.square(
+                                np.concatenate(
+                                    [
+                                        paper_protocol(stage, [rec], geometry, p).beam_error
+                                        for p in PAIRS
+                                    ]
+                                )
+                            )
+                        )
+                    )
+                )
+                for rec in val_recs
+            ]
+        )
+        progress.write(
+            f"{stage.name}: validation RMSE {report.mean.rmse:.5f} m/s, "
+            f"vector RMSE {report.mean.vector_rmse:.5f} m/s, beam RMSE {report.beam_rmse:.5f}, "
+            f"score {score:.5f}\n"
+        )
+        return report.beam_rmse, {**_report_json(report), "score": score}
+
+    stages: dict[str, Any] = {}
+    for name in ("average", "constrained"):
+        probe: Estimator = (
+            AverageEstimator(beam_sigma=1.0, history=config.history)
+            if name == "average"
+            else ConstrainedEstimator(geometry, beam_sigma=1.0)
+        )
+        sigma, metrics = validate(probe)
+        stages[name] = {"beam_sigma": sigma, "validation": metrics}
+    for name in config.networks:
+        net_started = time.perf_counter()
+        result = fit(
+            name,
+            NETWORKS[name](norm, geometry, config.history),
+            train=train_windows,
+            val=val_batches,
+            config=config,
+            rng=rng,
+            progress=progress,
+        )
+        file = f"{name}.onnx"
+        export(result.net, config.out / file, config.history)
+        session = open_session(config.out / file)
+        sigma, metrics = validate(OnnxEstimator(name, 1.0, config.history, session))
+        stages[name] = {
+            "file": file,
+            "sha256": sha256_file(config.out / file),
+            "inputs": [{"name": n, "shape": shapes[n], "dtype": "float32"} for n in INPUTS],
+            "outputs": [{"name": OUTPUT, "shape": shapes[OUTPUT], "dtype": "float32"}],
+            "normalisation": norm.as_dict(),
+            "parameters": sum(p.numel() for p in result.net.parameters()),
+            "best_epoch": result.best_epoch,
+            "steps": result.steps,
+            "train_time_s": round(time.perf_counter() - net_started, 1),
+            "beam_sigma": sigma,
+            "validation": metrics,
+        }
+    manifest: dict[str, Any] = {
+        "format": FORMAT,
+        "history": config.history,
+        "pairs": [list(p) for p in PAIRS],
+        "geometry": {
+            "layout": geometry.layout,
+            "beam_angle_deg": geometry.beam_angle_deg,
+            "matrix": geometry.matrix.tolist(),
+        },
+        "training": {
+            "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
+            "beam_model": {
+                "scale": config.beam_model.scale,
+                "bias": config.beam_model.bias,
+                "noise_std": config.beam_model.noise_std,
+            },
+            "trajectories": list(config.trajectories),
+            "validation": f"the last {config.validation_fraction:.0%} of each trajectory",
+            "windows": len(train_windows),
+            "epochs": config.epochs,
+            "max_steps": config.max_steps,
+            "optimiser": "Adam",
+            "lr": config.lr,
+            "lr_decay": {"every_epochs": config.lr_step_epochs, "gamma": config.lr_gamma},
+            "batch": config.batch,
+            "selection": "weights of the epoch with the lowest geometric mean over validation "
+            "recordings of the estimated-beam RMSE (score)",
+            "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
+            "pairs": "one model per network, told the pair; a random pair per window each epoch",
+        },
+        "seed": config.seed,
+        "torch_version": torch.__version__,
+        "onnx_opset": OPSET,
+        "python": platform.python_version(),
+        "wall_time_s": round(time.perf_counter() - started, 1),
+        "stages": stages,
+    }
+    write_manifest(config.out, manifest)
+    return manifest
