@@ -1,0 +1,633 @@
+"""``dvlbridge soak``: replay hours of data through the real daemon and account for every ensemble.
+
+``firmware-sim --loop`` sends the Snapir trajectory as PD0 on a
+pseudo-terminal (1 Hz of recorded time, replayed ``--speed`` times faster,
+with random two-beam dropouts and byte corruption); a ``dvlbridge`` process
+reads it as its serial port and sends MAVLink to a UDP socket this command
+listens on. At the end it prints:
+
+* ensembles sent, and the valid ones among them (not destroyed by an
+  injected fault, not dropped by the pty because the bridge read too slowly);
+* messages received (VISION_SPEED_ESTIMATE), and every valid ensemble
+  without its message;
+* the bridge's RSS after warm-up and at the end, and its peak;
+* warning and error log lines, beyond the injected faults.
+
+Each ensemble is traced by number through the bridge's ``velocity.sent``
+and ``velocity.none`` events, so the bridge runs at log level debug. The
+bridge flushes its input when it opens the port, so ensembles sent before it
+first connected are not counted as sent to it.
+
+Helpers here (:class:`SimProcess`, :class:`BridgeProcess`,
+:class:`MavlinkListener`) also drive the hardware-in-the-loop fault tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from dvlbridge.repair.base import HISTORY
+
+#: Recorded time per ensemble (the Navigator pings at 1 Hz).
+ENSEMBLE_PERIOD_S = 1.0
+#: Messages after which the bridge counts as warmed up (models loaded, first repairs done).
+WARMUP_MESSAGES = 1000
+#: The run is over when no message has arrived for this long after the simulator ended.
+QUIET_S = 2.0
+#: SIGTERM must end the bridge within this (the issue asks for 1 s; the margin is for load).
+STOP_TIMEOUT_S = 5.0
+RSS_SAMPLE_S = 1.0
+#: Allowed RSS growth between warm-up and the end.
+MAX_RSS_GROWTH_KB = 5 * 1024
+#: Warnings the soak itself causes: the simulator hangs up its pty at the end.
+EXPECTED_WARNINGS = frozenset({"serial.lost"})
+#: A two-beam ensemble among the first ones the bridge sees cannot be repaired:
+#: the estimators need HISTORY complete beam vectors first. Counted apart.
+START_UP = "no_history_at_start"
+
+_KV = re.compile(r"(\w+)=('(?:[^'\\]|\\.)*'|\S+)")
+
+
+def _kv_line(line: str) -> dict[str, str]:
+    """One simulator log line (structlog key=value) as a dict of strings."""
+    return {k: v.strip("'") for k, v in _KV.findall(line)}
+
+
+def _parse_time(text: str) -> float:
+    """An ISO timestamp (``...Z``) as a Unix time."""
+    return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+
+
+# -- the simulator -----------------------------------------------------------
+
+
+@dataclass
+class SimReport:
+    """What the simulator says it did (from its log)."""
+
+    sent: int = 0
+    faults: int = 0
+    lost: set[int] = field(default_factory=set)  # ensemble numbers destroyed by a fault
+    writes_unplugged: int = 0
+    writes_short: int = 0
+    bytes_dropped: int = 0
+    random_dropouts: int = 0
+    pty_opened: list[float] = field(default_factory=list)  # Unix times
+    pty_closed: list[float] = field(default_factory=list)
+    stopped: bool = False
+
+
+class SimProcess:
+    """``firmware-sim --pty --link LINK ...`` as a subprocess, logging to a file."""
+
+    def __init__(self, link: Path, args: Sequence[str], log_path: Path) -> None:
+        self.link = link
+        self.log_path = log_path
+        self._log = log_path.open("wb")
+        command = [sys.executable, "-m", "firmware_sim", "--pty", "--link", str(link), *args]
+        self.proc = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=self._log, start_new_session=True
+        )
+
+    def wait_for_link(self, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not self.link.exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"firmware-sim did not open its pty: see {self.log_path}")
+            time.sleep(0.01)
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            code = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = self.proc.wait()
+        self._log.close()
+        return code
+
+    def report(self) -> SimReport:
+        out = SimReport()
+        for line in self.log_path.read_text(errors="replace").splitlines():
+            kv = _kv_line(line)
+            event = kv.get("event")
+            if event == "fault.injected" and kv.get("lost") == "True":
+                out.lost.add(int(kv["ensemble"]))
+            elif event == "pty.opened":
+                out.pty_opened.append(_parse_time(kv["timestamp"]))
+            elif event == "pty.closed":
+                out.pty_closed.append(_parse_time(kv["timestamp"]))
+            elif event == "sim.stopped":
+                out.stopped = True
+                out.sent = int(kv["ensembles"])
+                out.faults = int(kv["faults"])
+                out.random_dropouts = int(kv.get("random_dropouts", 0))
+                out.writes_unplugged = int(kv.get("pty_writes_unplugged", 0))
+                out.writes_short = int(kv.get("pty_writes_short", 0))
+                out.bytes_dropped = int(kv.get("pty_bytes_dropped", 0))
+        return out
+
+
+# -- the bridge --------------------------------------------------------------
+
+
+@dataclass
+class BridgeLog:
+    """The bridge's JSON log, digested."""
+
+    sent: list[int] = field(default_factory=list)  # ensemble numbers with a velocity sent
+    none: dict[int, str] = field(default_factory=dict)  # ensemble number -> reason
+    no_history: set[int] = field(default_factory=set)  # repairs failed for want of history
+    levels: Counter[str] = field(default_factory=Counter)
+    events: Counter[tuple[str, str]] = field(default_factory=Counter)  # (level, event)
+    unparsed: list[str] = field(default_factory=list)  # lines that are not JSON events
+    final: dict[str, Any] = field(default_factory=dict)  # the stats.final event
+    connected: list[float] = field(default_factory=list)  # Unix times of serial.connected
+    first_lines: dict[str, dict[str, Any]] = field(default_factory=dict)  # first per event
+
+    def unexpected(self, expected: frozenset[str] = EXPECTED_WARNINGS) -> Counter[tuple[str, str]]:
+        """Warning-or-worse events not explained by the injected faults."""
+        return Counter(
+            {
+                (level, event): n
+                for (level, event), n in self.events.items()
+                if level in ("warning", "error", "critical") and event not in expected
+            }
+        )
+
+    @property
+    def errors(self) -> int:
+        return self.levels["error"] + self.levels["critical"] + len(self.unparsed)
+
+
+class BridgeProcess:
+    """``dvlbridge --port LINK --mavlink udpout:127.0.0.1:PORT``, JSON logs to a file."""
+
+    def __init__(
+        self,
+        port: Path | str,
+        mavlink_port: int,
+        log_path: Path,
+        args: Sequence[str] = (),
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.log_path = log_path
+        self._log = log_path.open("wb")
+        command = [
+            sys.executable,
+            "-m",
+            "dvlbridge.cli",
+            "--port",
+            str(port),
+            "--mavlink",
+            f"udpout:127.0.0.1:{mavlink_port}",
+            "--log-format",
+            "json",
+            *args,
+        ]
+        full_env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
+        full_env.update(env or {})
+        self.proc = subprocess.Popen(
+            command,
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+            env=full_env,
+            start_new_session=True,
+        )
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def rss_kb(self) -> int | None:
+        """Resident set size from /proc, None once the process is gone."""
+        try:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text()
+        except OSError:
+            return None
+        match = re.search(r"^VmRSS:\s+(\d+) kB", status, re.MULTILINE)
+        return int(match.group(1)) if match else None
+
+    def signal(self, sig: int) -> None:
+        self.proc.send_signal(sig)
+
+    def terminate(self, timeout: float = STOP_TIMEOUT_S) -> tuple[int | None, float]:
+        """SIGTERM; (exit code or None if it had to be killed, seconds until it exited)."""
+        start = time.monotonic()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            code: int | None = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            code = None
+        elapsed = time.monotonic() - start
+        self._log.close()
+        return code, elapsed
+
+    def log_lines(self) -> Iterator[dict[str, Any] | str]:
+        """Each log line as a JSON object, or as text when it is not one."""
+        with self.log_path.open(errors="replace") as f:
+            for line in f:
+                text = line.rstrip("\n")
+                if not text:
+                    continue
+                try:
+                    obj = json.loads(text)
+                except json.JSONDecodeError:
+                    yield text
+                    continue
+                yield obj if isinstance(obj, dict) else text
+
+    def digest(self) -> BridgeLog:
+        out = BridgeLog()
+        for item in self.log_lines():
+            if isinstance(item, str):
+                out.unparsed.append(item)
+                continue
+            event, level = str(item.get("event")), str(item.get("level"))
+            out.levels[level] += 1
+            out.events[(level, event)] += 1
+            out.first_lines.setdefault(event, item)
+            if event == "velocity.sent":
+                out.sent.append(int(item["ensemble"]))
+            elif event == "velocity.none":
+                out.none[int(item["ensemble"])] = str(item.get("reason"))
+            elif event == "repair.failed":
+                outcomes = {attempt[1] for attempt in item.get("attempts", [])}
+                if "no_history" in outcomes and outcomes <= {"no_history", "unavailable"}:
+                    out.no_history.add(int(item["ensemble"]))
+            elif event == "stats.final":
+                out.final = item
+            elif event == "serial.connected":
+                out.connected.append(_parse_time(str(item["timestamp"])))
+        return out
+
+
+# -- the MAVLink peer ----------------------------------------------------------
+
+
+class MavlinkListener:
+    """A UDP socket on 127.0.0.1 that counts the MAVLink messages sent to it.
+
+    Single-threaded: call :meth:`poll` (it waits up to ``timeout``) from the
+    driving loop. Arrival times of VISION_SPEED_ESTIMATE are kept only with
+    ``keep_times`` (tests), so a day-long soak holds counters, not lists.
+    """
+
+    def __init__(self, keep_times: bool = False, port: int = 0) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.setblocking(False)
+        self.port: int = self.sock.getsockname()[1]
+        self._mav = mavlink2.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.counts: Counter[str] = Counter()
+        self.speed_times: list[float] = []
+        self.keep_times = keep_times
+        self.last_speed_at: float | None = None  # monotonic
+        self.bad = 0
+
+    @property
+    def speeds(self) -> int:
+        return self.counts["VISION_SPEED_ESTIMATE"]
+
+    def poll(self, timeout: float) -> None:
+        ready, _, _ = select.select([self.sock], [], [], timeout)
+        if not ready:
+            return
+        while True:
+            try:
+                data = self.sock.recv(65_536)
+            except BlockingIOError:
+                return
+            for msg in self._mav.parse_buffer(data) or []:
+                name = msg.get_type()
+                if name == "BAD_DATA":
+                    self.bad += 1
+                    continue
+                self.counts[name] += 1
+                if name == "VISION_SPEED_ESTIMATE":
+                    self.last_speed_at = time.monotonic()
+                    if self.keep_times:
+                        self.speed_times.append(time.time())
+
+    def wait(self, condition: Callable[[], bool], timeout: float) -> bool:
+        """Poll until ``condition()`` holds; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not condition():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.poll(min(0.05, remaining))
+        return True
+
+    def drain_quiet(self, quiet_s: float, timeout: float) -> None:
+        """Receive until no VISION_SPEED_ESTIMATE arrived for ``quiet_s`` (or ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            last = self.last_speed_at or 0.0
+            if time.monotonic() - last >= quiet_s:
+                return
+            self.poll(0.05)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# -- accounting ------------------------------------------------------------------
+
+
+@dataclass
+class SoakResult:
+    sim: SimReport
+    bridge: BridgeLog
+    messages: int
+    valid: int  # valid ensembles sent while the bridge was connected
+    missing: list[int]  # valid ensembles with neither a velocity nor a reason
+    no_velocity: Counter[str]
+    rss_start_kb: int | None
+    rss_end_kb: int | None
+    rss_peak_kb: int | None
+    seconds: float
+    exit_code: int | None
+    stop_seconds: float
+
+    @property
+    def rss_growth_kb(self) -> int | None:
+        if self.rss_start_kb is None or self.rss_end_kb is None:
+            return None
+        return self.rss_end_kb - self.rss_start_kb
+
+    @property
+    def stale_dropped(self) -> int:
+        """Ensembles the bridge's input queue dropped as stale (a burst after a stall)."""
+        return int(self.bridge.final.get("queue_dropped", 0))
+
+    def problems(
+        self, expected_warnings: frozenset[str] = EXPECTED_WARNINGS, max_stale: int = 0
+    ) -> list[str]:
+        """Every way this run falls short of the soak criteria.
+
+        ``max_stale``: how many stale drops to accept. The bridge keeps at most
+        two ensembles waiting and drops the oldest when a read brings more (a
+        stale velocity is worse than none); replayed many times faster than
+        real time, a scheduling stall of a fraction of a second is such a burst.
+        """
+        out = []
+        if not self.sim.stopped:
+            out.append("the simulator did not finish")
+        if self.sim.writes_short or self.sim.writes_unplugged:
+            out.append(
+                f"the pty dropped {self.sim.writes_short + self.sim.writes_unplugged} ensembles "
+                "(the bridge did not keep up: lower --speed)"
+            )
+        stale = self.stale_dropped
+        if len(self.missing) > stale:
+            out.append(
+                f"{len(self.missing)} valid ensembles produced neither a message nor a reason "
+                f"({stale} of them may be the bridge's stale drops)"
+            )
+        if stale > max_stale:
+            out.append(f"the bridge dropped {stale} ensembles as stale (allowed {max_stale})")
+        if self.messages != len(self.bridge.sent):
+            out.append(
+                f"{len(self.bridge.sent)} velocities sent but {self.messages} messages received"
+            )
+        failures = {k: n for k, n in self.no_velocity.items() if k != START_UP}
+        if failures:
+            out.append(f"valid ensembles without a velocity: {failures}")
+        else:  # start-up ensembles without history lose the velocity, and say so
+            expected_warnings |= {"velocity.lost", "repair.stage_failed"}
+        growth = self.rss_growth_kb
+        if growth is None or growth > MAX_RSS_GROWTH_KB:
+            out.append(f"RSS growth {growth} kB (limit {MAX_RSS_GROWTH_KB} kB)")
+        if self.bridge.errors:
+            out.append(f"{self.bridge.errors} error log lines")
+        if unexpected := self.bridge.unexpected(expected_warnings):
+            out.append(f"unexpected warnings: {dict(unexpected)}")
+        if self.exit_code != 0:
+            out.append(f"the bridge exited with {self.exit_code}")
+        return out
+
+
+def account(sim: SimReport, bridge: BridgeLog) -> tuple[int, list[int], Counter[str]]:
+    """(valid ensembles offered, valid ones with no trace, no-velocity reasons of valid ones).
+
+    The bridge saw the stream from the first ensemble it traced on; before
+    that it was not connected (its port flushes on open). A repair that
+    failed for want of history before the bridge had sent HISTORY velocities
+    is counted as :data:`START_UP`.
+    """
+    traced = set(bridge.sent) | set(bridge.none)
+    if not traced:
+        return 0, [], Counter()
+    first = min(traced)
+    sent = set(bridge.sent)
+    start_up_until = min(sent, default=first) + HISTORY
+    expected = [n for n in range(first, sim.sent + 1) if n not in sim.lost]
+    missing = [n for n in expected if n not in traced]
+    reasons: Counter[str] = Counter()
+    for n in expected:
+        if n in bridge.none and n not in sent:
+            start_up = n in bridge.no_history and n < start_up_until
+            reasons[START_UP if start_up else bridge.none[n]] += 1
+    return len(expected), missing, reasons
+
+
+def soak(
+    ensembles: int,
+    speed: float,
+    workdir: Path,
+    *,
+    sim_args: Sequence[str] = (),
+    bridge_args: Sequence[str] = (),
+    progress: Callable[[str], None] | None = None,
+) -> SoakResult:
+    """Run the simulator into the bridge for ``ensembles`` ensembles at ``speed``."""
+    listener = MavlinkListener()
+    link = workdir / "dvl"
+    bridge = BridgeProcess(
+        link,
+        listener.port,
+        workdir / "bridge.log",
+        ["--attitude", "dvl", "--log-level", "debug", *bridge_args],
+        env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.05"},
+    )
+    start = time.monotonic()
+    sim = SimProcess(
+        link,
+        ["--loop", "--count", str(ensembles), "--speed", str(speed), *sim_args],
+        workdir / "sim.log",
+    )
+    rss_start = rss_end = rss_peak = None
+    next_sample = next_report = time.monotonic()
+    try:
+        sim.wait_for_link()
+        while sim.running():
+            listener.poll(0.1)
+            now = time.monotonic()
+            if now >= next_sample:
+                next_sample = now + RSS_SAMPLE_S
+                rss = bridge.rss_kb()
+                if rss is not None:
+                    rss_peak = max(rss_peak or 0, rss)
+                    if rss_start is None and listener.speeds >= min(
+                        WARMUP_MESSAGES, ensembles // 20
+                    ):
+                        rss_start = rss
+            if progress is not None and now >= next_report:
+                next_report = now + 60.0
+                progress(
+                    f"{now - start:7.0f} s  messages={listener.speeds}  rss_kb={bridge.rss_kb()}"
+                )
+            if not bridge.running():
+                break
+        listener.drain_quiet(QUIET_S, timeout=60.0)
+        rss_end = bridge.rss_kb()
+    finally:
+        sim.stop()
+        code, stop_s = bridge.terminate()
+        listener.close()
+    seconds = time.monotonic() - start
+    sim_report, log = sim.report(), bridge.digest()
+    valid, missing, reasons = account(sim_report, log)
+    return SoakResult(
+        sim=sim_report,
+        bridge=log,
+        messages=listener.speeds,
+        valid=valid,
+        missing=missing,
+        no_velocity=reasons,
+        rss_start_kb=rss_start,
+        rss_end_kb=rss_end,
+        rss_peak_kb=rss_peak,
+        seconds=seconds,
+        exit_code=code,
+        stop_seconds=stop_s,
+    )
+
+
+# -- the command ---------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--hours", type=float, default=24.0, help="hours of recorded data to replay (default 24)"
+    )
+    parser.add_argument(
+        "--speed",
+        type=float,
+        default=100.0,
+        help="replay speed factor: ensembles per second of wall time (default 100)",
+    )
+    parser.add_argument(
+        "--drop-random",
+        type=float,
+        default=0.02,
+        metavar="P",
+        help="firmware-sim --drop-random: random two-beam dropouts (default 0.02)",
+    )
+    parser.add_argument(
+        "--corrupt",
+        type=float,
+        default=0.01,
+        metavar="P",
+        help="firmware-sim --corrupt: corrupted ensembles (default 0.01)",
+    )
+    parser.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
+    parser.add_argument(
+        "--max-stale",
+        type=int,
+        default=0,
+        help="stale drops by the bridge's input queue to accept (default 0)",
+    )
+    parser.add_argument(
+        "--workdir", type=Path, default=None, help="keep the logs here (default: a temp dir)"
+    )
+
+
+def _print_result(r: SoakResult, hours: float, speed: float) -> None:
+    final = r.bridge.final
+    print(f"replayed: {hours:g} h of data at {speed:g}x in {r.seconds:.0f} s")
+    print(
+        f"ensembles sent: {r.sim.sent} (faults injected {r.sim.faults}, "
+        f"destroyed {len(r.sim.lost)}; random dropouts {r.sim.random_dropouts}; pty drops "
+        f"{r.sim.writes_short + r.sim.writes_unplugged})"
+    )
+    print(f"valid ensembles offered to the bridge: {r.valid}")
+    print(
+        f"messages received: {r.messages} (velocities sent {len(r.bridge.sent)}; "
+        f"stages {final.get('stages', {})})"
+    )
+    print(
+        f"valid ensembles without a message: {len(r.missing) + sum(r.no_velocity.values())} "
+        f"(untraced {len(r.missing)}, no velocity {dict(r.no_velocity)})"
+    )
+    print(
+        f"bridge counters: checksum_errors={final.get('checksum_errors')} "
+        f"decode_errors={final.get('decode_errors')} queue_dropped={final.get('queue_dropped')} "
+        f"budget_misses={final.get('budget_misses')} internal_errors={final.get('internal_errors')}"
+    )
+    print(
+        f"RSS: start {r.rss_start_kb} kB, end {r.rss_end_kb} kB, growth {r.rss_growth_kb} kB, "
+        f"peak {r.rss_peak_kb} kB"
+    )
+    warnings = {f"{lvl}:{ev}": n for (lvl, ev), n in r.bridge.events.items() if lvl == "warning"}
+    print(f"error log lines: {r.bridge.errors}; warnings: {warnings}")
+    print(f"unexpected warnings: {dict(r.bridge.unexpected())}")
+    print(f"SIGTERM: exit {r.exit_code} in {r.stop_seconds:.2f} s")
+
+
+def run(args: argparse.Namespace) -> int:
+    ensembles = round(args.hours * 3600.0 / ENSEMBLE_PERIOD_S)
+    sim_args = [
+        "--drop-random", str(args.drop_random),
+        "--corrupt", str(args.corrupt),
+        "--seed", str(args.seed),
+    ]  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        workdir = args.workdir
+        if workdir is None:
+            workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlsoak-")))
+        workdir.mkdir(parents=True, exist_ok=True)
+        result = soak(
+            ensembles,
+            args.speed,
+            workdir,
+            sim_args=sim_args,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+        )
+        _print_result(result, args.hours, args.speed)
+        problems = result.problems(max_stale=args.max_stale)
+        for problem in problems:
+            print(f"FAIL: {problem}")
+        print("soak: " + ("FAILED" if problems else "passed"))
+        return 1 if problems else 0
