@@ -204,10 +204,18 @@ def _beam_list(mask: np.ndarray) -> list[int]:
 
 
 async def _drain(pty: PtyOutput, stop: asyncio.Event) -> None:
+    """Give the reader time to take the last bytes before hanging up.
+
+    The kernel moves written bytes to the reader's queue asynchronously, so a
+    single empty reading right after a write proves nothing: wait for two.
+    """
     loop = asyncio.get_running_loop()
     deadline = loop.time() + DRAIN_TIMEOUT_S
-    while pty.unread() and not stop.is_set() and loop.time() < deadline:
-        await _sleep_until(stop, loop.time() + _DRAIN_POLL_S)
+    empty = 0
+    while empty < 2 and loop.time() < deadline:
+        if not await _sleep_until(stop, loop.time() + _DRAIN_POLL_S):
+            return
+        empty = empty + 1 if pty.unread() == 0 else 0
 
 
 async def _run(args: argparse.Namespace) -> int:
