@@ -252,6 +252,7 @@ def test_random_dropouts_follow_their_documented_law() -> None:
             durations.append(step)
         elif beams:
             durations[-1] += step
+    durations.pop()  # the last one is cut short by the end of the run
     assert len(durations) > 300  # 2000 s of 6 s dropouts, nearly back to back
     # 2-10 s, measured on a 0.1 s grid
     assert min(durations) >= 2.0 - 1e-9 and max(durations) <= 10.0 + step + 1e-9
