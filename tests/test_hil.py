@@ -1,0 +1,263 @@
+"""Hardware-in-the-loop style: firmware-sim on a pty (or TCP) -> ``dvlbridge`` started as a
+user starts it -> UDP -> a pymavlink listener here.
+
+Which stage answered an ensemble is not in the MAVLink message, so the test reads the
+bridge's JSON debug log (``velocity.sent`` per ensemble, with the ensemble number, stage,
+beam count and ``usec``) and joins it to the messages by ``usec``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from dvlbridge.geometry import body_to_ned
+from dvlbridge.snapir import Trajectory, load_trajectory
+
+pytestmark = pytest.mark.hil
+
+TRAJECTORY = 13
+SPEED = "20"
+COUNT = 70
+TWO_BEAM = (20.0, 10.0)  # beams 1,2 from 20 s for 10 s
+NO_VELOCITY = (40.0, 3.0)  # beams 1,2,3
+ONE_BEAM = (50.0, 3.0)  # beam 2
+DROPS = ["--drop", "1,2@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
+#: Four measured beams against the recording rotated by its attitude (m/s, per axis):
+#: the simulator's beam noise and bias are 1 mm/s each, PD0 quantizes to 1 mm/s.
+MEASURED_TOLERANCE = 0.012
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def window(trajectory: Trajectory, span: tuple[float, float]) -> set[int]:
+    """Ensemble numbers (from 1) whose recording time falls in [start, start + duration)."""
+    t = trajectory.time - trajectory.time[0]
+    start, duration = span
+    return {k + 1 for k in range(COUNT) if start <= t[k] < start + duration}
+
+
+@dataclass
+class Run:
+    messages: list[Any] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    exit_code: int | None = None
+    stop_s: float = 0.0
+
+    def of_type(self, name: str) -> list[Any]:
+        return [m for m in self.messages if m.get_type() == name]
+
+    def logged(self, name: str) -> list[dict[str, Any]]:
+        return [e for e in self.events if e.get("event") == name]
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+@pytest.fixture
+def clean_env() -> Iterator[dict[str, str]]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
+    env["DVLBRIDGE_SERIAL_RECONNECT_MAX_S"] = "0.1"  # the test starts the bridge first
+    yield env
+
+
+def run_bridge_and_sim(
+    tmp_path: Path,
+    env: dict[str, str],
+    port_arg: str,
+    sim_args: list[str],
+    extra: list[str] | None = None,
+) -> Run:
+    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(0.1)
+    log_path = tmp_path / "bridge.log"
+    bridge_cmd = [
+        sys.executable,
+        "-m",
+        "dvlbridge.cli",
+        "--port",
+        port_arg,
+        "--attitude",
+        "dvl",
+        "--mavlink",
+        f"udpout:127.0.0.1:{udp.getsockname()[1]}",
+        "--budget-ms",
+        "200",
+        "--log-format",
+        "json",
+        "--log-level",
+        "debug",
+        *(extra or []),
+    ]
+    run = Run()
+    parser = mavlink2.MAVLink(None)
+    with log_path.open("w") as log:
+        bridge = subprocess.Popen(bridge_cmd, stderr=log, env=env)
+    sim = None
+    try:
+        deadline = time.monotonic() + 60
+        while '"bridge.starting"' not in log_path.read_text():
+            assert bridge.poll() is None, log_path.read_text()
+            assert time.monotonic() < deadline, "the bridge did not start"
+            time.sleep(0.05)
+        sim = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "firmware_sim",
+                "--trajectory",
+                str(TRAJECTORY),
+                "--speed",
+                SPEED,
+                "--count",
+                str(COUNT),
+                "--seed",
+                "3",
+                *sim_args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+        done_at = None
+        deadline = time.monotonic() + 30
+        while done_at is None or time.monotonic() - done_at < 1.0:
+            assert time.monotonic() < deadline, "the simulator did not finish"
+            if done_at is None and sim.poll() is not None:
+                done_at = time.monotonic()
+            try:
+                data = udp.recv(65_536)
+            except TimeoutError:
+                continue
+            run.messages += parser.parse_buffer(data) or []
+        start = time.monotonic()
+        bridge.send_signal(signal.SIGTERM)
+        run.exit_code = bridge.wait(timeout=5)
+        run.stop_s = time.monotonic() - start
+    finally:
+        for proc in (sim, bridge):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        udp.close()
+    run.events = read_events(log_path)
+    return run
+
+
+def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None:
+    """Everything the bridge must deliver for the stream it decoded."""
+    assert run.exit_code == 0 and run.stop_s < 1.0, (run.exit_code, run.stop_s)
+    sent = {e["usec"]: e for e in run.logged("velocity.sent")}
+    none = run.logged("velocity.none")
+    vse = run.of_type("VISION_SPEED_ESTIMATE")
+    # one message per ensemble with a velocity, none for the others
+    assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
+    decoded = sorted([e["ensemble"] for e in sent.values()] + [e["ensemble"] for e in none])
+    assert decoded == list(range(decoded[0], COUNT + 1)), "an ensemble was lost or repeated"
+    assert decoded[0] <= 10  # the bridge found the port within half a second of stream
+    usecs = [m.usec for m in vse]
+    assert all(b > a for a, b in itertools.pairwise(usecs))
+    assert len(run.of_type("HEARTBEAT")) >= 2
+    for m in run.of_type("HEARTBEAT"):
+        assert m.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and m.get_srcComponent() == 197
+
+    measured_var = []
+    for m in vse:
+        e = sent[m.usec]
+        k = e["ensemble"] - 1
+        ref = body_to_ned(
+            trajectory.velocity[k], trajectory.roll[k], trajectory.pitch[k], trajectory.yaw[k]
+        )
+        got = np.array([m.x, m.y, m.z])
+        var = m.covariance[0] + m.covariance[4] + m.covariance[8]
+        if e["stage"] == "measured":
+            assert e["n_valid"] == 4
+            np.testing.assert_allclose(got, ref, atol=MEASURED_TOLERANCE)
+            measured_var.append(var)
+    if not with_faults:
+        assert {e["stage"] for e in sent.values()} == {"measured"}
+        return
+
+    starting = run.logged("bridge.starting")[0]
+    available = [s for s in starting["stages"] if s not in starting["unavailable"]]
+    two = window(trajectory, TWO_BEAM)
+    lost = window(trajectory, NO_VELOCITY)
+    one = window(trajectory, ONE_BEAM)
+    by_ensemble = {e["ensemble"]: (e, m) for m in vse for e in [sent[m.usec]]}
+    for n in two:
+        e, m = by_ensemble[n]
+        assert e["n_valid"] == 2 and e["stage"] == available[0], e
+        var = m.covariance[0] + m.covariance[4] + m.covariance[8]
+        assert var > 3 * max(measured_var)  # the covariance grows with the repair
+        k = n - 1
+        ref = body_to_ned(
+            trajectory.velocity[k], trajectory.roll[k], trajectory.pitch[k], trajectory.yaw[k]
+        )
+        assert np.linalg.norm(np.array([m.x, m.y, m.z]) - ref) < 0.3  # repaired, not wild
+    for n in one:
+        assert by_ensemble[n][0]["stage"] == "three_beam"
+    assert not lost & set(by_ensemble), "a message was sent for an ensemble with one beam"
+    assert {e["ensemble"] for e in none} == lost
+    assert {e["reason"] for e in none} == {"too_few_beams"}
+    texts = [m.text for m in run.of_type("STATUSTEXT")]
+    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    after = by_ensemble[max(lost) + 1][1]
+    assert after.reset_counter == vse[0].reset_counter + 1  # the outage is a discontinuity
+
+
+def test_pty_with_dropouts(tmp_path: Path, clean_env: dict[str, str]) -> None:
+    link = tmp_path / "dvl"
+    run = run_bridge_and_sim(tmp_path, clean_env, str(link), ["--pty", "--link", str(link), *DROPS])
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
+
+
+def test_tcp_socket_url(tmp_path: Path, clean_env: dict[str, str]) -> None:
+    port = free_port(socket.SOCK_STREAM)
+    run = run_bridge_and_sim(
+        tmp_path, clean_env, f"socket://127.0.0.1:{port}", ["--tcp", f"127.0.0.1:{port}", *DROPS]
+    )
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
+
+
+def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str, str]) -> None:
+    """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
+    config = tmp_path / "dvlbridge.toml"
+    config.write_text(
+        '[dvl]\nlayout = "janus"\nmounting_roll_deg = 180.0\nmounting_yaw_deg = 90.0\n'
+    )
+    link = tmp_path / "dvl"
+    run = run_bridge_and_sim(
+        tmp_path,
+        clean_env,
+        str(link),
+        ["--pty", "--link", str(link), "--layout", "janus"],
+        extra=["--config", str(config)],
+    )
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=False)
