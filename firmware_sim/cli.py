@@ -229,14 +229,17 @@ async def _run(args: argparse.Namespace) -> int:
     dropouts = Dropouts(args.drop, args.drop_random, rngs.dropouts)
     corruptor = Corruptor(args.corrupt, rngs.corruption)
 
-    pty = PtyOutput(args.link, _announce) if args.pty else None
+    pty: PtyOutput | None = None
     tcp = TcpOutput() if args.tcp else None
-    file_out = FileOutput(args.output) if args.output else None
-    paced = args.speed is not None and (pty is not None or tcp is not None)
+    file_out: FileOutput | None = None
+    paced = args.speed is not None and (args.pty or tcp is not None)
     sent = faults = 0
     missing = np.zeros(4, dtype=bool)
     try:
-        if pty is not None:
+        if args.output:
+            file_out = FileOutput(args.output)
+        if args.pty:
+            pty = PtyOutput(args.link, _announce)
             pty.open()
         if tcp is not None:
             await tcp.start(*args.tcp)

@@ -113,15 +113,15 @@ class PtyOutput:
         if self.link is not None:
             with contextlib.suppress(FileNotFoundError):
                 self.link.unlink()
-        if self._master is not None:
-            asyncio.get_running_loop().remove_reader(self._master)
-            os.close(self._master)
-            self._master = None
+        if self._master is None:
+            return
+        asyncio.get_running_loop().remove_reader(self._master)
+        os.close(self._master)
+        self._master = None
         if self._slave is not None:
             os.close(self._slave)
             self._slave = None
-        if self.path is not None:
-            log.info("pty.closed", path=self.path)
+        log.info("pty.closed", path=self.path)
 
 
 class TcpOutput:

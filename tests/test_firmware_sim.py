@@ -451,3 +451,12 @@ def test_bad_arguments_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str
         cli.main(argv)
     assert exc.value.code == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_link_never_replaces_a_regular_file(tmp_path: Path) -> None:
+    precious = tmp_path / "notes.txt"
+    precious.write_text("keep")
+    run = run_sim("--pty", "--link", str(precious), "--count", "1")
+    assert run.returncode == 2 and "not a symlink" in run.stderr
+    assert precious.read_text() == "keep"
+    assert run.stdout == ""
