@@ -91,6 +91,7 @@ class DvlConfig:
     mounting_pitch_deg: float = _opt(0.0, _between(-90.0, 90.0))
     mounting_yaw_deg: float = _opt(0.0, _between(-360.0, 360.0))
     beam_sigma_m_s: float = _opt(0.002, _between(1e-5, 1.0), "1-sigma noise of a measured beam")
+    max_history_gap_s: float = _opt(3.0, _between(0.1, 600.0), "older beam history is dropped")
 
 
 @dataclass(frozen=True)

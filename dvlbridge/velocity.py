@@ -11,7 +11,7 @@ Per ensemble, by the number of valid beams:
 The history the repair stages see holds the last :data:`HISTORY` complete
 beam vectors of consecutive ensembles (measured, 3-beam completed or
 repaired); an ensemble without a velocity, or a gap in the DVL's clock
-longer than :data:`MAX_HISTORY_GAP_S`, empties it.
+longer than the configured ``max_history_gap_s``, empties it.
 
 Frames: the beam matrix resolves velocity in the DVL frame of the
 configured layout; the mounting rotation takes it to the body frame
@@ -35,8 +35,6 @@ from dvlbridge.frames import CoordinateSystem, Ensemble
 from dvlbridge.geometry import Array, BeamGeometry, rotation_rpy, rotation_rpy_deg
 from dvlbridge.repair.base import HISTORY, RepairRequest
 
-#: A clock gap (s) beyond which the beam history no longer describes the present.
-MAX_HISTORY_GAP_S = 3.0
 #: RTC steps (s) that count as a clock discontinuity rather than a late ensemble.
 MAX_RTC_STEP_S = 10.0
 #: Arrival-minus-RTC samples whose minimum gives the clock offset.
@@ -174,7 +172,7 @@ class VelocitySolver:
         now = ensemble.variable.time
         if self._last_time is not None:
             gap = (now - self._last_time).total_seconds()
-            if not 0.0 < gap <= MAX_HISTORY_GAP_S:
+            if not 0.0 < gap <= self.config.max_history_gap_s:
                 self._history.clear()
         self._last_time = now
 

@@ -24,7 +24,7 @@ from dvlbridge.config import Config
 from dvlbridge.daemon import Bridge, Sources, sd_notify, watchdog_interval
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
-from dvlbridge.pd0 import encode
+from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.transport.loopback import LoopbackEndpoint, LoopbackSource
 from dvlbridge.transport.mavlink_endpoints import TcpClient, UdpIn, UdpOut, open_endpoint
@@ -142,6 +142,42 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert stats.ensembles == 9 and stats.velocities_sent == 7
     assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
     assert stats.no_velocity == {"too_few_beams": 2}
+
+
+REAL_PD0 = Path(__file__).resolve().parents[1] / "data" / "pd0" / "vmdas02_os.ENR"
+
+
+def test_real_capture_janus_head_and_its_bad_ensemble(tmp_path: Path) -> None:
+    """Ocean Surveyor PD0 (beam coordinates, 30 degrees, 4 s ensembles); 206 lacks beams 3, 4."""
+    events, _ = decode_all(REAL_PD0.read_bytes())
+    ensembles = {e.variable.ensemble_number: e for e in events if isinstance(e, Ensemble)}
+    config = make_config(
+        tmp_path, DVLBRIDGE_DVL_LAYOUT="janus", DVLBRIDGE_DVL_MAX_HISTORY_GAP_S="10"
+    )
+    h = Harness(config)
+    janus = BeamGeometry.create("janus", 30.0, convex=True)
+
+    async def script(h: Harness) -> None:
+        await h.feed(*(encode(ensembles[n]) for n in range(200, 210)))
+
+    run_with(h, script)
+    vse = h.of_type("VISION_SPEED_ESTIMATE")
+    assert len(vse) == 10
+    assert h.bridge.stats.stages == {"measured": 9, "average": 1}
+    for n, m in zip(range(200, 210), vse, strict=True):
+        if n == 206:
+            continue
+        bt = ensembles[n].bottom_track
+        assert bt is not None
+        expected = janus.least_squares(bt.velocity_m_s())  # heading 0: instrument = NED here
+        np.testing.assert_allclose([m.x, m.y, m.z], expected, atol=1e-6)
+    repaired = vse[6]
+    neighbours = np.mean([[m.x, m.y, m.z] for m in (vse[5], vse[7])], axis=0)
+    assert np.linalg.norm([repaired.x - neighbours[0], repaired.y - neighbours[1]]) < 0.2
+    # beams 3 and 4 (fore-aft in the instrument frame) were estimated: the y variance grows,
+    # the x variance, which beams 1 and 2 alone determine, does not
+    assert repaired.covariance[4] > 100 * vse[5].covariance[4]
+    assert repaired.covariance[0] == pytest.approx(vse[5].covariance[0])
 
 
 def test_dropped_and_corrupt_bytes_are_counted_not_fatal(tmp_path: Path) -> None:
