@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from dvlbridge.resources import models_dir
+from dvlbridge.snapir import TRAIN_TRAJECTORIES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,10 +24,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of data noise and weights")
     parser.add_argument(
+        "--trajectories",
+        default="1-11",
+        help="Snapir trajectories to train and validate on, e.g. 1-11 or 1,2 (default 1-11)",
+    )
+    parser.add_argument(
         "--networks",
         default="missbeamnet,libeamsnet,constrainednet",
         help="comma-separated networks to train (default: all)",
     )
+
+
+def _trajectories(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    for part in text.split(","):
+        first, _, last = part.partition("-")
+        out.extend(range(int(first), int(last or first) + 1))
+    return tuple(out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,9 +59,22 @@ def run(args: argparse.Namespace) -> int:
     if args.epochs < 1 or (args.max_steps is not None and args.max_steps < 1):
         sys.stderr.write("--epochs and --max-steps must be positive\n")
         return 2
+    try:
+        trajectories = _trajectories(args.trajectories)
+    except ValueError:
+        sys.stderr.write(f"--trajectories: cannot read {args.trajectories!r}\n")
+        return 2
+    if not trajectories or not set(trajectories) <= set(TRAIN_TRAJECTORIES):
+        sys.stderr.write("--trajectories must be within the training trajectories 1-11\n")
+        return 2
     out = models_dir() if args.out is None else args.out
     config = TrainConfig(
-        out=out, epochs=args.epochs, max_steps=args.max_steps, seed=args.seed, networks=networks
+        out=out,
+        epochs=args.epochs,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        networks=networks,
+        trajectories=trajectories,
     )
     manifest = train(config)
     summary = {

@@ -48,7 +48,7 @@ STAGE_NAMES = NETWORK_STAGES + MODEL_BASED_STAGES
 DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "average")
 DEFAULT_BUDGET_S = 0.010
 #: Time kept back for each later available stage when a stage is given its timeout.
-DEFAULT_RESERVE_S = 0.001
+DEFAULT_RESERVE_S = 0.002
 #: No beam of a vehicle this bridge serves moves faster than this (m/s).
 DEFAULT_MAX_BEAM_SPEED = 10.0
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
@@ -251,19 +251,13 @@ def _model_path(name: str, directory: Path, manifest: dict[str, Any] | None) -> 
     return directory / (file if isinstance(file, str) else MANIFEST)
 
 
-def build_chain(
-    order: Sequence[str],
-    budget_s: float,
-    runner: StageRunner,
-    models_dir: Path | None = None,
-    *,
-    geometry: BeamGeometry | None = None,
-    clock: Callable[[], float] = time.perf_counter,
-    max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
-    reserve_s: float = DEFAULT_RESERVE_S,
-) -> RepairChain:
-    """Load the stages named in ``order``; a stage whose model cannot be used is disabled.
+def load_stages(
+    order: Sequence[str], models_dir: Path | None = None, geometry: BeamGeometry | None = None
+) -> list[Estimator | UnavailableStage]:
+    """The stages named in ``order``; one whose model cannot be used comes back unavailable.
 
+    Each disabled stage is logged once (``repair.stage_disabled``). Unknown
+    or repeated names raise :class:`ConfigError` listing them all.
     ``geometry`` is the DVL's (the constrained stage needs it); by default
     the shipped models' (the Snapir paper layout).
     """
@@ -300,6 +294,26 @@ def build_chain(
                 reason=str(err),
             )
             stages.append(UnavailableStage(name, str(err)))
+    return stages
+
+
+def build_chain(
+    order: Sequence[str],
+    budget_s: float,
+    runner: StageRunner,
+    models_dir: Path | None = None,
+    *,
+    geometry: BeamGeometry | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+    max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
+    reserve_s: float = DEFAULT_RESERVE_S,
+) -> RepairChain:
+    """The chain of the stages named in ``order`` (see :func:`load_stages`)."""
     return RepairChain(
-        stages, budget_s, runner, clock=clock, max_beam_speed=max_beam_speed, reserve_s=reserve_s
+        load_stages(order, models_dir, geometry),
+        budget_s,
+        runner,
+        clock=clock,
+        max_beam_speed=max_beam_speed,
+        reserve_s=reserve_s,
     )

@@ -1,0 +1,188 @@
+"""``dvlbridge eval``: the repair stages' accuracy on held-out recordings.
+
+By default the Snapir test trajectories 12 and 13, beams synthesised with the
+paper's model; ``--velocity-csv`` evaluates on any ``DVL_trajectoryN.csv``
+style recording instead. Reports the paper's four metrics on the velocity
+norm plus the velocity-vector RMSE, for each missing pair and their mean
+(paper protocol), and the RMSEs under sustained outages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvlbridge.errors import ConfigError
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.base import Estimator
+from dvlbridge.repair.chain import STAGE_NAMES, UnavailableStage, load_stages
+from dvlbridge.repair.dataset import (
+    PAIRS,
+    Recording,
+    pair_label,
+    paper_geometry,
+    recording,
+    snapir_recordings,
+)
+from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
+from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
+
+DEFAULT_ESTIMATORS = ("missbeamnet", "libeamsnet", "average", "constrained", "constrainednet")
+#: Seed of the synthesised test beams (independent of the training noise by construction).
+DEFAULT_SEED = 2024
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--estimators",
+        default=",".join(DEFAULT_ESTIMATORS),
+        help=f"comma-separated stages (default: all of {', '.join(STAGE_NAMES)})",
+    )
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument(
+        "--velocity-csv",
+        type=Path,
+        action="append",
+        help="evaluate on this recording (time, vx, vy, vz columns) instead of 12-13; repeatable",
+    )
+    parser.add_argument("--plot", type=Path, help="write PNG figures into this folder")
+    parser.add_argument("--models", type=Path, help="models folder (default: the shipped one)")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the beam noise")
+
+
+def _recordings(args: argparse.Namespace, geometry: BeamGeometry) -> list[Recording]:
+    model = BeamModel()
+    if not args.velocity_csv:
+        return snapir_recordings(TEST_TRAJECTORIES, geometry, model, args.seed)
+    out = []
+    for number, path in enumerate(args.velocity_csv):
+        _, velocity = velocity_csv(path)
+        if not np.all(np.isfinite(velocity)):
+            raise ValueError(f"{path}: non-finite velocity values")
+        out.append(recording(number, velocity, geometry, model, args.seed))
+    return out
+
+
+def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
+    base = reports.get("average")
+    head = f"{'estimator':<15}{'RMSE':>9}{'MAE':>9}{'R2':>8}{'VAF%':>8}{'vecRMSE':>9}{'vs avg':>8}"
+    head += "".join(f"{'out' + d + 's':>9}" for d in durations)
+    lines = [
+        "paper protocol, mean over the six pairs (m/s); outage columns: RMSE during outages",
+        head,
+    ]
+    for name, r in reports.items():
+        m = r.mean
+        gain = f"{(1 - m.rmse / base.mean.rmse) * 100:+.1f}%" if base is not None else "-"
+        row = f"{name:<15}{m.rmse:>9.5f}{m.mae:>9.5f}{m.r2:>8.4f}{m.vaf:>8.2f}{m.vector_rmse:>9.5f}"
+        row += f"{gain:>8}" + "".join(f"{r.outage[d].rmse:>9.5f}" for d in durations)
+        lines.append(row)
+    lines.append("")
+    lines.append("RMSE per missing pair (beams numbered from 1)")
+    labels = [pair_label(p) for p in PAIRS]
+    lines.append(f"{'estimator':<15}" + "".join(f"{label:>9}" for label in labels))
+    for name, r in reports.items():
+        lines.append(f"{name:<15}" + "".join(f"{r.pairs[k].rmse:>9.5f}" for k in labels))
+    return "\n".join(lines)
+
+
+def _plot(
+    directory: Path,
+    stages: Sequence[Estimator],
+    recordings: Sequence[Recording],
+    geometry: BeamGeometry,
+) -> list[Path]:
+    try:
+        import matplotlib  # noqa: PLC0415 -- optional, in the train extra
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt  # noqa: PLC0415
+    except ImportError as err:
+        raise RuntimeError(
+            f"--plot needs matplotlib (pip install 'dvlbridge[train]'): {err}"
+        ) from err
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    errors: dict[str, list[Any]] = {s.name: [] for s in stages}
+    for rec in recordings:
+        fig, axes = plt.subplots(3, 2, figsize=(12, 9), sharex=True)
+        for ax, pair in zip(axes.ravel(), PAIRS, strict=True):
+            first = True
+            for stage in stages:
+                rep = paper_protocol(stage, [rec], geometry, pair)
+                if first:
+                    ax.plot(np.linalg.norm(rep.truth, axis=1), "k", lw=1.5, label="truth")
+                    first = False
+                speed = np.linalg.norm(rep.velocity, axis=1)
+                ax.plot(speed, lw=0.8, label=stage.name)
+                errors[stage.name].append(speed - np.linalg.norm(rep.truth, axis=1))
+            ax.set_title(f"beams {pair_label(pair)} missing")
+            ax.set_ylabel("|v| (m/s)")
+        axes[-1, 0].set_xlabel("sample (1 Hz)")
+        axes[-1, 1].set_xlabel("sample (1 Hz)")
+        axes[0, 0].legend(fontsize=7)
+        fig.suptitle(f"recording {rec.number}: velocity norm, truth and repaired")
+        fig.tight_layout()
+        path = directory / f"speed_{rec.number}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for name, parts in errors.items():
+        values = np.concatenate(parts)
+        ax.hist(values, bins=80, histtype="step", label=name, range=(-0.2, 0.2))
+    ax.set_xlabel("|v_hat| - |v| (m/s), all pairs")
+    ax.set_ylabel("count")
+    ax.set_title("velocity-norm error of the repaired frames")
+    ax.legend()
+    fig.tight_layout()
+    path = directory / "errors.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    names = [n for n in args.estimators.split(",") if n]
+    try:
+        loaded = load_stages(names, args.models)
+    except ConfigError as err:
+        sys.stderr.write(f"{err}\n")
+        return 2
+    geometry = paper_geometry()
+    try:
+        recordings = _recordings(args, geometry)
+    except (OSError, ValueError) as err:
+        sys.stderr.write(f"cannot read the recording: {err}\n")
+        return 1
+    stages: list[Estimator] = []
+    for stage in loaded:
+        if isinstance(stage, UnavailableStage):
+            sys.stderr.write(f"skipping {stage.name}: {stage.reason}\n")
+        else:
+            stages.append(stage)
+    if not stages:
+        sys.stderr.write("no estimator could be loaded\n")
+        return 1
+    reports = {s.name: evaluate_stage(s, recordings, geometry) for s in stages}
+    if args.json:
+        out = {"estimators": {name: r.as_json() for name, r in reports.items()}}
+        sys.stdout.write(json.dumps(out, indent=2) + "\n")
+    else:
+        durations = list(next(iter(reports.values())).outage)
+        sys.stdout.write(_table(reports, durations) + "\n")
+    if args.plot is not None:
+        try:
+            written = _plot(args.plot, stages, recordings, geometry)
+        except RuntimeError as err:
+            sys.stderr.write(f"{err}\n")
+            return 1
+        sys.stderr.write("wrote " + ", ".join(str(p) for p in written) + "\n")
+    return 0
