@@ -59,7 +59,7 @@ def _opt(default: Any, check: Check | None = None, doc: str = "") -> Any:
 class SerialConfig:
     port: str = _opt("", doc="device path or pyserial URL of the DVL")
     baud: int = _opt(115_200, _between(300, 4_000_000))
-    reconnect_max_s: float = _opt(2.0, _between(0.05, 60.0), "cap of the reconnect backoff")
+    reconnect_max_s: float = _opt(1.0, _between(0.05, 60.0), "cap of the reconnect backoff")
 
 
 @dataclass(frozen=True)

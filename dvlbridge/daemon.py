@@ -351,18 +351,22 @@ class Bridge:
 
     async def _read_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        backoff = Backoff(cap=self.config.serial.reconnect_max_s)
-        connected_once = False
+        backoff = Backoff()
+        connected_once = failing = False
         while True:
             try:
                 await loop.run_in_executor(self._io, self.source.open)
             except TransportError as err:
+                backoff.cap = self.config.serial.reconnect_max_s  # a reload may change it
                 delay = backoff.next_delay()
-                log.debug(
+                # the first failure of a series is a warning, the retries are debug
+                (log.debug if failing else log.warning)(
                     "serial.open_failed", port=self.source.name, error=str(err), retry_s=delay
                 )
+                failing = True
                 await asyncio.sleep(delay)
                 continue
+            failing = False
             backoff.reset()
             if connected_once:
                 self.stats.reconnects += 1

@@ -58,7 +58,7 @@ class Backoff:
     """Capped exponential backoff: initial, doubled per failure, at most ``cap`` seconds."""
 
     initial: float = 0.05
-    cap: float = 2.0
+    cap: float = 1.0
     _next: float = field(default=0.0, init=False)
 
     def next_delay(self) -> float:
