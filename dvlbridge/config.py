@@ -23,6 +23,7 @@ from typing import Any, Literal, get_type_hints
 
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.transport.mavlink_endpoints import parse_url
 
 ENV_PREFIX = "DVLBRIDGE_"
 #: Environment variable naming the config file when ``--config`` is not given.
@@ -296,12 +297,8 @@ def _cross_checks(config: Config) -> list[str]:
         problems.append(f"repair.order: unknown stages {unknown} (valid: {', '.join(STAGE_NAMES)})")
     if len(set(config.repair.order)) != len(config.repair.order):
         problems.append(f"repair.order names a stage twice: {list(config.repair.order)}")
-    if config.mavlink.url.split(":", 1)[0] not in ("udpout", "udpin", "udp", "tcp"):
-        # anything else must be a serial device, optionally "device,baud"
-        device = config.mavlink.url.split(",", 1)[0]
-        if not device.startswith("/"):
-            problems.append(
-                f"mavlink.url {config.mavlink.url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, "
-                "tcp:HOST:PORT or a serial device path[,baud]"
-            )
+    try:
+        parse_url(config.mavlink.url)
+    except ValueError as err:
+        problems.append(f"mavlink.url {err}")
     return problems

@@ -27,7 +27,13 @@ from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.transport.loopback import LoopbackEndpoint, LoopbackSource
-from dvlbridge.transport.mavlink_endpoints import TcpClient, UdpIn, UdpOut, open_endpoint
+from dvlbridge.transport.mavlink_endpoints import (
+    TcpClient,
+    UdpIn,
+    UdpOut,
+    open_endpoint,
+    parse_url,
+)
 
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 V = np.array([1.5, 0.2, 0.05])
@@ -383,6 +389,17 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def test_connection_strings() -> None:
+    assert parse_url("udpout:127.0.0.1:14550") == ("udpout", "127.0.0.1", 14_550)
+    assert parse_url("udp::14550") == ("udpin", "0.0.0.0", 14_550)
+    assert parse_url("tcp:autopilot.local:5760") == ("tcp", "autopilot.local", 5760)
+    assert parse_url("/dev/ttyAMA0,921600") == ("serial", "/dev/ttyAMA0", 921_600)
+    assert parse_url("/dev/ttyACM0") == ("serial", "/dev/ttyACM0", 57_600)
+    for bad in ("udpout:host", "tcp:host:99999", "COM3", "/dev/ttyS0,fast"):
+        with pytest.raises(ValueError, match=r"expected|baud"):
+            parse_url(bad)
 
 
 def test_udpout_to_nobody_never_raises() -> None:

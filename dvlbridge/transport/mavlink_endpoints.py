@@ -29,28 +29,41 @@ RECV_MAX = 65_536
 DEFAULT_SERIAL_BAUD = 57_600
 
 
-def _host_port(url: str, rest: str) -> tuple[str, int]:
-    host, sep, port = rest.rpartition(":")
-    if not sep or not port.isdigit() or not 0 < int(port) < 65_536:
-        raise ConfigError([f"mavlink.url {url!r}: expected HOST:PORT after the scheme"])
-    return host or "0.0.0.0", int(port)
+def parse_url(url: str) -> tuple[str, str, int]:
+    """(kind, host or device, port or baud) of a connection string; ValueError says why not.
+
+    kind is "udpout", "udpin", "tcp" or "serial".
+    """
+    scheme, _, rest = url.partition(":")
+    if scheme in ("udpout", "udpin", "udp", "tcp"):
+        host, sep, port = rest.rpartition(":")
+        if not sep or not port.isdigit() or not 0 < int(port) < 65_536:
+            raise ValueError(f"{url!r}: expected {scheme}:HOST:PORT")
+        return ("udpin" if scheme == "udp" else scheme), host or "0.0.0.0", int(port)
+    device, _, baud = url.partition(",")
+    if not device.startswith("/"):
+        raise ValueError(
+            f"{url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT "
+            "or a serial device path[,baud]"
+        )
+    if baud and not baud.isdigit():
+        raise ValueError(f"{url!r}: baud rate {baud!r} is not a number")
+    return "serial", device, int(baud) if baud else DEFAULT_SERIAL_BAUD
 
 
 def open_endpoint(url: str) -> Endpoint:
     """The endpoint for ``url``; ConfigError when it cannot be one."""
-    scheme, _, rest = url.partition(":")
-    if scheme == "udpout":
-        return UdpOut(*_host_port(url, rest))
-    if scheme in ("udpin", "udp"):
-        return UdpIn(*_host_port(url, rest))
-    if scheme == "tcp":
-        return TcpClient(*_host_port(url, rest))
-    device, _, baud = url.partition(",")
-    if not baud:
-        return SerialEndpoint(device, DEFAULT_SERIAL_BAUD)
-    if not baud.isdigit():
-        raise ConfigError([f"mavlink.url {url!r}: baud rate {baud!r} is not a number"])
-    return SerialEndpoint(device, int(baud))
+    try:
+        kind, where, number = parse_url(url)
+    except ValueError as err:
+        raise ConfigError([f"mavlink.url {err}"]) from err
+    if kind == "udpout":
+        return UdpOut(where, number)
+    if kind == "udpin":
+        return UdpIn(where, number)
+    if kind == "tcp":
+        return TcpClient(where, number)
+    return SerialEndpoint(where, number)
 
 
 class _SocketEndpoint:
