@@ -216,9 +216,6 @@ def make_chain(config: Config, runner: StageRunner) -> RepairChain:
     )
 
 
-Observer = Callable[[Ensemble, VelocityEstimate | NoVelocity], None]
-
-
 class Bridge:
     """The running bridge; everything concurrent in the product happens here."""
 
@@ -228,11 +225,9 @@ class Bridge:
         *,
         sources: Sources | None = None,
         reload: Callable[[], Config] | None = None,
-        observer: Observer | None = None,
     ) -> None:
         self.sources = sources or Sources()
         self._reload = reload
-        self._observer = observer
         self.stats = BridgeStats()
         self._runner = ThreadedStageRunner()
         self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dvl-read")
@@ -252,14 +247,17 @@ class Bridge:
         self._started = time.monotonic()
         self.source = self.sources.source(config)
         self.endpoint = self.sources.endpoint(config)
+        self.encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
         self._apply(config, make_chain(config, self._runner))
 
     def _apply(self, config: Config, chain: RepairChain) -> None:
         self.config = config
         self.chain = chain
         self.solver = VelocitySolver(config.dvl)
-        self.encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
-        self.parser = MavlinkParser(config.mavlink.target_system)
+        mav = config.mavlink
+        if (mav.system_id, mav.component_id) != (self.encoder.system_id, self.encoder.component_id):
+            self.encoder = MavlinkEncoder(mav.system_id, mav.component_id)
+        self.parser = MavlinkParser(mav.target_system)
 
     def stop(self) -> None:
         self._stop.set()
@@ -432,8 +430,6 @@ class Bridge:
             self._mark_discontinuity()
         estimate = to_ned(step, self._choose_attitude(step), usec)
         self._send_estimate(estimate)
-        if self._observer is not None:
-            self._observer(ensemble, estimate)
 
     async def _repair(self, pending: PendingRepair) -> BodyVelocity | NoVelocity:
         loop = asyncio.get_running_loop()
@@ -473,8 +469,6 @@ class Bridge:
                 self.encoder.statustext(SEVERITY_WARNING, f"DVL: no velocity ({reason.value})")
             )
         self._mark_discontinuity()
-        if self._observer is not None:
-            self._observer(ensemble, reason)
 
     def _mark_discontinuity(self) -> None:
         self._discontinuity = True
