@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import asyncio
 import os
+import pty
 import signal
 import socket
 import threading
 import time
+import tty
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -22,6 +24,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from dvlbridge import config as config_module
 from dvlbridge.config import Config
 from dvlbridge.daemon import Bridge, Sources, sd_notify, watchdog_interval
+from dvlbridge.errors import TransportError
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
@@ -34,6 +37,7 @@ from dvlbridge.transport.mavlink_endpoints import (
     open_endpoint,
     parse_url,
 )
+from dvlbridge.transport.serial_source import Backoff, SerialSource
 
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 V = np.array([1.5, 0.2, 0.05])
@@ -380,6 +384,39 @@ def test_sd_notify_helpers() -> None:
     assert watchdog_interval({}) is None
     assert watchdog_interval({"WATCHDOG_USEC": "3000000"}) == 1.5
     assert watchdog_interval({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"}) is None
+
+
+# -- the DVL port ---------------------------------------------------------------------
+
+
+def test_serial_source_on_a_pty_and_its_hangup() -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    source = SerialSource(os.ttyname(slave), 115_200)
+    source.open()
+    os.write(master, b"\x7f\x7fabc")
+    got = b""
+    deadline = time.monotonic() + 2
+    while len(got) < 5 and time.monotonic() < deadline:
+        got += source.read()
+    assert got == b"\x7f\x7fabc"
+    assert source.read() == b""  # a timeout is not an error
+    os.close(slave)
+    os.close(master)  # the device goes away
+    with pytest.raises(TransportError):
+        for _ in range(20):
+            source.read()
+    source.close()
+    with pytest.raises(TransportError):
+        SerialSource("/dev/does-not-exist", 115_200).open()
+
+
+def test_backoff_is_capped() -> None:
+    backoff = Backoff(initial=0.05, cap=1.0)
+    delays = [backoff.next_delay() for _ in range(8)]
+    assert delays == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 1.0, 1.0]
+    backoff.reset()
+    assert backoff.next_delay() == 0.05
 
 
 # -- MAVLink peers that are absent, refuse, or come late ------------------------------
