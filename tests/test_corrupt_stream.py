@@ -4,17 +4,20 @@ Corruption is the simulator's own (``firmware_sim.faults.Corruptor``, what
 ``firmware-sim --corrupt 0.1`` sends): flipped bytes, a truncation followed
 at once by the next ensemble, or garbage before an intact ensemble. The
 decoder is fed the way a serial port delivers bytes: in chunks of random
-size.
+size. The end-to-end test sends the same through the daemon to a MAVLink
+listener.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dvlbridge.commands.fuzz import real_ensembles
+from dvlbridge.commands.soak import soak
 from dvlbridge.frames import Ensemble
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
 from dvlbridge.snapir import load_trajectory
@@ -94,3 +97,21 @@ def test_whole_and_chunked_decoding_agree() -> None:
     whole = [e for e in events if isinstance(e, Ensemble)]
     chunked, _ = _decode_chunked(data, np.random.default_rng(9))
     assert chunked == whole
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_end_to_end_only_corrupted_ensembles_lose_their_message(tmp_path: Path) -> None:
+    # firmware-sim --corrupt 0.1 -> pty -> dvlbridge -> UDP; each ensemble traced by number.
+    result = soak(300, 20.0, tmp_path, sim_args=["--corrupt", str(CORRUPT_P), "--seed", "6"])
+    assert result.sim.sent == 300
+    lost = result.sim.lost
+    assert 0.04 * 300 < len(lost) < 0.2 * 300  # flips and truncations among the 10 %
+    sent = set(result.bridge.sent)
+    assert not sent & lost  # no corrupted ensemble produced a velocity
+    first = min(sent)
+    good = set(range(first, 301)) - lost
+    # every good one did, unless the bridge's queue dropped it as stale after a stall
+    assert len(good - sent) <= result.stale_dropped
+    assert result.messages == len(result.bridge.sent)  # and each message arrived
+    assert result.bridge.final["checksum_errors"] > 0

@@ -184,12 +184,12 @@ class BridgeLog:
 
 
 class BridgeProcess:
-    """``dvlbridge --port LINK --mavlink udpout:127.0.0.1:PORT``, JSON logs to a file."""
+    """``dvlbridge --port PORT --mavlink URL`` as a subprocess, JSON logs to a file."""
 
     def __init__(
         self,
         port: Path | str,
-        mavlink_port: int,
+        mavlink_url: str,
         log_path: Path,
         args: Sequence[str] = (),
         env: dict[str, str] | None = None,
@@ -203,7 +203,7 @@ class BridgeProcess:
             "--port",
             str(port),
             "--mavlink",
-            f"udpout:127.0.0.1:{mavlink_port}",
+            mavlink_url,
             "--log-format",
             "json",
             *args,
@@ -314,6 +314,11 @@ class MavlinkListener:
         self.keep_times = keep_times
         self.last_speed_at: float | None = None  # monotonic
         self.bad = 0
+
+    @property
+    def url(self) -> str:
+        """Where the bridge should send: ``udpout:127.0.0.1:PORT``."""
+        return f"udpout:127.0.0.1:{self.port}"
 
     @property
     def speeds(self) -> int:
@@ -476,7 +481,7 @@ def soak(
     link = workdir / "dvl"
     bridge = BridgeProcess(
         link,
-        listener.port,
+        listener.url,
         workdir / "bridge.log",
         ["--attitude", "dvl", "--log-level", "debug", *bridge_args],
         env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.05"},
