@@ -58,8 +58,9 @@ STOP_TIMEOUT_S = 5.0
 RSS_SAMPLE_S = 1.0
 #: Allowed RSS growth between warm-up and the end.
 MAX_RSS_GROWTH_KB = 5 * 1024
-#: Warnings the soak itself causes: the simulator hangs up its pty at the end.
-EXPECTED_WARNINGS = frozenset({"serial.lost"})
+#: Warnings the harness itself causes: the bridge starts before the simulator's
+#: pty exists, and the simulator hangs up at the end.
+EXPECTED_WARNINGS = frozenset({"serial.open_failed", "serial.lost"})
 #: A two-beam ensemble among the first ones the bridge sees cannot be repaired:
 #: the estimators need HISTORY complete beam vectors first. Counted apart.
 START_UP = "no_history_at_start"
@@ -234,6 +235,15 @@ class BridgeProcess:
         match = re.search(r"^VmRSS:\s+(\d+) kB", status, re.MULTILINE)
         return int(match.group(1)) if match else None
 
+    def cpu_seconds(self) -> float | None:
+        """User plus system CPU time so far, None once the process is gone."""
+        try:
+            stat = Path(f"/proc/{self.proc.pid}/stat").read_text()
+        except OSError:
+            return None
+        fields = stat[stat.rindex(")") + 2 :].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def signal(self, sig: int) -> None:
         self.proc.send_signal(sig)
 
@@ -381,6 +391,7 @@ class SoakResult:
     rss_start_kb: int | None
     rss_end_kb: int | None
     rss_peak_kb: int | None
+    cpu_ms_per_message: float | None  # the bridge's CPU time per message after warm-up
     seconds: float
     exit_code: int | None
     stop_seconds: float
@@ -493,6 +504,8 @@ def soak(
         workdir / "sim.log",
     )
     rss_start = rss_end = rss_peak = None
+    cpu_start: tuple[float, int] | None = None  # (CPU seconds, messages) at warm-up
+    cpu_per = None
     next_sample = next_report = time.monotonic()
     try:
         sim.wait_for_link()
@@ -517,6 +530,9 @@ def soak(
                 break
         listener.drain_quiet(QUIET_S, timeout=60.0)
         rss_end = bridge.rss_kb()
+        cpu_end = bridge.cpu_seconds()
+        if cpu_start is not None and cpu_end is not None and listener.speeds > cpu_start[1]:
+            cpu_per = (cpu_end - cpu_start[0]) / (listener.speeds - cpu_start[1]) * 1e3
     finally:
         sim.stop()
         code, stop_s = bridge.terminate()
@@ -534,6 +550,7 @@ def soak(
         rss_start_kb=rss_start,
         rss_end_kb=rss_end,
         rss_peak_kb=rss_peak,
+        cpu_ms_per_message=cpu_per,
         seconds=seconds,
         exit_code=code,
         stop_seconds=stop_s,
@@ -608,6 +625,8 @@ def _print_result(r: SoakResult, hours: float, speed: float) -> None:
     warnings = {f"{lvl}:{ev}": n for (lvl, ev), n in r.bridge.events.items() if lvl == "warning"}
     print(f"error log lines: {r.bridge.errors}; warnings: {warnings}")
     print(f"unexpected warnings: {dict(r.bridge.unexpected())}")
+    if r.cpu_ms_per_message is not None:
+        print(f"bridge CPU after warm-up: {r.cpu_ms_per_message:.2f} ms per message")
     print(f"SIGTERM: exit {r.exit_code} in {r.stop_seconds:.2f} s")
 
 
