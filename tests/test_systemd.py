@@ -116,6 +116,7 @@ def test_notify_watchdog_restart(service: dict[str, list[str]]) -> None:
     assert re.fullmatch(r"\d+s", watchdog)
     assert int(watchdog[:-1]) >= 2  # the daemon pings every WatchdogSec/2
     assert service["Restart"] == ["on-failure"]
+    assert service["RestartPreventExitStatus"] == ["2"]  # dvlbridge's configuration-error exit
     assert service["ExecReload"] == ["/bin/kill -HUP $MAINPID"]
 
 
