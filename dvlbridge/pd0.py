@@ -22,6 +22,7 @@ Layout facts (little-endian; offsets 0-based inside each block):
 from __future__ import annotations
 
 import enum
+import functools
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -307,57 +308,68 @@ def checksum(data: bytes) -> int:
 
 
 def _parse(data: bytes) -> Ensemble:
-    """Parse one checksum-valid ensemble (``data`` = its N bytes)."""
+    """Parse one checksum-valid ensemble (``data`` = its N bytes).
+
+    Blocks are read in place (offsets into ``data``), each parser unpacking
+    its fields with one precompiled struct: this runs for every ensemble.
+    """
     n_types = data[5]
     offsets = struct.unpack_from(f"<{n_types}H", data, 6)
-    bounds = [*sorted(offsets), len(data) - RESERVED_BYTES]
-    extent = {o: bounds[i + 1] - o for i, o in enumerate(sorted(offsets))}
+    starts = sorted(offsets)
+    block_end = dict(zip(starts, [*starts[1:], len(data) - RESERVED_BYTES], strict=True))
     fixed = variable = None
     bottom: BottomTrack | None = None
-    velocity_block: memoryview | None = None
+    velocity_at: tuple[int, int] | None = None
     others: list[RawBlock] = []
-    view = memoryview(data)
     for off in offsets:
-        block = view[off : off + extent[off]]
-        if len(block) < 2:
+        end = block_end[off]
+        if end - off < 2:
             raise _MalformedError(f"block at offset {off} too short for its id")
-        block_id = block[0] | (block[1] << 8)
+        block_id = data[off] | (data[off + 1] << 8)
         if block_id == ID_FIXED_LEADER:
-            fixed = _parse_fixed(block)
+            fixed = _parse_fixed(data[off:end])
         elif block_id == ID_VARIABLE_LEADER:
-            variable = _parse_variable(block)
+            variable = _parse_variable(data, off, end)
         elif block_id == ID_BOTTOM_TRACK:
-            bottom = _parse_bottom_track(block)
+            bottom = _parse_bottom_track(data, off, end)
         elif block_id == ID_VELOCITY:
-            velocity_block = block
+            velocity_at = (off, end)
         else:
-            others.append(RawBlock(block_id, bytes(block[2:])))
+            others.append(RawBlock(block_id, data[off + 2 : end]))
     if fixed is None or variable is None:
         raise _MalformedError("fixed or variable leader missing")
-    velocity = None if velocity_block is None else _parse_velocity(velocity_block, fixed)
+    velocity = None if velocity_at is None else _parse_velocity(data, *velocity_at, fixed)
     return Ensemble(fixed, variable, bottom, velocity, tuple(others))
 
 
-def _need(block: memoryview, n: int, what: str) -> None:
-    if len(block) < n:
-        raise _MalformedError(f"{what} block of {len(block)} bytes, need {n}")
+def _need(size: int, n: int, what: str) -> None:
+    if size < n:
+        raise _MalformedError(f"{what} block of {size} bytes, need {n}")
 
 
-def _parse_fixed(b: memoryview) -> FixedLeader:
-    _need(b, _MIN_FIXED, "fixed leader")
-    (system_config,) = struct.unpack_from("<H", b, 4)
-    pings, cell_cm = struct.unpack_from("<HH", b, 10)
-    align, bias = struct.unpack_from("<hh", b, 26)
+# Fixed leader bytes 0-29: id, firmware version and revision, system configuration,
+# 2 skipped, beams, cells, pings, cell length, 11 skipped, coordinate transform,
+# heading alignment and bias.
+_FIXED = struct.Struct("<2xBBH2xBBHH11xBhh")
+
+
+@functools.lru_cache(maxsize=16)
+def _parse_fixed(b: bytes) -> FixedLeader:
+    """The fixed leader; an instrument repeats the same bytes, so the value is cached."""
+    _need(len(b), _MIN_FIXED, "fixed leader")
+    version, revision, system_config, beams, cells, pings, cell_cm, coord, align, bias = (
+        _FIXED.unpack_from(b)
+    )
     serial = struct.unpack_from("<I", b, 54)[0] if len(b) >= 58 else 0
     return FixedLeader(
-        firmware_version=b[2],
-        firmware_revision=b[3],
+        firmware_version=version,
+        firmware_revision=revision,
         system_config=system_config,
-        n_beams=b[8],
-        n_cells=b[9],
+        n_beams=beams,
+        n_cells=cells,
         pings_per_ensemble=pings,
         cell_length_cm=cell_cm,
-        coord_transform=b[25],
+        coord_transform=coord,
         heading_alignment_cdeg=align,
         heading_bias_cdeg=bias,
         serial_number=serial,
@@ -365,22 +377,33 @@ def _parse_fixed(b: memoryview) -> FixedLeader:
     )
 
 
-def _parse_variable(b: memoryview) -> VariableLeader:
-    _need(b, _MIN_VARIABLE, "variable leader")
-    number = (struct.unpack_from("<H", b, 2)[0]) | (b[11] << 16)
-    if len(b) >= 65:
-        # Y2K clock: the century is explicit.
-        year = b[57] * 100 + b[58]
-        month, day, hour, minute, second, hundredths = b[59], b[60], b[61], b[62], b[63], b[64]
+# Variable leader bytes 0-27: id, ensemble number, RTC (yy mm dd hh mm ss hundredths),
+# ensemble number MSB, 2 skipped (BIT), sound speed, depth, heading, pitch, roll,
+# salinity, temperature.
+_VARIABLE = struct.Struct("<2xH7BB2xHHHhhHh")
+_Y2K_CLOCK = struct.Struct("<8B")  # bytes 57-64: century, year, month ... hundredths
+_Y2K_AT = 57
+_Y2K_END = 65
+
+
+def _parse_variable(data: bytes, off: int, end: int) -> VariableLeader:
+    _need(end - off, _MIN_VARIABLE, "variable leader")
+    (low, yy, month, day, hour, minute, second, hundredths, high, *state) = _VARIABLE.unpack_from(
+        data, off
+    )
+    if end - off >= _Y2K_END:  # Y2K clock: the century is explicit
+        century, yy, month, day, hour, minute, second, hundredths = _Y2K_CLOCK.unpack_from(
+            data, off + _Y2K_AT
+        )
+        year = century * 100 + yy
     else:
-        year = 2000 + b[4]
-        month, day, hour, minute, second, hundredths = b[5], b[6], b[7], b[8], b[9], b[10]
+        year = 2000 + yy
     if hundredths > 99:
         raise _MalformedError(f"RTC hundredths {hundredths}")
     time = datetime(year, month, day, hour, minute, second, hundredths * 10_000, tzinfo=UTC)
-    sos, depth, heading, pitch, roll, salinity, temperature = struct.unpack_from("<HHHhhHh", b, 14)
+    sos, depth, heading, pitch, roll, salinity, temperature = state
     return VariableLeader(
-        ensemble_number=number,
+        ensemble_number=low | (high << 16),
         time=time,
         speed_of_sound_m_s=sos,
         depth_dm=depth,
@@ -392,32 +415,38 @@ def _parse_variable(b: memoryview) -> VariableLeader:
     )
 
 
-_BT_BEAMS = struct.Struct("<4H4h4B4B4B")  # bytes 16-43: range, velocity, corr, amplitude, % good
+# Bottom track bytes 0-43: id, pings, 12 skipped, per beam range, velocity, correlation,
+# amplitude, percent good; bytes 77-80 are the range high bytes (optional).
+_BOTTOM_TRACK = struct.Struct("<2xH12x4H4h4B4B4B")
+_RANGE_HIGH_AT = 77
+_RANGE_HIGH_END = 81
 
 
-def _parse_bottom_track(b: memoryview) -> BottomTrack:
-    _need(b, _MIN_BOTTOM_TRACK, "bottom track")
-    (pings,) = struct.unpack_from("<H", b, 2)
-    f = _BT_BEAMS.unpack_from(b, 16)
-    r = f[0:4]
-    h = struct.unpack_from("<4B", b, 77) if len(b) >= 81 else (0, 0, 0, 0)
-    pg = f[16:20]
+def _parse_bottom_track(data: bytes, off: int, end: int) -> BottomTrack:
+    _need(end - off, _MIN_BOTTOM_TRACK, "bottom track")
+    f = _BOTTOM_TRACK.unpack_from(data, off)
+    pg = f[17:21]
     if max(pg) > 100:
         raise _MalformedError(f"bottom-track percent good {max(pg)} > 100")
+    if end - off >= _RANGE_HIGH_END:
+        h = data[off + _RANGE_HIGH_AT : off + _RANGE_HIGH_END]
+        ranges = (f[1] | h[0] << 16, f[2] | h[1] << 16, f[3] | h[2] << 16, f[4] | h[3] << 16)
+    else:
+        ranges = f[1:5]
     return BottomTrack(
-        velocity_mm_s=f[4:8],
-        range_cm=(r[0] | h[0] << 16, r[1] | h[1] << 16, r[2] | h[2] << 16, r[3] | h[3] << 16),
-        correlation=f[8:12],
-        eval_amplitude=f[12:16],
+        velocity_mm_s=f[5:9],
+        range_cm=ranges,
+        correlation=f[9:13],
+        eval_amplitude=f[13:17],
         percent_good=pg,
-        pings_per_ensemble=pings,
+        pings_per_ensemble=f[0],
     )
 
 
-def _parse_velocity(b: memoryview, fixed: FixedLeader) -> VelocityProfile:
+def _parse_velocity(data: bytes, off: int, end: int, fixed: FixedLeader) -> VelocityProfile:
     n = fixed.n_cells * fixed.n_beams
-    _need(b, 2 + 2 * n, "velocity")
-    return VelocityProfile(bytes(b[2 : 2 + 2 * n]), fixed.n_beams)
+    _need(end - off, 2 + 2 * n, "velocity")
+    return VelocityProfile(data[off + 2 : off + 2 + 2 * n], fixed.n_beams)
 
 
 # -- encoding -------------------------------------------------------------
