@@ -592,11 +592,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stale drops by the bridge's input queue to accept (default 0)",
     )
     parser.add_argument(
+        "--allow-warning",
+        action="append",
+        default=[],
+        metavar="EVENT",
+        help="a warning event to report without failing (e.g. repair.stage_disabled when "
+        "the models are not trained yet); repeatable",
+    )
+    parser.add_argument(
         "--workdir", type=Path, default=None, help="keep the logs here (default: a temp dir)"
     )
 
 
-def _print_result(r: SoakResult, hours: float, speed: float) -> None:
+def _print_result(r: SoakResult, hours: float, speed: float, allowed: frozenset[str]) -> None:
     final = r.bridge.final
     print(f"replayed: {hours:g} h of data at {speed:g}x in {r.seconds:.0f} s")
     print(
@@ -624,7 +632,7 @@ def _print_result(r: SoakResult, hours: float, speed: float) -> None:
     )
     warnings = {f"{lvl}:{ev}": n for (lvl, ev), n in r.bridge.events.items() if lvl == "warning"}
     print(f"error log lines: {r.bridge.errors}; warnings: {warnings}")
-    print(f"unexpected warnings: {dict(r.bridge.unexpected())}")
+    print(f"unexpected warnings: {dict(r.bridge.unexpected(allowed))}")
     if r.cpu_ms_per_message is not None:
         print(f"bridge CPU after warm-up: {r.cpu_ms_per_message:.2f} ms per message")
     print(f"SIGTERM: exit {r.exit_code} in {r.stop_seconds:.2f} s")
@@ -649,8 +657,11 @@ def run(args: argparse.Namespace) -> int:
             sim_args=sim_args,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
         )
-        _print_result(result, args.hours, args.speed)
-        problems = result.problems(max_stale=args.max_stale)
+        allowed = EXPECTED_WARNINGS | frozenset(args.allow_warning)
+        _print_result(result, args.hours, args.speed, allowed)
+        if args.allow_warning:
+            print(f"allowed warnings: {sorted(args.allow_warning)}")
+        problems = result.problems(allowed, max_stale=args.max_stale)
         for problem in problems:
             print(f"FAIL: {problem}")
         print("soak: " + ("FAILED" if problems else "passed"))
