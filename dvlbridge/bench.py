@@ -1,0 +1,782 @@
+"""Benchmarks of the bridge on the machine it runs on (``dvlbridge bench``).
+
+Every figure is checked to come from work actually done: the chain must
+answer with the stage it is meant to, decoders must return every ensemble
+unchanged, the PyTorch networks must give the ONNX networks' numbers, and the
+end-to-end runs account for every ensemble by number.
+
+What is measured:
+
+* ``chain_latency_us``: one ensemble at a time, PD0 bytes -> decoder ->
+  :class:`~dvlbridge.velocity.VelocitySolver` -> the daemon's repair chain
+  (default order, two beams missing, stages on the daemon's
+  :class:`~dvlbridge.daemon.ThreadedStageRunner`) -> NED -> MAVLink bytes.
+  The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
+* ``stage_latency_us``: each estimator's ``estimate`` alone, on the requests
+  of the chain run; the stages are timed in turn on each request, so a burst
+  of load on the machine hits all of them alike and their ratios hold.
+* ``torch_eager_us``: MissBeamNet and LiBeamsNet built from the training code
+  (:mod:`dvlbridge.training.networks`) with the weights read from the shipped
+  ONNX files' initializers (the training code saves no state dict), run in
+  PyTorch eager mode on one thread with the same input preparation as the
+  ONNX stage, interleaved with it.
+* ``decode_ensembles_per_s``: the decoder on ``vmdas02_os.ENR`` and on
+  simulator ensembles encoded in memory, fed in port-sized chunks with every
+  event taken and let go (as the daemon uses it); the best of several repeats
+  (the least disturbed by other processes).
+* ``e2e_ensembles_per_s`` / ``e2e_lost``: ``firmware-sim`` on a pty, the
+  daemon as a subprocess, a UDP listener (the soak harness of
+  :mod:`dvlbridge.commands.soak`, whose per-ensemble accounting needs the
+  daemon's debug log; the daemon starts before the simulator). One run at
+  the simulator's maximum speed shows what is lost when the daemon cannot
+  keep up; paced runs then double the rate from 100/s until one loses an
+  ensemble and bisect below it: the highest lossless rate found.
+* ``rss_mb`` / ``first_message_s``: the daemon's peak resident memory
+  (VmHWM) once it has repaired ensembles with its networks, and the time
+  from starting its process to the first VISION_SPEED_ESTIMATE received.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import json
+import os
+import re
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from dvlbridge.commands.soak import QUIET_S, BridgeProcess, MavlinkListener, SimProcess, account
+from dvlbridge.config import Config
+from dvlbridge.daemon import ThreadedStageRunner, make_chain
+from dvlbridge.frames import BottomTrack, Ensemble
+from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
+from dvlbridge.repair.average import AverageEstimator
+from dvlbridge.repair.base import HISTORY, Array, Estimator, RepairRequest
+from dvlbridge.repair.chain import DEFAULT_ORDER, RepairResult
+from dvlbridge.repair.constrained import ConstrainedEstimator
+from dvlbridge.repair.dataset import PAIRS, paper_geometry
+from dvlbridge.repair.manifest import beam_sigma, read_manifest, stage_entry
+from dvlbridge.repair.onnxstage import OnnxEstimator
+from dvlbridge.resources import data_dir
+from dvlbridge.resources import models_dir as shipped_models_dir
+from dvlbridge.snapir import load_trajectory
+from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
+from firmware_sim.cli import DEFAULT_TRAJECTORY
+from firmware_sim.synth import Generators, stream
+
+#: Networks compared with PyTorch eager mode.
+TORCH_NETWORKS = ("missbeamnet", "libeamsnet")
+#: The chain must answer with this stage when its models are present.
+FIRST_STAGE = DEFAULT_ORDER[0]
+#: ... at least this often (a fall-back under load is an outcome to report, not an error).
+MIN_FIRST_STAGE_SHARE = 0.9
+VMDAS = "vmdas02_os"
+#: PyTorch and onnxruntime outputs of the same weights agree within this (m/s, float32).
+TORCH_TOLERANCE = 1e-5
+
+#: The paced end-to-end runs start at this rate (ensembles/s) and double ...
+E2E_START_RATE = 100.0
+#: ... at most this many times.
+E2E_MAX_DOUBLINGS = 7
+E2E_MIN_ENSEMBLES = 200
+
+TARGETS: dict[str, tuple[str, float]] = {
+    "chain_p99_us": ("<=", 1000.0),
+    "onnx_speedup_missbeamnet": (">=", 2.0),
+    "onnx_speedup_libeamsnet": (">=", 2.0),
+    "decode_vmdas02_os_per_s": (">=", 25_000.0),
+    "decode_sim_per_s": (">=", 50_000.0),
+    "rss_mb": ("<=", 120.0),
+    "first_message_s": ("<=", 2.0),
+}
+
+
+class BenchError(Exception):
+    """A measurement did not do the work it is meant to measure."""
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """How much work each measurement does."""
+
+    chain: int
+    warmup: int
+    decode_repeats: int
+    sim_ensembles: int
+    e2e_unpaced: int  # ensembles of the unpaced run
+    e2e_seconds: float  # length of each paced run
+    e2e_bisections: int
+    rss_messages: int
+
+    @classmethod
+    def for_run(cls, quick: bool) -> Sizes:
+        if quick:
+            return cls(200, 30, 3, 2000, 300, 1.0, 0, 40)
+        return cls(3000, 300, 15, 20_000, 3000, 5.0, 3, 200)
+
+
+# -- statistics --------------------------------------------------------------------------------
+
+
+def percentiles(samples_s: Sequence[float]) -> dict[str, float]:
+    """p50, p99 and max of durations given in seconds, in microseconds."""
+    us = np.asarray(samples_s, dtype=np.float64) * 1e6
+    p50, p99 = np.percentile(us, [50.0, 99.0])
+    return {
+        "p50": round(float(p50), 1),
+        "p99": round(float(p99), 1),
+        "max": round(float(us.max()), 1),
+    }
+
+
+def _p50_p99(samples_s: Sequence[float]) -> dict[str, float]:
+    out = percentiles(samples_s)
+    return {"p50": out["p50"], "p99": out["p99"]}
+
+
+# -- inputs ------------------------------------------------------------------------------------
+
+
+def sim_ensembles(n: int, seed: int = 0) -> list[Ensemble]:
+    """``n`` ensembles as firmware-sim synthesises them (default trajectory, looped)."""
+    samples = stream(
+        load_trajectory(DEFAULT_TRAJECTORY), Generators.from_seed(seed).beams, loop=True
+    )
+    return [s.ensemble for s in itertools.islice(samples, n)]
+
+
+def drop_pair(ensemble: Ensemble, pair: tuple[int, int]) -> Ensemble:
+    """The ensemble with two beams reported missing (bad velocity, no range, 0 % good)."""
+    bt = ensemble.bottom_track
+    if bt is None:
+        raise BenchError("simulator ensemble without bottom track")
+    velocity, ranges = bt.velocity_m_s(), bt.range_m()
+    velocity[list(pair)] = np.nan
+    ranges[list(pair)] = np.nan
+    return dataclasses.replace(ensemble, bottom_track=BottomTrack.from_si(velocity, ranges))
+
+
+def two_beam_stream(n: int) -> list[bytes]:
+    """PD0: ``HISTORY`` complete ensembles, then ``n`` with a pair missing (all six in turn)."""
+    ensembles = sim_ensembles(n + HISTORY)
+    return [
+        encode(e if i < HISTORY else drop_pair(e, PAIRS[i % len(PAIRS)]))
+        for i, e in enumerate(ensembles)
+    ]
+
+
+# -- chain and stages ----------------------------------------------------------------------------
+
+
+@dataclass
+class ChainRun:
+    latency_s: list[float]
+    cpu_s: list[float]  # CPU time of the process (every thread) for the same ensembles
+    stages: Counter[str]
+    requests: list[RepairRequest]
+
+
+def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRun:
+    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain."""
+    runner = ThreadedStageRunner()
+    try:
+        chain = make_chain(config, runner)
+        solver = VelocitySolver(config.dvl)
+        clock = MeasurementClock()
+        encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
+        parser = mavlink2.MAVLink(None)
+        decoder = Pd0Decoder()
+        run = ChainRun([], [], Counter(), [])
+        for i, data in enumerate(frames):
+            began, began_cpu = time.perf_counter(), time.process_time()
+            decoder.feed(data)
+            event = decoder.next_event()
+            if not isinstance(event, Ensemble):
+                raise BenchError(f"frame {i} did not decode: {event!r}")
+            step = solver.begin(event)
+            if i < HISTORY:  # complete ensembles that fill the history
+                continue
+            if not isinstance(step, PendingRepair):
+                raise BenchError(f"frame {i}: expected a two-beam repair, got {step!r}")
+            result = chain.repair(step.request)
+            if not isinstance(result, RepairResult):
+                raise BenchError(f"frame {i}: the chain failed: {result.attempts}")
+            body = solver.finish(step, result.beams, result.stage, result.beam_sigma)
+            usec, _ = clock.map(event.variable.time, time.time_ns() // 1000)
+            message = encoder.vision_speed_estimate(to_ned(body, body.dvl_attitude, usec), 0)
+            elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
+            decoded = parser.parse_char(message)
+            if decoded is None or decoded.get_type() != "VISION_SPEED_ESTIMATE":
+                raise BenchError(f"frame {i}: the chain produced no VISION_SPEED_ESTIMATE")
+            if not np.all(np.isfinite([decoded.x, decoded.y, decoded.z])):
+                raise BenchError(f"frame {i}: non-finite velocity sent")
+            if i >= HISTORY + warmup:
+                run.latency_s.append(elapsed)
+                run.cpu_s.append(cpu)
+                run.stages[result.stage] += 1
+                run.requests.append(step.request)
+        return run
+    finally:
+        runner.close()
+
+
+def load_stages(models: Path) -> tuple[dict[str, Estimator], dict[str, str]]:
+    """Every estimator that loads from ``models``, and why the others do not."""
+    stages: dict[str, Estimator] = {}
+    unavailable: dict[str, str] = {}
+    try:
+        manifest = read_manifest(models)
+    except Exception as err:
+        return {}, {"manifest": str(err)}
+    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
+        try:
+            stages[name] = OnnxEstimator.load(name, models, manifest)
+        except Exception as err:  # a missing or damaged model: reported, not fatal
+            unavailable[name] = str(err)
+    for name in ("constrained", "average"):
+        try:
+            sigma = beam_sigma(stage_entry(manifest, name))
+        except Exception as err:
+            unavailable[name] = str(err)
+            continue
+        stages[name] = (
+            AverageEstimator(beam_sigma=sigma)
+            if name == "average"
+            else ConstrainedEstimator(paper_geometry(), beam_sigma=sigma)
+        )
+    return stages, unavailable
+
+
+def _check_output(name: str, request: RepairRequest, out: Array) -> None:
+    measured = list(request.measured)
+    if out.shape != (4,) or not np.all(np.isfinite(out)):
+        raise BenchError(f"{name} returned {out!r}")
+    if not np.array_equal(out[measured], request.beams[measured]):
+        raise BenchError(f"{name} changed the measured beams")
+
+
+def time_interleaved(
+    calls: dict[str, Callable[[RepairRequest], Array]], requests: Sequence[RepairRequest]
+) -> dict[str, list[float]]:
+    """Per request, each call in turn; its duration and a check of its output."""
+    out: dict[str, list[float]] = {name: [] for name in calls}
+    clock = time.perf_counter
+    for request in requests:
+        for name, call in calls.items():
+            began = clock()
+            result = call(request)
+            out[name].append(clock() - began)
+            _check_output(name, request, result)
+    return out
+
+
+# -- PyTorch eager mode --------------------------------------------------------------------------
+
+
+class TorchStage:
+    """A repair network in PyTorch eager mode, fed exactly as :class:`OnnxEstimator` feeds ORT."""
+
+    def __init__(self, name: str, net: Any, history: int) -> None:
+        import torch  # noqa: PLC0415  (the train extra)
+
+        self.name = name
+        self.net = net
+        self.history = history
+        self._torch = torch
+
+    def estimate(self, request: RepairRequest) -> Array:
+        torch = self._torch
+        missing = list(request.missing)
+        current = request.beams.astype(np.float32)
+        current[missing] = 0.0
+        pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
+        pair[0, PAIRS.index(request.missing)] = 1.0
+        history = request.history[None, -self.history :].astype(np.float32)
+        with torch.inference_mode():
+            result = self.net(
+                torch.from_numpy(history), torch.from_numpy(current[None]), torch.from_numpy(pair)
+            )
+        out = request.beams.copy()
+        out[missing] = result.numpy().astype(np.float64).reshape(-1)[:2]
+        return out
+
+
+#: PyTorch LSTM gates (input, forget, cell, output) as rows of ONNX's (input, output, forget, cell).
+_ONNX_TO_TORCH_GATES = (0, 2, 3, 1)
+
+
+def _lstm_weights(model: Any, prefix: str) -> dict[str, Array]:
+    """State-dict entries of the one-layer LSTM ``prefix`` from the ONNX LSTM node's W, R, B."""
+    from onnx import numpy_helper  # noqa: PLC0415  (the train extra)
+
+    initializers = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    nodes = [n for n in model.graph.node if n.op_type == "LSTM"]
+    if len(nodes) != 1:
+        raise BenchError(f"expected one LSTM node, found {len(nodes)}")
+    w, r, b = (initializers[name] for name in nodes[0].input[1:4])
+
+    def gates(a: Array) -> Array:
+        blocks = np.split(a, 4)
+        return np.concatenate([blocks[g] for g in _ONNX_TO_TORCH_GATES])
+
+    bias_ih, bias_hh = np.split(b[0], 2)
+    return {
+        f"{prefix}.weight_ih_l0": gates(w[0]),
+        f"{prefix}.weight_hh_l0": gates(r[0]),
+        f"{prefix}.bias_ih_l0": gates(bias_ih),
+        f"{prefix}.bias_hh_l0": gates(bias_hh),
+    }
+
+
+def torch_stage(name: str, models: Path, manifest: dict[str, Any]) -> TorchStage:
+    """Build network ``name`` from the training code with the weights of its shipped ONNX file."""
+    import onnx  # noqa: PLC0415  (the train extra)
+    import torch  # noqa: PLC0415
+    from onnx import numpy_helper  # noqa: PLC0415
+
+    from dvlbridge.training.networks import (  # noqa: PLC0415
+        Normalisation,
+        libeamsnet,
+        missbeamnet,
+    )
+
+    entry = stage_entry(manifest, name)
+    history = int(manifest["history"])
+    norm_fields = entry["normalisation"]
+    norm = Normalisation(
+        beam_mean=tuple(norm_fields["beam_mean"]),
+        beam_std=float(norm_fields["beam_std"]),
+        step_std=float(norm_fields["step_std"]),
+    )
+    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(norm, history)
+    model = onnx.load(str(models / entry["file"]))
+    weights = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    lstm = [k.rsplit(".", 1)[0] for k in net.state_dict() if k.endswith("weight_ih_l0")]
+    for prefix in lstm:
+        weights |= _lstm_weights(model, prefix)
+    state = net.state_dict()
+    absent = [k for k in state if k not in weights]
+    if absent:
+        raise BenchError(f"{name}: no ONNX initializer for {absent}")
+    net.load_state_dict({k: torch.from_numpy(np.array(weights[k])) for k in state})
+    net.eval()
+    return TorchStage(name, net, history)
+
+
+def torch_available() -> bool:
+    try:
+        import onnx  # noqa: F401, PLC0415
+        import torch  # noqa: F401, PLC0415
+    except ImportError:
+        return False
+    return True
+
+
+# -- decoding ----------------------------------------------------------------------------------
+
+
+#: Bytes per ``feed`` in the decoder benchmark: what one read of a serial port returns at most.
+READ_CHUNK = 4096
+
+
+def _stream_decode(data: bytes) -> int:
+    """Feed ``data`` in port-sized chunks and take every event, as the daemon does; ensembles."""
+    decoder = Pd0Decoder()
+    count = 0
+    for start in range(0, len(data), READ_CHUNK):
+        decoder.feed(data[start : start + READ_CHUNK])
+        for event in decoder.events():
+            if not isinstance(event, Ensemble):
+                raise BenchError(f"decode error on a clean stream: {event}")
+            count += 1
+    if decoder.close() is not None:
+        raise BenchError("the stream ended inside an ensemble")
+    return count
+
+
+def decode_rate(data: bytes, expected: Sequence[Ensemble] | int, repeats: int) -> dict[str, float]:
+    """Ensembles per second of the streaming decoder on ``data``: best and median of ``repeats``.
+
+    ``expected`` is the ensembles the data must decode to (checked once,
+    untimed, with :func:`decode_all`), or just their count.
+    """
+    count = expected if isinstance(expected, int) else len(expected)
+    if not isinstance(expected, int) and decode_all(data)[0] != list(expected):
+        raise BenchError("decoded ensembles differ from the encoded ones")
+    times = []
+    for _ in range(repeats):
+        began = time.perf_counter()
+        decoded = _stream_decode(data)
+        times.append(time.perf_counter() - began)
+        if decoded != count:
+            raise BenchError(f"decoded {decoded} ensembles of {count}")
+    return {"best": round(count / min(times)), "median": round(count / float(np.median(times)))}
+
+
+# -- the daemon ----------------------------------------------------------------------------------
+
+
+_TIMESTAMP = re.compile(r'"timestamp":\s*"([^"]+)"')
+
+
+def _sent_span_s(log_path: Path) -> float | None:
+    """Seconds from the daemon's first to its last ``velocity.sent`` (from its debug log)."""
+    first = last = None
+    with log_path.open(errors="replace") as f:
+        for line in f:
+            if '"velocity.sent"' not in line:
+                continue
+            match = _TIMESTAMP.search(line)
+            if match:
+                stamp = datetime.fromisoformat(match.group(1).replace("Z", "+00:00")).timestamp()
+                first = stamp if first is None else first
+                last = stamp
+    if first is None or last is None or last <= first:
+        return None
+    return last - first
+
+
+@dataclass(frozen=True)
+class E2eRun:
+    speed: str  # ensembles per second asked of the simulator, or "max"
+    offered: int  # valid ensembles sent while the daemon was connected
+    messages: int
+    lost: int
+    rate: float | None  # messages per second while the daemon was sending
+    pty_short_writes: int  # ensembles the pty could not take whole (the daemon read too slowly)
+    queue_dropped: int  # ensembles the daemon dropped as stale (it processed too slowly)
+
+    def as_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _wait_for_event(bridge: BridgeProcess, event: str, timeout: float) -> None:
+    """Until the daemon logged ``event``; BenchError if it exits or the time runs out."""
+    deadline = time.monotonic() + timeout
+    marker = f'"event": "{event}"'
+    while marker not in bridge.log_path.read_text(errors="replace"):
+        if not bridge.running() or time.monotonic() > deadline:
+            raise BenchError(f"the daemon did not log {event}: see {bridge.log_path}")
+        time.sleep(0.02)
+
+
+def _bridge(
+    link: Path, listener: MavlinkListener, workdir: Path, args: Sequence[str]
+) -> BridgeProcess:
+    return BridgeProcess(
+        link,
+        listener.url,
+        workdir / "bridge.log",
+        ["--attitude", "dvl", *args],
+        env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.05"},
+    )
+
+
+def e2e_run(ensembles: int, speed: float | None, workdir: Path, config_file: Path) -> E2eRun:
+    """Simulator -> daemon -> listener at ``speed`` ensembles/s (None: unpaced).
+
+    The daemon starts first and the simulator only once it is up, so the
+    run measures the stream, not the daemon's start-up; ensembles are
+    accounted by number with the soak's :func:`account`.
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    listener = MavlinkListener()
+    link = workdir / "dvl"
+    bridge = _bridge(
+        link, listener, workdir, ["--log-level", "debug", "--config", str(config_file)]
+    )
+    pace = "max" if speed is None else f"{speed:g}"
+    sim: SimProcess | None = None
+    try:
+        _wait_for_event(bridge, "bridge.starting", timeout=60.0)
+        sim_args = ["--loop", "--count", str(ensembles), "--speed", pace]
+        sim = SimProcess(link, sim_args, workdir / "sim.log")
+        sim.wait_for_link()
+        while sim.running() and bridge.running():
+            listener.poll(0.1)
+        listener.drain_quiet(QUIET_S, timeout=60.0)
+    finally:
+        if sim is not None:
+            sim.stop()
+        code, _ = bridge.terminate()
+        listener.close()
+    if code != 0:
+        raise BenchError(f"the daemon exited with {code}: see {workdir}")
+    sim_report, digest = sim.report(), bridge.digest()
+    offered, _, _ = account(sim_report, digest)
+    if offered == 0:
+        raise BenchError(f"the daemon traced no ensemble: see {workdir}")
+    span = _sent_span_s(workdir / "bridge.log")
+    return E2eRun(
+        speed=pace,
+        offered=offered,
+        messages=listener.speeds,
+        lost=max(0, offered - listener.speeds),
+        rate=round(listener.speeds / span, 1) if span else None,
+        pty_short_writes=sim_report.writes_short,
+        queue_dropped=int(digest.final.get("queue_dropped", 0)),
+    )
+
+
+def e2e_sweep(sizes: Sizes, workdir: Path, config_file: Path) -> tuple[E2eRun, list[E2eRun]]:
+    """The unpaced run, then the highest lossless paced rate.
+
+    Paced runs of ``sizes.e2e_seconds`` each double the rate from
+    :data:`E2E_START_RATE` until one loses an ensemble, then bisect between
+    the last lossless and the first lossy rate ``sizes.e2e_bisections``
+    times. Returns the unpaced run and every paced one, in order.
+    """
+
+    def paced(rate: float, k: int) -> E2eRun:
+        n = max(E2E_MIN_ENSEMBLES, round(rate * sizes.e2e_seconds))
+        return e2e_run(n, rate, workdir / f"paced-{k}", config_file)
+
+    unpaced = e2e_run(sizes.e2e_unpaced, None, workdir / "max", config_file)
+    runs: list[E2eRun] = []
+    good: float | None = None
+    bad: float | None = None
+    rate = E2E_START_RATE
+    while bad is None and len(runs) < E2E_MAX_DOUBLINGS:
+        runs.append(paced(rate, len(runs)))
+        if runs[-1].lost == 0:
+            good, rate = rate, rate * 2.0
+        else:
+            bad = rate
+    for _ in range(sizes.e2e_bisections):
+        if bad is None:
+            break
+        low = good if good is not None else 0.0
+        rate = float(round((low + bad) / 2.0))
+        if rate <= low or rate >= bad:
+            break
+        runs.append(paced(rate, len(runs)))
+        if runs[-1].lost == 0:
+            good = rate
+        else:
+            bad = rate
+    return unpaced, runs
+
+
+def highest_lossless(runs: Sequence[E2eRun]) -> E2eRun | None:
+    lossless = [r for r in runs if r.lost == 0]
+    return max(lossless, key=lambda r: float(r.speed)) if lossless else None
+
+
+def _vm_hwm_kb(pid: int) -> int | None:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    match = re.search(r"^VmHWM:\s+(\d+) kB", status, re.MULTILINE)
+    return int(match.group(1)) if match else None
+
+
+@dataclass(frozen=True)
+class StartupRun:
+    first_message_s: float
+    rss_mb: float
+    stages: dict[str, int]
+
+
+def startup_run(messages: int, workdir: Path, config_file: Path) -> StartupRun:
+    """Start the daemon on a running simulator that drops two beams; time its first message.
+
+    Peak RSS is read once ``messages`` velocities arrived, after the daemon
+    repaired ensembles with its first stage (checked in its final stats).
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    listener = MavlinkListener()
+    link = workdir / "dvl"
+    # random two-beam dropouts of 2-10 s between complete stretches: history, then repairs
+    sim_args = ["--loop", "--speed", "50", "--drop-random", "0.2"]
+    sim = SimProcess(link, sim_args, workdir / "sim.log")
+    bridge: BridgeProcess | None = None
+    try:
+        sim.wait_for_link()
+        started = time.monotonic()
+        bridge = _bridge(link, listener, workdir, ["--config", str(config_file)])
+        if not listener.wait(lambda: listener.speeds >= 1, timeout=60.0):
+            raise BenchError(f"no VISION_SPEED_ESTIMATE within 60 s: see {workdir}")
+        assert listener.last_speed_at is not None
+        first = listener.last_speed_at - started
+        if not listener.wait(lambda: listener.speeds >= messages, timeout=120.0):
+            raise BenchError(f"fewer than {messages} messages: see {workdir}")
+        hwm = _vm_hwm_kb(bridge.pid)
+        if hwm is None:
+            raise BenchError("the daemon's /proc status is unreadable")
+    finally:
+        sim.stop()
+        if bridge is not None:
+            bridge.terminate()
+        listener.close()
+    stages = {str(k): int(v) for k, v in bridge.digest().final.get("stages", {}).items()}
+    if not stages.get(FIRST_STAGE):
+        raise BenchError(f"the daemon never answered with {FIRST_STAGE}: stages {stages}")
+    return StartupRun(round(first, 3), round(hwm / 1024.0, 1), stages)
+
+
+# -- the whole run -------------------------------------------------------------------------------
+
+
+def _models_config(models: Path, workdir: Path) -> Path:
+    path = workdir / "bench.toml"
+    path.write_text(f"[repair]\nmodels_dir = {json.dumps(str(models))}\n", encoding="utf-8")
+    return path
+
+
+def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    values: dict[str, float | None] = {
+        "chain_p99_us": result["chain_latency_us"]["p99"],
+        "decode_vmdas02_os_per_s": result["decode_ensembles_per_s"][VMDAS],
+        "decode_sim_per_s": result["decode_ensembles_per_s"]["sim"],
+        "rss_mb": result["rss_mb"],
+        "first_message_s": result["first_message_s"],
+    }
+    speedup = result["details"].get("onnx_speedup_p50") or {}
+    for name in TORCH_NETWORKS:
+        values[f"onnx_speedup_{name}"] = speedup.get(name)
+    out = {}
+    for key, (op, target) in TARGETS.items():
+        value = values[key]
+        met = None if value is None else (value <= target if op == "<=" else value >= target)
+        out[key] = {"value": value, "target": f"{op} {target:g}", "met": met}
+    return out
+
+
+def run_bench(
+    quick: bool = False,
+    models: Path | None = None,
+    progress: Callable[[str], None] = lambda line: None,
+) -> dict[str, Any]:
+    """Every measurement, in one run; the JSON document of ``dvlbridge bench --json``."""
+    sizes = Sizes.for_run(quick)
+    models = shipped_models_dir() if models is None else models
+    config = Config(repair=dataclasses.replace(Config().repair, models_dir=str(models)))
+    details: dict[str, Any] = {
+        "quick": quick,
+        "cpus": os.cpu_count(),
+        "load_average_start": [round(x, 2) for x in os.getloadavg()],
+        "models": str(models),
+    }
+
+    progress("decoder")
+    real = (data_dir() / "pd0" / f"{VMDAS}.ENR").read_bytes()
+    real_count = sum(isinstance(e, Ensemble) for e in decode_all(real)[0])
+    sim = sim_ensembles(sizes.sim_ensembles)
+    sim_rates = decode_rate(b"".join(encode(e) for e in sim), sim, sizes.decode_repeats)
+    real_rates = decode_rate(real, real_count, sizes.decode_repeats)
+    details["decode"] = {
+        VMDAS: {"ensembles": real_count, "bytes": len(real), **real_rates},
+        "sim": {"ensembles": len(sim), "bytes_each": len(encode(sim[0])), **sim_rates},
+        "repeats": sizes.decode_repeats,
+    }
+
+    progress("repair chain")
+    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
+    details["chain"] = {
+        "ensembles": len(chain.latency_s),
+        "warmup": sizes.warmup,
+        "runner": "ThreadedStageRunner",
+        "cpu_us": percentiles(chain.cpu_s),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "answered_by": dict(chain.stages),
+    }
+    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
+        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
+
+    progress("stages")
+    stages, unavailable = load_stages(models)
+    calls: dict[str, Callable[[RepairRequest], Array]] = {n: s.estimate for n, s in stages.items()}
+    torch_note = "torch or onnx not importable (install the train extra)"
+    if torch_available():
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(1)
+        manifest = read_manifest(models)
+        for name in TORCH_NETWORKS:
+            if name in stages:
+                calls[f"torch:{name}"] = torch_stage(name, models, manifest).estimate
+        torch_note = f"torch {torch.__version__}, 1 thread, weights from the ONNX initializers"
+    requests = chain.requests
+    for call in calls.values():  # warm-up
+        for request in requests[: sizes.warmup]:
+            call(request)
+    timings = time_interleaved(calls, requests)
+    stage_latency = {n: _p50_p99(timings[n]) for n in stages}
+    torch_latency: dict[str, dict[str, float]] | None = None
+    diff: dict[str, float] = {}
+    speedup: dict[str, float] = {}
+    if any(k.startswith("torch:") for k in calls):
+        torch_latency = {}
+        for name in TORCH_NETWORKS:
+            key = f"torch:{name}"
+            if key not in calls:
+                continue
+            torch_latency[name] = _p50_p99(timings[key])
+            diff[name] = max(
+                float(np.max(np.abs(calls[key](r) - calls[name](r)))) for r in requests[:200]
+            )
+            if diff[name] > TORCH_TOLERANCE:
+                raise BenchError(f"{name}: PyTorch and onnxruntime differ by {diff[name]:.2e} m/s")
+            speedup[name] = round(torch_latency[name]["p50"] / stage_latency[name]["p50"], 2)
+    details["stages"] = {
+        "requests": len(requests),
+        "unavailable": unavailable,
+        "torch": torch_note,
+        "torch_vs_onnx_max_abs_diff_m_s": diff,
+    }
+    details["onnx_speedup_p50"] = speedup or None
+
+    progress("end to end")
+    with contextlib.ExitStack() as stack:
+        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
+        config_file = _models_config(models, workdir)
+        saturated, steps = e2e_sweep(sizes, workdir, config_file)
+        progress("start-up and memory")
+        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
+    best = highest_lossless(steps)
+    chosen = best if best is not None else steps[0]
+    details["e2e"] = {
+        "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
+        "the highest lossless rate is e2e_ensembles_per_s",
+        "seconds_per_run": sizes.e2e_seconds,
+        "daemon_log_level": "debug (per-ensemble accounting)",
+        "max_speed": saturated.as_json(),
+        "sweep": [s.as_json() for s in steps],
+        "lossless_found": best is not None,
+    }
+    details["startup"] = {"messages": sizes.rss_messages, "stages": startup.stages}
+    details["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+
+    result: dict[str, Any] = {
+        "chain_latency_us": percentiles(chain.latency_s),
+        "stage_latency_us": stage_latency,
+        "torch_eager_us": torch_latency,
+        "decode_ensembles_per_s": {VMDAS: real_rates["best"], "sim": sim_rates["best"]},
+        "e2e_ensembles_per_s": float(chosen.speed),
+        "e2e_lost": chosen.lost,
+        "rss_mb": startup.rss_mb,
+        "first_message_s": startup.first_message_s,
+        "details": details,
+    }
+    details["targets"] = _verdicts(result)
+    return result
+
+
+def targets_table(result: dict[str, Any]) -> Iterator[str]:
+    """One line per target: value, target, met or missed."""
+    for key, verdict in result["details"]["targets"].items():
+        state = {True: "met", False: "MISSED", None: "not measured"}[verdict["met"]]
+        yield f"{key:28s} {verdict['value']!s:>12s}  target {verdict['target']:>10s}  {state}"

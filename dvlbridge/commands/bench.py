@@ -1,0 +1,57 @@
+"""``dvlbridge bench``: latency, throughput and memory of the bridge on this machine.
+
+The measuring code is :mod:`dvlbridge.bench`; this prints its result as JSON
+(``--json``) or as a summary with each target met or missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dvlbridge import logs
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the full result as JSON")
+    parser.add_argument(
+        "--quick", action="store_true", help="fewer iterations (a smoke run, not a measurement)"
+    )
+    parser.add_argument(
+        "--models", type=Path, default=None, help="models folder (default: the shipped models)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from dvlbridge.bench import BenchError, run_bench, targets_table  # noqa: PLC0415
+
+    logs.configure("auto", "warning")  # stderr: stdout carries the result
+    try:
+        result = run_bench(
+            quick=args.quick,
+            models=args.models,
+            progress=lambda step: print(f"bench: {step}", file=sys.stderr, flush=True),
+        )
+    except BenchError as err:
+        print(f"dvlbridge bench: {err}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    chain = result["chain_latency_us"]
+    print(f"chain latency (us): p50 {chain['p50']}  p99 {chain['p99']}  max {chain['max']}")
+    for name, stage in result["stage_latency_us"].items():
+        print(f"stage {name:15s} (us): p50 {stage['p50']}  p99 {stage['p99']}")
+    for name, stage in (result["torch_eager_us"] or {}).items():
+        print(f"torch {name:15s} (us): p50 {stage['p50']}  p99 {stage['p99']}")
+    if result["torch_eager_us"] is None:
+        print("torch eager: not measured (" + result["details"]["stages"]["torch"] + ")")
+    for name, rate in result["decode_ensembles_per_s"].items():
+        print(f"decoder {name}: {rate} ensembles/s")
+    print(f"end to end: {result['e2e_ensembles_per_s']:g} ensembles/s, lost {result['e2e_lost']}")
+    print(f"daemon peak RSS: {result['rss_mb']} MB; first message {result['first_message_s']} s")
+    for line in targets_table(result):
+        print(line)
+    return 0
