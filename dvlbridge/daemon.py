@@ -34,9 +34,10 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
 from dataclasses import dataclass, field
+from typing import ParamSpec, TypeVar
 
 import structlog
 
@@ -77,6 +78,8 @@ from dvlbridge.velocity import (
 )
 
 log = structlog.get_logger("dvlbridge")
+P = ParamSpec("P")
+T = TypeVar("T")
 
 #: Ensembles waiting for the processor; a newer one pushes the oldest out.
 QUEUE_SIZE = 2
@@ -145,6 +148,43 @@ class ThreadedStageRunner:
         for worker in self._workers.values():
             worker.stop()
         self._workers.clear()
+
+
+class DaemonExecutor(Executor):
+    """An executor with one daemon worker thread.
+
+    A call blocked in I/O (a serial open of ``socket://`` to an unreachable
+    host waits 5 s in pyserial) never delays the process's exit, which a
+    ThreadPoolExecutor's joined workers would.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._jobs: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            job()
+
+    def submit(self, fn: Callable[P, T], /, *args: P.args, **kwargs: P.kwargs) -> Future[T]:
+        future: Future[T] = Future()
+
+        def job() -> None:
+            if not future.set_running_or_notify_cancel():
+                return
+            try:
+                future.set_result(fn(*args, **kwargs))
+            except BaseException as err:  # handed to the waiting caller
+                future.set_exception(err)
+
+        self._jobs.put(job)
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._jobs.put(None)
+        if wait:
+            self._thread.join()
 
 
 # -- systemd notification ---------------------------------------------------
@@ -230,8 +270,8 @@ class Bridge:
         self._reload = reload
         self.stats = BridgeStats()
         self._runner = ThreadedStageRunner()
-        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dvl-read")
-        self._inference = ThreadPoolExecutor(max_workers=1, thread_name_prefix="repair")
+        self._io = DaemonExecutor("dvl-read")
+        self._inference = DaemonExecutor("repair")
         self._queue: asyncio.Queue[tuple[Ensemble, int]] = asyncio.Queue(QUEUE_SIZE)
         self._decoder = Pd0Decoder()
         self._clock = MeasurementClock()
@@ -303,8 +343,8 @@ class Bridge:
             for sig in handled:
                 loop.remove_signal_handler(sig)
             self._unwatch()
-            self._io.shutdown(wait=True, cancel_futures=True)  # a read returns within 0.1 s
-            self._inference.shutdown(wait=False, cancel_futures=True)
+            self._io.shutdown(wait=False)
+            self._inference.shutdown(wait=False)
             self._runner.close()
             self.source.close()
             self.endpoint.close()
