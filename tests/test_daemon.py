@@ -353,6 +353,31 @@ def test_sigterm_stops_quickly(tmp_path: Path) -> None:
     assert asyncio.run(main()) < 1.0
 
 
+class HangingSource(LoopbackSource):
+    """A port whose open hangs (pyserial's socket:// to an unreachable host waits 5 s)."""
+
+    def open(self) -> None:
+        time.sleep(3.0)
+        super().open()
+
+
+def test_stop_while_the_port_open_hangs(tmp_path: Path) -> None:
+    source = HangingSource()
+    bridge = Bridge(
+        make_config(tmp_path), sources=Sources(lambda c: source, lambda c: LoopbackEndpoint())
+    )
+
+    async def main() -> float:
+        task = asyncio.create_task(bridge.run())
+        await asyncio.sleep(0.2)
+        start = time.monotonic()
+        bridge.stop()
+        await asyncio.wait_for(task, 5)
+        return time.monotonic() - start
+
+    assert asyncio.run(main()) < 1.0
+
+
 def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "notify"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
