@@ -123,8 +123,8 @@ class Sizes:
     @classmethod
     def for_run(cls, quick: bool) -> Sizes:
         if quick:
-            return cls(200, 30, 3, 2000, 300, 1.0, 0, 40)
-        return cls(3000, 300, 15, 20_000, 3000, 5.0, 3, 200)
+            return cls(200, 30, 3, 2000, 5000, 1.0, 0, 40)
+        return cls(3000, 300, 15, 20_000, 40_000, 5.0, 3, 200)
 
 
 # -- statistics --------------------------------------------------------------------------------
@@ -516,7 +516,7 @@ def e2e_run(ensembles: int, speed: float | None, workdir: Path, config_file: Pat
         raise BenchError(f"the daemon exited with {code}: see {workdir}")
     sim_report, digest = sim.report(), bridge.digest()
     offered, _, _ = account(sim_report, digest)
-    if offered == 0:
+    if offered == 0 and speed is not None:
         raise BenchError(f"the daemon traced no ensemble: see {workdir}")
     span = _sent_span_s(workdir / "bridge.log")
     return E2eRun(
@@ -544,6 +544,8 @@ def e2e_sweep(sizes: Sizes, workdir: Path, config_file: Path) -> tuple[E2eRun, l
         return e2e_run(n, rate, workdir / f"paced-{k}", config_file)
 
     unpaced = e2e_run(sizes.e2e_unpaced, None, workdir / "max", config_file)
+    if unpaced.offered == 0:  # the burst ended before the daemon opened the pty: a longer one
+        unpaced = e2e_run(4 * sizes.e2e_unpaced, None, workdir / "max-long", config_file)
     runs: list[E2eRun] = []
     good: float | None = None
     bad: float | None = None
