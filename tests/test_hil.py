@@ -181,7 +181,7 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
     decoded = sorted([e["ensemble"] for e in sent.values()] + [e["ensemble"] for e in none])
     assert decoded == list(range(decoded[0], COUNT + 1)), "an ensemble was lost or repeated"
-    assert decoded[0] <= 10  # the bridge found the port within half a second of stream
+    assert decoded[0] <= 10, decoded[:3]  # the bridge found the port within 0.5 s of stream
     usecs = [m.usec for m in vse]
     assert all(b > a for a, b in itertools.pairwise(usecs))
     assert len(run.of_type("HEARTBEAT")) >= 2
@@ -199,7 +199,7 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
         var = m.covariance[0] + m.covariance[4] + m.covariance[8]
         if e["stage"] == "measured":
             assert e["n_valid"] == 4
-            np.testing.assert_allclose(got, ref, atol=MEASURED_TOLERANCE)
+            np.testing.assert_allclose(got, ref, atol=MEASURED_TOLERANCE, err_msg=str(e))
             measured_var.append(var)
     if not with_faults:
         assert {e["stage"] for e in sent.values()} == {"measured"}
