@@ -506,6 +506,7 @@ def soak(
     rss_start = rss_end = rss_peak = None
     cpu_start: tuple[float, int] | None = None  # (CPU seconds, messages) at warm-up
     cpu_per = None
+    warmup = min(WARMUP_MESSAGES, ensembles // 20)
     next_sample = next_report = time.monotonic()
     try:
         sim.wait_for_link()
@@ -517,10 +518,10 @@ def soak(
                 rss = bridge.rss_kb()
                 if rss is not None:
                     rss_peak = max(rss_peak or 0, rss)
-                    if rss_start is None and listener.speeds >= min(
-                        WARMUP_MESSAGES, ensembles // 20
-                    ):
+                    if rss_start is None and listener.speeds >= warmup:
                         rss_start = rss
+                        cpu = bridge.cpu_seconds()
+                        cpu_start = None if cpu is None else (cpu, listener.speeds)
             if progress is not None and now >= next_report:
                 next_report = now + 60.0
                 progress(
