@@ -33,7 +33,14 @@ from dvlbridge.repair.dataset import (
 from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 
-DEFAULT_ESTIMATORS = ("missbeamnet", "libeamsnet", "average", "constrained", "constrainednet")
+DEFAULT_ESTIMATORS = (
+    "missbeamnet",
+    "libeamsnet",
+    "average",
+    "constrained",
+    "constrainednet",
+    "missbeamnet_projected",
+)
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
 
@@ -71,7 +78,7 @@ def _recordings(args: argparse.Namespace, geometry: BeamGeometry) -> list[Record
 
 def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
     base = reports.get("average")
-    head = f"{'estimator':<15}{'RMSE':>9}{'MAE':>9}{'R2':>8}{'VAF%':>8}{'vecRMSE':>9}{'vs avg':>8}"
+    head = f"{'estimator':<23}{'RMSE':>9}{'MAE':>9}{'R2':>8}{'VAF%':>8}{'vecRMSE':>9}{'vs avg':>8}"
     head += "".join(f"{'out' + d + 's':>9}" for d in durations)
     lines = [
         "paper protocol, mean over the six pairs (m/s); outage columns: RMSE during outages",
@@ -80,15 +87,15 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
     for name, r in reports.items():
         m = r.mean
         gain = f"{(1 - m.rmse / base.mean.rmse) * 100:+.1f}%" if base is not None else "-"
-        row = f"{name:<15}{m.rmse:>9.5f}{m.mae:>9.5f}{m.r2:>8.4f}{m.vaf:>8.2f}{m.vector_rmse:>9.5f}"
+        row = f"{name:<23}{m.rmse:>9.5f}{m.mae:>9.5f}{m.r2:>8.4f}{m.vaf:>8.2f}{m.vector_rmse:>9.5f}"
         row += f"{gain:>8}" + "".join(f"{r.outage[d].rmse:>9.5f}" for d in durations)
         lines.append(row)
     lines.append("")
     lines.append("RMSE per missing pair (beams numbered from 1)")
     labels = [pair_label(p) for p in PAIRS]
-    lines.append(f"{'estimator':<15}" + "".join(f"{label:>9}" for label in labels))
+    lines.append(f"{'estimator':<23}" + "".join(f"{label:>9}" for label in labels))
     for name, r in reports.items():
-        lines.append(f"{name:<15}" + "".join(f"{r.pairs[k].rmse:>9.5f}" for k in labels))
+        lines.append(f"{name:<23}" + "".join(f"{r.pairs[k].rmse:>9.5f}" for k in labels))
     return "\n".join(lines)
 
 

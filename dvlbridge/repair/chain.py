@@ -33,7 +33,7 @@ from dvlbridge.repair.base import (
     StageRunner,
     StageTimeoutError,
 )
-from dvlbridge.repair.constrained import ConstrainedEstimator
+from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import paper_geometry
 from dvlbridge.repair.manifest import MANIFEST, beam_sigma, read_manifest, stage_entry
 from dvlbridge.repair.onnxstage import OnnxEstimator
@@ -43,8 +43,10 @@ log = structlog.get_logger(__name__)
 
 #: Stages that need an ONNX model, and the model-based ones.
 NETWORK_STAGES = ("missbeamnet", "libeamsnet", "constrainednet")
+#: Stages that project a network's estimate onto the measured beams' constraint line.
+PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet"}
 MODEL_BASED_STAGES = ("constrained", "average")
-STAGE_NAMES = NETWORK_STAGES + MODEL_BASED_STAGES
+STAGE_NAMES = (*NETWORK_STAGES, *PROJECTED_STAGES, *MODEL_BASED_STAGES)
 DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "average")
 DEFAULT_BUDGET_S = 0.010
 #: Time kept back for each later available stage when a stage is given its timeout.
@@ -242,13 +244,36 @@ def _load_stage(
         return ConstrainedEstimator(geometry, beam_sigma=_model_based_sigma(name, manifest, path))
     if manifest is None:
         raise ModelError(manifest_error)
+    if name in PROJECTED_STAGES:
+        sigma = beam_sigma(stage_entry(manifest, name))
+        inner = OnnxEstimator.load(PROJECTED_STAGES[name], directory, manifest)
+        return ProjectedEstimator(inner, geometry, beam_sigma=sigma, name=name)
     return OnnxEstimator.load(name, directory, manifest)
 
 
 def _model_path(name: str, directory: Path, manifest: dict[str, Any] | None) -> Path:
-    entry = (manifest or {}).get("stages", {}).get(name)
+    entry = (manifest or {}).get("stages", {}).get(PROJECTED_STAGES.get(name, name))
     file = entry.get("file") if isinstance(entry, dict) else None
     return directory / (file if isinstance(file, str) else MANIFEST)
+
+
+def _warn_geometry(
+    geometry: BeamGeometry, manifest: dict[str, Any] | None, networks: list[str], path: Path
+) -> None:
+    """The networks learnt one beam layout: say so once if the DVL has another."""
+    trained = (manifest or {}).get("geometry", {}).get("matrix")
+    if not networks or trained is None:
+        return
+    if np.shape(trained) != geometry.matrix.shape or not np.allclose(
+        trained, geometry.matrix, atol=1e-6
+    ):
+        log.warning(
+            "repair.geometry_mismatch",
+            stages=networks,
+            path=str(path / MANIFEST),
+            reason="the networks were trained on another beam layout; their estimates are "
+            "less accurate than their validation metrics say",
+        )
 
 
 def load_stages(
@@ -282,6 +307,8 @@ def load_stages(
     except ModelError as err:
         manifest, manifest_error = None, str(err)
     dvl = paper_geometry() if geometry is None else geometry
+    networks = [n for n in order if n in NETWORK_STAGES or n in PROJECTED_STAGES]
+    _warn_geometry(dvl, manifest, networks, directory)
     stages: list[Estimator | UnavailableStage] = []
     for name in order:
         try:

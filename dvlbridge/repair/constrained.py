@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import Array, NotEnoughHistoryError, RepairRequest
+from dvlbridge.repair.base import Array, Estimator, NotEnoughHistoryError, RepairRequest
 
 
 @dataclass(frozen=True)
@@ -42,12 +42,10 @@ def constraint_line(matrix: Array, missing: tuple[int, int]) -> ConstraintLine:
 
 
 @dataclass(frozen=True, eq=False)
-class ConstrainedEstimator:
-    """Measured beams as exact constraints, the free component from the last velocity."""
+class ConstraintLines:
+    """The constraint line of each missing pair for one geometry, computed once."""
 
     geometry: BeamGeometry
-    beam_sigma: float
-    name: str = "constrained"
     _lines: dict[tuple[int, int], ConstraintLine] = field(default_factory=dict, repr=False)
 
     def line(self, missing: tuple[int, int]) -> ConstraintLine:
@@ -55,14 +53,71 @@ class ConstrainedEstimator:
             self._lines[missing] = constraint_line(self.geometry.matrix, missing)
         return self._lines[missing]
 
-    def estimate(self, request: RepairRequest) -> Array:
-        if len(request.history) < 1:
-            raise NotEnoughHistoryError(self.name, 1, 0)
-        line = self.line(request.missing)
-        previous = self.geometry.least_squares(request.history[-1])
-        v_p = line.solve @ request.beams[list(request.measured)]
-        velocity = v_p + float(line.direction @ previous) * line.direction
+    def point(self, request: RepairRequest) -> Array:
+        """``v_p``: the point of the request's line nearest the origin."""
+        measured: Array = self.line(request.missing).solve @ request.beams[list(request.measured)]
+        return measured
+
+    def complete(self, request: RepairRequest, t: float) -> Array:
+        """The request's beams with the missing ones those of ``v_p + t n``."""
+        velocity = self.point(request) + t * self.line(request.missing).direction
         out = request.beams.copy()
         missing = list(request.missing)
         out[missing] = self.geometry.matrix[missing] @ velocity
         return out
+
+    def project(self, request: RepairRequest, estimate: Array) -> Array:
+        """Make estimated missing beams consistent with the measured ones.
+
+        Picks the velocity on the line whose missing beams are nearest (least
+        squares) to ``estimate``'s: the measured beams stay exact constraints.
+        """
+        missing = list(request.missing)
+        rows = self.geometry.matrix[missing]
+        slope = rows @ self.line(request.missing).direction
+        offset = estimate[missing] - rows @ self.point(request)
+        return self.complete(request, float(slope @ offset / (slope @ slope)))
+
+
+@dataclass(frozen=True, eq=False)
+class ConstrainedEstimator:
+    """Measured beams as exact constraints, the free component from the last velocity."""
+
+    geometry: BeamGeometry
+    beam_sigma: float
+    name: str = "constrained"
+    lines: ConstraintLines = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lines", ConstraintLines(self.geometry))
+
+    def estimate(self, request: RepairRequest) -> Array:
+        if len(request.history) < 1:
+            raise NotEnoughHistoryError(self.name, 1, 0)
+        previous = self.geometry.least_squares(request.history[-1])
+        return self.lines.complete(
+            request, float(self.lines.line(request.missing).direction @ previous)
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ProjectedEstimator:
+    """Another stage's estimate, projected so the two measured beams hold exactly.
+
+    A network's missing beams need not agree with the measured ones on one
+    velocity; least squares over all four then lets the estimates pull the
+    well-measured components. Keeping only the free component ``t`` the
+    estimate implies removes that error.
+    """
+
+    inner: Estimator
+    geometry: BeamGeometry
+    beam_sigma: float
+    name: str
+    lines: ConstraintLines = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lines", ConstraintLines(self.geometry))
+
+    def estimate(self, request: RepairRequest) -> Array:
+        return self.lines.project(request, self.inner.estimate(request))

@@ -19,7 +19,8 @@ from torch import Tensor
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.constrained import ConstrainedEstimator
+from dvlbridge.repair.chain import PROJECTED_STAGES
+from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import (
     PAIRS,
     VALIDATION_FRACTION,
@@ -284,8 +285,8 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         )
         file = f"{name}.onnx"
         export(result.net, config.out / file, config.history)
-        session = open_session(config.out / file)
-        sigma, metrics = validate(OnnxEstimator(name, 1.0, config.history, session))
+        network = OnnxEstimator(name, 1.0, config.history, open_session(config.out / file))
+        sigma, metrics = validate(network)
         stages[name] = {
             "file": file,
             "sha256": sha256_file(config.out / file),
@@ -299,6 +300,9 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "beam_sigma": sigma,
             "validation": metrics,
         }
+        for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
+            sigma, metrics = validate(ProjectedEstimator(network, geometry, 1.0, projected))
+            stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "history": config.history,

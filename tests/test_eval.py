@@ -1,0 +1,89 @@
+"""``dvlbridge eval``: the JSON shape, on a short recording."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dvlbridge.cli import main
+
+PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
+METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
+
+
+@pytest.fixture
+def recording_csv(tmp_path: Path) -> Path:
+    t = np.arange(80.0)
+    velocity = np.column_stack(
+        [2.0 + 0.1 * np.sin(t / 9.0), 0.3 * np.sin(t / 13.0), 0.02 * np.cos(t / 5.0)]
+    )
+    path = tmp_path / "DVL_trajectory99.csv"
+    lines = ["Time [s],DVL X [m/s],DVL Y [m/s],DVL Z [m/s]"]
+    lines += [f"{ti},{v[0]},{v[1]},{v[2]}" for ti, v in zip(t, velocity, strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["eval", "--json", "--velocity-csv", str(recording_csv)])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    names = set(out["estimators"])
+    assert names == {
+        "missbeamnet",
+        "libeamsnet",
+        "average",
+        "constrained",
+        "constrainednet",
+        "missbeamnet_projected",
+    }
+    for report in out["estimators"].values():
+        assert set(report) == {"mean", "pairs", "outage"}
+        assert set(report["mean"]) == METRICS
+        assert set(report["pairs"]) == PAIRS
+        assert all(set(m) == METRICS for m in report["pairs"].values())
+        assert set(report["outage"]) == {"1", "5", "10", "30"}
+        assert all(set(m) == {"rmse", "vector_rmse"} for m in report["outage"].values())
+        mean_rmse = np.mean([m["rmse"] for m in report["pairs"].values()])
+        assert report["mean"]["rmse"] == pytest.approx(mean_rmse)
+        assert 0.0 < report["mean"]["rmse"] <= report["mean"]["vector_rmse"] + 1e-12
+    # on a smooth recording the constrained estimator beats the plain average
+    est = out["estimators"]
+    assert est["constrained"]["mean"]["vector_rmse"] < est["average"]["mean"]["vector_rmse"]
+
+
+def test_text_table_and_selected_estimators(
+    recording_csv: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(
+        ["eval", "--estimators", "average,constrained", "--velocity-csv", str(recording_csv)]
+    )
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "average" in text and "constrained" in text and "missbeamnet" not in text
+
+
+def test_unknown_estimator_and_missing_file(tmp_path: Path) -> None:
+    assert main(["eval", "--estimators", "oracle"]) == 2
+    assert main(["eval", "--velocity-csv", str(tmp_path / "absent.csv")]) == 1
+
+
+def test_plot_writes_pngs(recording_csv: Path, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "plots"
+    code = main(
+        [
+            "eval",
+            "--estimators",
+            "average,constrained",
+            "--velocity-csv",
+            str(recording_csv),
+            "--plot",
+            str(out),
+        ]
+    )
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["errors.png", "speed_0.png"]

@@ -1,0 +1,260 @@
+"""The model-based estimators and the ONNX stage loader."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import MutableMapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import structlog
+
+from dvlbridge.errors import ModelError
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.average import AverageEstimator
+from dvlbridge.repair.base import NotEnoughHistoryError, RepairRequest
+from dvlbridge.repair.chain import InlineStageRunner, build_chain
+from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator, constraint_line
+from dvlbridge.repair.dataset import PAIRS, paper_geometry
+from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
+from dvlbridge.repair.onnxstage import OnnxEstimator
+from dvlbridge.resources import models_dir
+
+GEOMETRY = paper_geometry()
+
+
+def request(
+    history: np.ndarray[Any, Any], beams: np.ndarray[Any, Any], pair: tuple[int, int]
+) -> RepairRequest:
+    partial = beams.astype(float).copy()
+    partial[list(pair)] = np.nan
+    return RepairRequest(history=history, beams=partial, missing=pair)
+
+
+def test_average_is_the_mean_of_the_past_values() -> None:
+    history = np.array([[1.0, 2.0, 3.0, 4.0], [2.0, 3.0, 4.0, 5.0], [3.0, 7.0, 5.0, 9.0]])
+    out = AverageEstimator(beam_sigma=0.1).estimate(
+        request(history, np.array([9, 9, 8, 7]), (0, 1))
+    )
+    np.testing.assert_allclose(out, [2.0, 4.0, 8.0, 7.0])
+
+
+def test_average_needs_three_rows() -> None:
+    with pytest.raises(NotEnoughHistoryError):
+        AverageEstimator(beam_sigma=0.1).estimate(request(np.ones((2, 4)), np.ones(4), (1, 3)))
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_constraint_line_satisfies_the_measured_beams(pair: tuple[int, int]) -> None:
+    line = constraint_line(GEOMETRY.matrix, pair)
+    measured = [i for i in range(4) if i not in pair]
+    rows = GEOMETRY.matrix[measured]
+    np.testing.assert_allclose(rows @ line.direction, 0.0, atol=1e-12)
+    y = np.array([0.3, -0.2])
+    v_p = line.solve @ y
+    for t in (-1.0, 0.0, 2.5):
+        np.testing.assert_allclose(rows @ (v_p + t * line.direction), y, atol=1e-12)
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_constrained_is_exact_at_constant_velocity(pair: tuple[int, int]) -> None:
+    v = np.array([2.0, -0.3, 0.1])
+    beams = GEOMETRY.beams(v)
+    history = np.tile(beams, (3, 1))
+    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(request(history, beams, pair))
+    np.testing.assert_allclose(out, beams, atol=1e-12)
+
+
+def test_constrained_keeps_measured_beams_and_uses_only_the_free_direction() -> None:
+    pair = (0, 2)
+    previous = np.array([2.0, 0.0, 0.0])
+    current = np.array([2.1, 0.2, -0.05])  # the vehicle accelerated
+    history = np.tile(GEOMETRY.beams(previous), (1, 1))  # one row is enough
+    beams = GEOMETRY.beams(current)
+    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(request(history, beams, pair))
+    assert out[1] == beams[1] and out[3] == beams[3]
+    v_hat = GEOMETRY.least_squares(out)
+    n = constraint_line(GEOMETRY.matrix, pair).direction
+    # the repaired velocity differs from the truth only along n, and matches the last velocity there
+    residual = v_hat - current
+    np.testing.assert_allclose(residual - (residual @ n) * n, 0.0, atol=1e-12)
+    assert v_hat @ n == pytest.approx(previous @ n)
+    # the four beams agree exactly with the repaired velocity
+    np.testing.assert_allclose(GEOMETRY.beams(v_hat), out, atol=1e-12)
+
+
+@dataclass(frozen=True)
+class Fixed:
+    """A stage that always proposes the same four beams."""
+
+    beams: np.ndarray[Any, Any]
+    name: str = "fixed"
+    beam_sigma: float = 0.1
+
+    def estimate(self, request: RepairRequest) -> np.ndarray[Any, Any]:
+        return self.beams.copy()
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_projection_keeps_a_consistent_estimate(pair: tuple[int, int]) -> None:
+    beams = GEOMETRY.beams(np.array([1.5, 0.4, -0.1]))
+    stage = ProjectedEstimator(Fixed(beams), GEOMETRY, beam_sigma=0.1, name="p")
+    out = stage.estimate(request(np.empty((0, 4)), beams, pair))
+    np.testing.assert_allclose(out, beams, atol=1e-12)
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_projection_moves_only_along_the_free_direction(pair: tuple[int, int]) -> None:
+    truth = np.array([1.5, 0.4, -0.1])
+    beams = GEOMETRY.beams(truth)
+    proposal = beams + np.array([0.03, -0.02, 0.05, 0.01])  # inconsistent with the measured
+    stage = ProjectedEstimator(Fixed(proposal), GEOMETRY, beam_sigma=0.1, name="p")
+    out = stage.estimate(request(np.empty((0, 4)), beams, pair))
+    measured = [i for i in range(4) if i not in pair]
+    np.testing.assert_array_equal(out[measured], beams[measured])
+    v_hat = GEOMETRY.least_squares(out)
+    np.testing.assert_allclose(GEOMETRY.beams(v_hat), out, atol=1e-12)  # on the line
+    n = constraint_line(GEOMETRY.matrix, pair).direction
+    residual = v_hat - truth
+    np.testing.assert_allclose(residual - (residual @ n) * n, 0.0, atol=1e-12)
+    # the chosen point is the least-squares fit of the proposed missing beams along the line
+    rows = GEOMETRY.matrix[list(pair)]
+
+    def cost(t: float) -> float:
+        return float(np.sum((rows @ (v_hat + t * n) - proposal[list(pair)]) ** 2))
+
+    assert cost(0.0) <= min(cost(-1e-4), cost(1e-4))
+
+
+def test_constrained_needs_one_row() -> None:
+    with pytest.raises(NotEnoughHistoryError):
+        ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
+            request(np.empty((0, 4)), np.ones(4), (0, 1))
+        )
+
+
+def test_shipped_models_match_their_manifest_and_answer() -> None:
+    manifest = read_manifest(models_dir())
+    v = np.array([2.0, 0.1, 0.0])
+    beams = GEOMETRY.beams(v)
+    chain = build_chain(["missbeamnet_projected"], 0.01, InlineStageRunner())
+    assert chain.unavailable == ()
+    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
+        stage = OnnxEstimator.load(name, models_dir(), manifest)
+        assert stage.beam_sigma == manifest["stages"][name]["beam_sigma"]
+        out = stage.estimate(request(np.tile(beams, (3, 1)), beams, (1, 2)))
+        assert out[0] == beams[0] and out[3] == beams[3]
+        assert np.all(np.isfinite(out))
+        assert np.max(np.abs(out - beams)) < 0.05  # a steady vehicle is easy
+
+
+def _copy_models(tmp_path: Path, name: str = "libeamsnet") -> dict[str, Any]:
+    manifest = read_manifest(models_dir())
+    entry = manifest["stages"][name]
+    (tmp_path / entry["file"]).write_bytes((models_dir() / entry["file"]).read_bytes())
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    return manifest
+
+
+def _disabled(tmp_path: Path, name: str) -> list[MutableMapping[str, Any]]:
+    with structlog.testing.capture_logs() as logs:
+        chain = build_chain([name, "average"], 0.01, InlineStageRunner(), tmp_path)
+    assert chain.unavailable == (name,)
+    disabled = [e for e in logs if e["event"] == "repair.stage_disabled"]
+    assert len(disabled) == 1
+    assert disabled[0]["stage"] == name
+    return disabled
+
+
+def test_missing_model_disables_the_stage(tmp_path: Path) -> None:
+    manifest = _copy_models(tmp_path)
+    (tmp_path / manifest["stages"]["libeamsnet"]["file"]).unlink()
+    (event,) = _disabled(tmp_path, "libeamsnet")
+    assert event["path"].endswith("libeamsnet.onnx")
+    assert "No such file" in event["reason"]
+
+
+def test_missing_manifest_disables_networks_but_not_average(tmp_path: Path) -> None:
+    with structlog.testing.capture_logs() as logs:
+        chain = build_chain(["missbeamnet", "average"], 0.01, InlineStageRunner(), tmp_path)
+    assert chain.unavailable == ("missbeamnet",)
+    events = [e["event"] for e in logs]
+    assert events.count("repair.stage_disabled") == 1
+    assert events.count("repair.sigma_default") == 1
+
+
+def test_sha256_mismatch_disables_the_stage(tmp_path: Path) -> None:
+    manifest = _copy_models(tmp_path)
+    path = tmp_path / manifest["stages"]["libeamsnet"]["file"]
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    (event,) = _disabled(tmp_path, "libeamsnet")
+    assert "sha256" in event["reason"]
+
+
+def test_corrupt_model_with_matching_sha_disables_the_stage(tmp_path: Path) -> None:
+    manifest = _copy_models(tmp_path)
+    path = tmp_path / manifest["stages"]["libeamsnet"]["file"]
+    path.write_bytes(b"\x08\x07not an onnx graph at all" * 10)
+    manifest["stages"]["libeamsnet"]["sha256"] = sha256_file(path)
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    (event,) = _disabled(tmp_path, "libeamsnet")
+    assert "onnxruntime cannot load" in event["reason"]
+
+
+def test_mis_shaped_model_disables_the_stage(tmp_path: Path) -> None:
+    onnx = pytest.importorskip("onnx")
+    helper, tensor = onnx.helper, onnx.TensorProto
+
+    manifest = _copy_models(tmp_path)
+    inputs = [
+        helper.make_tensor_value_info("history", tensor.FLOAT, ["batch", 3, 3]),
+        helper.make_tensor_value_info("current", tensor.FLOAT, ["batch", 4]),
+        helper.make_tensor_value_info("pair", tensor.FLOAT, ["batch", 6]),
+    ]
+    output = helper.make_tensor_value_info("missing", tensor.FLOAT, ["batch", 3])
+    graph = helper.make_graph(
+        [helper.make_node("ReduceSum", ["history"], ["missing"], axes=[1], keepdims=0)],
+        "wrong",
+        inputs,
+        [output],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 11)])
+    path = tmp_path / manifest["stages"]["libeamsnet"]["file"]
+    onnx.save(model, str(path))
+    manifest["stages"]["libeamsnet"]["sha256"] = sha256_file(path)
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    (event,) = _disabled(tmp_path, "libeamsnet")
+    assert "shape" in event["reason"]
+
+
+def test_manifest_errors_are_model_errors(tmp_path: Path) -> None:
+    (tmp_path / MANIFEST).write_text("{not json")
+    with pytest.raises(ModelError):
+        read_manifest(tmp_path)
+    (tmp_path / MANIFEST).write_text(json.dumps({"format": 99, "stages": {}}))
+    with pytest.raises(ModelError, match="format"):
+        read_manifest(tmp_path)
+
+
+def test_networks_on_another_beam_layout_are_flagged_once() -> None:
+    janus = BeamGeometry.create("janus", 30.0)
+    with structlog.testing.capture_logs() as logs:
+        chain = build_chain(
+            ["missbeamnet", "libeamsnet", "constrained"],
+            0.01,
+            InlineStageRunner(),
+            geometry=janus,
+        )
+    assert chain.unavailable == ()
+    mismatch = [e for e in logs if e["event"] == "repair.geometry_mismatch"]
+    assert len(mismatch) == 1
+    assert mismatch[0]["stages"] == ["missbeamnet", "libeamsnet"]
+    assert "trained on another beam layout" in mismatch[0]["reason"]
+    with structlog.testing.capture_logs() as logs:
+        build_chain(["libeamsnet"], 0.01, InlineStageRunner(), geometry=GEOMETRY)
+    assert not [e for e in logs if e["event"] == "repair.geometry_mismatch"]
