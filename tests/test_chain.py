@@ -13,7 +13,7 @@ import pytest
 from dvlbridge.daemon import ThreadedStageRunner
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.average import AverageEstimator
-from dvlbridge.repair.base import Array, Estimator, RepairRequest
+from dvlbridge.repair.base import Array, Estimator, RepairRequest, StageTimeoutError
 from dvlbridge.repair.chain import (
     STAGE_NAMES,
     InlineStageRunner,
@@ -210,3 +210,23 @@ def test_unknown_and_repeated_stage_names_are_config_errors() -> None:
     text = "\n".join(err.value.problems)
     assert "'magic'" in text and "'wizard'" in text and "listed twice" in text
     assert set(STAGE_NAMES) >= {"missbeamnet", "libeamsnet", "average", "constrained"}
+
+
+def test_model_based_fallback_answers_inline_after_an_overrun() -> None:
+    """A runner that overruns its timeout (a late thread wake-up) still leaves the average."""
+    clock = SteppedClock()
+    calls: list[str] = []
+
+    def late_runner(stage: Any, request: RepairRequest, timeout_s: float) -> Array:
+        calls.append(stage.name)
+        clock.now += 0.02  # returns long after the whole budget
+        raise StageTimeoutError(stage.name)
+
+    chain = RepairChain(
+        [FakeStage("slow"), AverageEstimator(beam_sigma=0.07)], BUDGET, late_runner, clock=clock
+    )
+    result = chain.repair(make_request())
+    assert isinstance(result, RepairResult)
+    assert outcomes(result) == [("slow", "timeout"), ("average", "ok")]
+    assert calls == ["slow"]  # the average never went through the runner
+    assert result.latency_s == pytest.approx(0.02)  # late, and the result says so

@@ -7,6 +7,12 @@ runner), returns non-finite values, or returns a beam faster than
 small reserve for every available stage after it, so a hung first stage
 still leaves the next ones time to answer. Measured beams are always taken
 from the request, never from a stage.
+
+The model-based stages (``constrained``, ``average``) are a few numpy
+operations on (3, 4) arrays: they cannot hang, so they run inline, bypassing
+the runner, even when a slower stage before them overran the budget. A
+thread hand-off on a loaded machine can take longer than the reserve; the
+fallback must not depend on the scheduler.
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ NETWORK_STAGES = ("missbeamnet", "libeamsnet", "constrainednet")
 #: Stages that project a network's estimate onto the measured beams' constraint line.
 PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet"}
 MODEL_BASED_STAGES = ("constrained", "average")
+#: Estimators that run inline (bounded, microseconds): see the module docstring.
+_INLINE_TYPES = (AverageEstimator, ConstrainedEstimator)
 STAGE_NAMES = (*NETWORK_STAGES, *PROJECTED_STAGES, *MODEL_BASED_STAGES)
 DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "average")
 DEFAULT_BUDGET_S = 0.010
@@ -152,7 +160,11 @@ class RepairChain:
 
     def _run(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> tuple[str, Array]:
         try:
-            out = np.asarray(self._runner(stage, request, timeout_s), dtype=np.float64)
+            if isinstance(stage, _INLINE_TYPES):
+                raw = stage.estimate(request)
+            else:
+                raw = self._runner(stage, request, timeout_s)
+            out = np.asarray(raw, dtype=np.float64)
         except NotEnoughHistoryError:
             return "no_history", request.beams
         except StageTimeoutError:
@@ -194,7 +206,7 @@ class RepairChain:
             else:
                 began = self._clock()
                 timeout = self._budget_s - (began - start) - self._reserve_s * later
-                if timeout <= 0:
+                if timeout <= 0 and not isinstance(stage, _INLINE_TYPES):
                     outcome, latency = "timeout", 0.0
                 else:
                     outcome, beams = self._run(stage, request, timeout)
