@@ -32,16 +32,16 @@ def test_account_counts_from_the_first_traced_ensemble() -> None:
 
 
 def test_account_separates_start_up_repairs_without_history() -> None:
-    sim = SimReport(sent=12)
-    # 2 and 3 fail before anything was sent (start-up), 11 fails long after.
+    sim = SimReport(sent=14)
+    # 2, 3 and 6 fail before three velocities were sent (start-up), 12 long after.
     log = BridgeLog(
-        sent=[4, 5, 6, 7, 8, 9, 10, 12],
-        none={2: "repair_failed", 3: "repair_failed", 11: "repair_failed"},
-        no_history={2, 3, 11},
+        sent=[4, 5, 7, 8, 9, 10, 11, 13, 14],
+        none={2: "repair_failed", 3: "repair_failed", 6: "repair_failed", 12: "repair_failed"},
+        no_history={2, 3, 6, 12},
     )
     valid, missing, reasons = account(sim, log)
-    assert (valid, missing) == (11, [])
-    assert reasons == Counter({soak.START_UP: 2, "repair_failed": 1})
+    assert (valid, missing) == (13, [])
+    assert reasons == Counter({soak.START_UP: 3, "repair_failed": 1})
 
 
 def test_account_without_any_trace() -> None:

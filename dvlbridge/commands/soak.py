@@ -25,6 +25,7 @@ Helpers here (:class:`SimProcess`, :class:`BridgeProcess`,
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import json
 import os
@@ -459,21 +460,21 @@ def account(sim: SimReport, bridge: BridgeLog) -> tuple[int, list[int], Counter[
 
     The bridge saw the stream from the first ensemble it traced on; before
     that it was not connected (its port flushes on open). A repair that
-    failed for want of history before the bridge had sent HISTORY velocities
-    is counted as :data:`START_UP`.
+    failed for want of history while the bridge had sent fewer than HISTORY
+    velocities (it cannot have the history yet) is counted as :data:`START_UP`.
     """
     traced = set(bridge.sent) | set(bridge.none)
     if not traced:
         return 0, [], Counter()
     first = min(traced)
     sent = set(bridge.sent)
-    start_up_until = min(sent, default=first) + HISTORY
+    ordered = sorted(sent)
     expected = [n for n in range(first, sim.sent + 1) if n not in sim.lost]
     missing = [n for n in expected if n not in traced]
     reasons: Counter[str] = Counter()
     for n in expected:
         if n in bridge.none and n not in sent:
-            start_up = n in bridge.no_history and n < start_up_until
+            start_up = n in bridge.no_history and bisect.bisect_left(ordered, n) < HISTORY
             reasons[START_UP if start_up else bridge.none[n]] += 1
     return len(expected), missing, reasons
 
