@@ -82,7 +82,10 @@ P = ParamSpec("P")
 T = TypeVar("T")
 
 #: Ensembles waiting for the processor; a newer one pushes the oldest out.
-QUEUE_SIZE = 2
+QUEUE_SIZE = 8
+#: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
+#: refuses samples older than 500 ms, and navigation is better without a stale one.
+MAX_AGE_US = 300_000
 #: Outcomes of a chain attempt that mean the stage ran out of time.
 BUDGET_OUTCOMES = frozenset({"timeout", "busy"})
 #: Beam angle the constrained stage assumes when the configuration leaves it to the instrument.
@@ -438,9 +441,8 @@ class Bridge:
                     )
                     continue
                 if self._queue.full():
-                    self._queue.get_nowait()
-                    self.stats.queue_dropped += 1
-                    log.debug("ensemble.dropped_stale")
+                    oldest, _ = self._queue.get_nowait()
+                    self._drop_stale(oldest, "queue_full")
                 self._queue.put_nowait((event, arrival_us))
 
     # -- processing --------------------------------------------------------
@@ -448,6 +450,9 @@ class Bridge:
     async def _process_loop(self) -> None:
         while True:
             ensemble, arrival_us = await self._queue.get()
+            if time.time_ns() // 1000 - arrival_us > MAX_AGE_US:
+                self._drop_stale(ensemble, "too_old")
+                continue
             self.stats.ensembles += 1
             try:
                 await self._process(ensemble, arrival_us)
@@ -456,6 +461,10 @@ class Bridge:
             except Exception:  # one bad ensemble must not stop the bridge
                 self.stats.internal_errors += 1
                 log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
+
+    def _drop_stale(self, ensemble: Ensemble, why: str) -> None:
+        self.stats.queue_dropped += 1
+        log.debug("ensemble.dropped_stale", ensemble=ensemble.variable.ensemble_number, why=why)
 
     async def _process(self, ensemble: Ensemble, arrival_us: int) -> None:
         step = self.solver.begin(ensemble)

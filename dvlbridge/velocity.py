@@ -213,7 +213,10 @@ class VelocitySolver:
         )
 
     def repair_failed(self) -> NoVelocity:
-        return self._fail(NoVelocity.REPAIR_FAILED)
+        """No stage answered in time. The history is kept: it is still the last
+        complete beams, and the clock-gap check forgets it once it is too old, so
+        one late frame does not cost the rest of the dropout."""
+        return NoVelocity.REPAIR_FAILED
 
     def _fail(self, reason: NoVelocity) -> NoVelocity:
         self._history.clear()

@@ -117,11 +117,11 @@ def test_fewer_than_two_beams_no_velocity_and_history_emptied() -> None:
     assert solver.begin(ensemble(3, np.full(4, np.nan))) is NoVelocity.TOO_FEW_BEAMS
 
 
-def test_repair_failure_empties_history() -> None:
+def test_repair_failure_keeps_history() -> None:
     solver = VelocitySolver(DvlConfig())
     solver.begin(ensemble(1, beams_of(V)))
     assert solver.repair_failed() is NoVelocity.REPAIR_FAILED
-    assert solver.history.shape == (0, 4)
+    assert solver.history.shape == (1, 4)
 
 
 def test_clock_gap_empties_history() -> None:
