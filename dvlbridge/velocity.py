@@ -9,9 +9,10 @@ Per ensemble, by the number of valid beams:
 * fewer: no velocity at all. Nothing is ever held or zeroed.
 
 The history the repair stages see holds the last :data:`HISTORY` complete
-beam vectors of consecutive ensembles (measured, 3-beam completed or
-repaired); an ensemble without a velocity, or a gap in the DVL's clock
-longer than the configured ``max_history_gap_s``, empties it.
+beam vectors (measured, 3-beam completed or repaired). An ensemble that
+cannot give a velocity (fewer than 2 beams, no bottom track), or a gap in
+the DVL's clock longer than the configured ``max_history_gap_s``, empties
+it; a repair that came too late does not (see :meth:`VelocitySolver.repair_failed`).
 
 Frames: the beam matrix resolves velocity in the DVL frame of the
 configured layout; the mounting rotation takes it to the body frame
