@@ -88,7 +88,8 @@ QUEUE_SIZE = 8
 MAX_AGE_US = 300_000
 #: Outcomes of a chain attempt that mean the stage ran out of time.
 BUDGET_OUTCOMES = frozenset({"timeout", "busy"})
-#: Beam angle the constrained stage assumes when the configuration leaves it to the instrument.
+#: Beam angle of the chain's default geometry when the configuration leaves it to the
+#: instrument (requests carry the real one).
 DEFAULT_BEAM_ANGLE_DEG = 20.0
 
 
@@ -245,10 +246,12 @@ class Sources:
 
 
 def make_chain(config: Config, runner: StageRunner) -> RepairChain:
-    """The configured repair chain; the constrained stage gets the configured beam geometry.
+    """The configured repair chain.
 
-    With ``beam_angle_deg = "auto"`` that stage assumes 20 degrees (the
-    Snapir DVL's), since the fixed leader is only known once data arrives.
+    The geometry given here is only the model-based stages' default: every
+    request carries the geometry of its own ensemble (with ``beam_angle_deg =
+    "auto"``, from the fixed leader), and those stages solve with that. It also
+    decides whether ``repair.geometry_mismatch`` is logged for the networks.
     """
     dvl = config.dvl
     geometry = BeamGeometry.create(

@@ -184,7 +184,7 @@ class VelocitySolver:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
             a, b = (int(i) for i in np.flatnonzero(~valid))
-            request = RepairRequest(history=self.history, beams=beams, missing=(a, b))
+            request = RepairRequest(self.history, beams, (a, b), geometry)
             return PendingRepair(request, ensemble, geometry)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
         return self._solved(

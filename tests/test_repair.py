@@ -258,3 +258,24 @@ def test_networks_on_another_beam_layout_are_flagged_once() -> None:
     with structlog.testing.capture_logs() as logs:
         build_chain(["libeamsnet"], 0.01, InlineStageRunner(), geometry=GEOMETRY)
     assert not [e for e in logs if e["event"] == "repair.geometry_mismatch"]
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_constrained_solves_with_the_geometry_of_the_request(pair: tuple[int, int]) -> None:
+    """Configured for the 20 deg paper layout, fed a 30 deg Janus head's beams: still exact."""
+    janus = BeamGeometry.create("janus", 30.0)
+    v = np.array([1.5, -0.4, 0.05])
+    beams = janus.beams(v)
+    partial = beams.copy()
+    partial[list(pair)] = np.nan
+    req = RepairRequest(np.tile(beams, (3, 1)), partial, pair, janus)
+    for stage in (
+        ConstrainedEstimator(GEOMETRY, beam_sigma=0.01),
+        ProjectedEstimator(AverageEstimator(beam_sigma=0.01), GEOMETRY, 0.01, "projected"),
+    ):
+        np.testing.assert_allclose(stage.estimate(req), beams, atol=1e-12)
+    # without it the configured geometry is used, and its answer is wrong
+    wrong = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
+        RepairRequest(np.tile(beams, (3, 1)), partial, pair)
+    )
+    assert not np.allclose(wrong, beams, atol=1e-3)

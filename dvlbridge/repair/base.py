@@ -13,6 +13,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from dvlbridge.geometry import BeamGeometry
+
 Array = npt.NDArray[np.float64]
 
 #: Past beam vectors an estimator sees (the paper's N).
@@ -26,12 +28,14 @@ class RepairRequest:
     ``history`` is (n, 4), oldest first, 0 <= n: measured or previously
     repaired values (fewer than N right after start; a stage that needs more
     raises :class:`NotEnoughHistoryError`). ``beams`` is (4,) with NaN at
-    the two ``missing`` indices.
+    the two ``missing`` indices. ``geometry`` is the DVL's, when the caller
+    knows it (from the fixed leader): the model-based stages solve with it.
     """
 
     history: Array
     beams: Array
     missing: tuple[int, int]
+    geometry: BeamGeometry | None = None
 
     def __post_init__(self) -> None:
         if self.history.ndim != 2 or self.history.shape[1] != 4:

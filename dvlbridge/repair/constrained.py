@@ -80,24 +80,40 @@ class ConstraintLines:
 
 
 @dataclass(frozen=True, eq=False)
+class _GeometryLines:
+    """Constraint lines of the request's geometry (the DVL's, from its fixed leader), else
+    of the configured one: a head whose beam angle is only known from its data still gets
+    exact constraints."""
+
+    default: BeamGeometry
+    _by_matrix: dict[bytes, ConstraintLines] = field(default_factory=dict, repr=False)
+
+    def __call__(self, request: RepairRequest) -> ConstraintLines:
+        geometry = request.geometry or self.default
+        key = geometry.matrix.tobytes()
+        if key not in self._by_matrix:
+            self._by_matrix[key] = ConstraintLines(geometry)
+        return self._by_matrix[key]
+
+
+@dataclass(frozen=True, eq=False)
 class ConstrainedEstimator:
     """Measured beams as exact constraints, the free component from the last velocity."""
 
     geometry: BeamGeometry
     beam_sigma: float
     name: str = "constrained"
-    lines: ConstraintLines = field(init=False, repr=False)
+    lines: _GeometryLines = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "lines", ConstraintLines(self.geometry))
+        object.__setattr__(self, "lines", _GeometryLines(self.geometry))
 
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < 1:
             raise NotEnoughHistoryError(self.name, 1, 0)
-        previous = self.geometry.least_squares(request.history[-1])
-        return self.lines.complete(
-            request, float(self.lines.line(request.missing).direction @ previous)
-        )
+        lines = self.lines(request)
+        previous = lines.geometry.least_squares(request.history[-1])
+        return lines.complete(request, float(lines.line(request.missing).direction @ previous))
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,10 +130,10 @@ class ProjectedEstimator:
     geometry: BeamGeometry
     beam_sigma: float
     name: str
-    lines: ConstraintLines = field(init=False, repr=False)
+    lines: _GeometryLines = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "lines", ConstraintLines(self.geometry))
+        object.__setattr__(self, "lines", _GeometryLines(self.geometry))
 
     def estimate(self, request: RepairRequest) -> Array:
-        return self.lines.project(request, self.inner.estimate(request))
+        return self.lines(request).project(request, self.inner.estimate(request))
