@@ -68,7 +68,7 @@ from dvlbridge.repair.chain import DEFAULT_ORDER, RepairResult
 from dvlbridge.repair.constrained import ConstrainedEstimator
 from dvlbridge.repair.dataset import PAIRS, paper_geometry
 from dvlbridge.repair.manifest import beam_sigma, read_manifest, stage_entry
-from dvlbridge.repair.onnxstage import OnnxEstimator
+from dvlbridge.repair.onnxstage import OnnxEstimator, network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
 from dvlbridge.snapir import load_trajectory
@@ -298,19 +298,10 @@ class TorchStage:
 
     def estimate(self, request: RepairRequest) -> Array:
         torch = self._torch
-        missing = list(request.missing)
-        current = request.beams.astype(np.float32)
-        current[missing] = 0.0
-        pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
-        pair[0, PAIRS.index(request.missing)] = 1.0
-        history = request.history[None, -self.history :].astype(np.float32)
+        feeds = network_inputs(request, self.history)
         with torch.inference_mode():
-            result = self.net(
-                torch.from_numpy(history), torch.from_numpy(current[None]), torch.from_numpy(pair)
-            )
-        out = request.beams.copy()
-        out[missing] = result.numpy().astype(np.float64).reshape(-1)[:2]
-        return out
+            result = self.net(*(torch.from_numpy(feeds[k]) for k in ("history", "current", "pair")))
+        return with_missing(request, result.numpy())
 
 
 #: PyTorch LSTM gates (input, forget, cell, output) as rows of ONNX's (input, output, forget, cell).

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import onnxruntime as ort
 
 from dvlbridge.errors import ModelError
@@ -97,17 +98,26 @@ class OnnxEstimator:
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < self.history:
             raise NotEnoughHistoryError(self.name, self.history, len(request.history))
-        missing = list(request.missing)
-        current = request.beams.astype(np.float32)
-        current[missing] = 0.0
-        pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
-        pair[0, PAIRS.index(request.missing)] = 1.0
-        feeds = {
-            "history": request.history[None, -self.history :].astype(np.float32),
-            "current": current[None],
-            "pair": pair,
-        }
-        (result,) = self.session.run([OUTPUT], feeds)
-        out = request.beams.copy()
-        out[missing] = np.asarray(result, dtype=np.float64).reshape(-1)[:2]
-        return out
+        (result,) = self.session.run([OUTPUT], network_inputs(request, self.history))
+        return with_missing(request, result)
+
+
+def network_inputs(request: RepairRequest, history: int) -> dict[str, npt.NDArray[np.float32]]:
+    """The networks' inputs: the last ``history`` rows, the measured beams (0 where missing)
+    and the one-hot of the missing pair, each with a batch axis of 1."""
+    current = request.beams.astype(np.float32)
+    current[list(request.missing)] = 0.0
+    pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
+    pair[0, PAIRS.index(request.missing)] = 1.0
+    return {
+        "history": request.history[None, -history:].astype(np.float32),
+        "current": current[None],
+        "pair": pair,
+    }
+
+
+def with_missing(request: RepairRequest, result: object) -> Array:
+    """The request's beams with the missing ones taken from a network's (1, 2) output."""
+    out = request.beams.copy()
+    out[list(request.missing)] = np.asarray(result, dtype=np.float64).reshape(-1)[:2]
+    return out
