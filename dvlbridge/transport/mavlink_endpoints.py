@@ -66,21 +66,33 @@ def open_endpoint(url: str) -> Endpoint:
     return SerialEndpoint(where, number)
 
 
-class _SocketEndpoint:
-    """Shared state of the socket endpoints."""
+class _CountingEndpoint:
+    """The counters every endpoint keeps, and the one way to drop a message."""
 
-    def __init__(self, host: str, port: int) -> None:
-        self.host, self.port = host, port
-        self._sock: socket.socket | None = None
+    def __init__(self) -> None:
         self._stats = EndpointStats()
-
-    @property
-    def name(self) -> str:
-        return f"{type(self).__name__.lower()}:{self.host}:{self.port}"
 
     @property
     def stats(self) -> EndpointStats:
         return self._stats
+
+    def _drop(self, error: bool = False) -> bool:
+        self._stats.dropped += 1
+        self._stats.errors += int(error)
+        return False
+
+
+class _SocketEndpoint(_CountingEndpoint):
+    """Shared state of the socket endpoints."""
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__()
+        self.host, self.port = host, port
+        self._sock: socket.socket | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{type(self).__name__.lower()}:{self.host}:{self.port}"
 
     def fileno(self) -> int | None:
         return None if self._sock is None else self._sock.fileno()
@@ -89,11 +101,6 @@ class _SocketEndpoint:
         sock, self._sock = self._sock, None
         if sock is not None:
             sock.close()
-
-    def _drop(self, error: bool = False) -> bool:
-        self._stats.dropped += 1
-        self._stats.errors += int(error)
-        return False
 
 
 class UdpOut(_SocketEndpoint):
@@ -262,21 +269,17 @@ class TcpClient(_SocketEndpoint):
         return data
 
 
-class SerialEndpoint:
+class SerialEndpoint(_CountingEndpoint):
     """MAVLink over a serial device; writes never wait (what does not fit is dropped)."""
 
     def __init__(self, device: str, baud: int) -> None:
+        super().__init__()
         self.device, self.baud = device, baud
         self._port: serial.Serial | None = None
-        self._stats = EndpointStats()
 
     @property
     def name(self) -> str:
         return f"serial:{self.device}"
-
-    @property
-    def stats(self) -> EndpointStats:
-        return self._stats
 
     def fileno(self) -> int | None:
         return None if self._port is None else int(self._port.fileno())
@@ -299,18 +302,14 @@ class SerialEndpoint:
 
     def send(self, data: bytes) -> bool:
         if self._port is None:
-            self._stats.dropped += 1
-            return False
+            return self._drop()
         try:
             self._port.write(data)
         except serial.SerialTimeoutException:
-            self._stats.dropped += 1
-            return False
+            return self._drop()
         except (serial.SerialException, OSError):
-            self._stats.errors += 1
-            self._stats.dropped += 1
             self._fail()
-            return False
+            return self._drop(error=True)
         self._stats.sent += 1
         return True
 
