@@ -36,7 +36,6 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime, timedelta
 from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -44,19 +43,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dvlbridge.frames import (
-    BottomTrack,
     Ensemble,
-    FixedLeader,
-    RawBlock,
-    VariableLeader,
-    VelocityProfile,
 )
 from dvlbridge.pd0 import (
     CHECKSUM_BYTES,
-    ID_BOTTOM_TRACK,
-    ID_FIXED_LEADER,
-    ID_VARIABLE_LEADER,
-    ID_VELOCITY,
     DecodeError,
     Pd0Decoder,
     checksum,
@@ -78,7 +68,6 @@ REAL_RECORDING = ("pd0", "vmdas02_os.ENR")
 #: decoder's default length cap; the round trip uses the PD0 field's limit.
 ROUND_TRIP_MAX_LENGTH = 0xFFFF
 SIMULATOR_SEED = 5
-_KNOWN_IDS = (ID_FIXED_LEADER, ID_VARIABLE_LEADER, ID_VELOCITY, ID_BOTTOM_TRACK)
 
 
 @dataclass(frozen=True)
@@ -281,72 +270,19 @@ def cases() -> SearchStrategy[FuzzCase]:
     """The hypothesis strategy of fuzz inputs (hypothesis is imported here: a test extra)."""
     from hypothesis import strategies as st  # noqa: PLC0415 (a test extra)
 
+    from dvlbridge.frame_strategies import ensembles  # noqa: PLC0415 (needs hypothesis)
+
     mutation = st.tuples(
         st.sampled_from(sorted(MUTATIONS)),
         st.integers(0, 1 << 16),
         st.integers(0, 1 << 16),
         st.binary(min_size=1, max_size=8),
     )
-    u8, u16, i16 = st.integers(0, 255), st.integers(0, 0xFFFF), st.integers(-32768, 32767)
-
-    def four(values: SearchStrategy[int]) -> SearchStrategy[tuple[int, ...]]:
-        return st.tuples(values, values, values, values)
 
     @st.composite
     def encoded_ensemble(draw: DrawFn) -> bytes:
         """What the frame simulator sends: any valid ensemble, through the one encoder."""
-        n_beams, n_cells = draw(st.integers(1, 6)), draw(st.integers(0, 8))
-        fixed = FixedLeader(
-            system_config=draw(u16),
-            n_beams=n_beams,
-            n_cells=n_cells,
-            coord_transform=draw(u8),
-            heading_alignment_cdeg=draw(i16),
-            serial_number=draw(st.integers(0, 0xFFFFFFFF)),
-            beam_angle_byte=draw(u8),
-        )
-        stamp = datetime(2000, 1, 1, tzinfo=UTC) + timedelta(
-            milliseconds=10 * draw(st.integers(0, 3_000_000_000))
-        )
-        variable = VariableLeader(
-            ensemble_number=draw(st.integers(0, 0xFFFFFF)),
-            time=stamp,
-            heading_cdeg=draw(st.integers(0, 35999)),
-            pitch_cdeg=draw(i16),
-            roll_cdeg=draw(i16),
-            temperature_cdeg_c=draw(i16),
-        )
-        bottom = draw(
-            st.none()
-            | st.builds(
-                BottomTrack,
-                velocity_mm_s=four(i16),
-                range_cm=four(st.integers(0, 0xFFFFFF)),
-                correlation=four(u8),
-                eval_amplitude=four(u8),
-                percent_good=four(st.integers(0, 100)),
-                pings_per_ensemble=u16,
-            )
-        )
-        cells = st.lists(i16, min_size=n_beams, max_size=n_beams)
-        profile = draw(st.none() | st.lists(cells, min_size=n_cells, max_size=n_cells))
-        velocity = None
-        if profile is not None:
-            # from_mm_s needs a 2-D array, which an empty list is not
-            velocity = (
-                VelocityProfile.from_mm_s(profile) if profile else VelocityProfile(b"", n_beams)
-            )
-        others = draw(
-            st.lists(
-                st.builds(
-                    RawBlock,
-                    block_id=u16.filter(lambda i: i not in _KNOWN_IDS),
-                    payload=st.binary(max_size=32),
-                ),
-                max_size=2,
-            )
-        )
-        return encode(Ensemble(fixed, variable, bottom, velocity, tuple(others)))
+        return encode(draw(ensembles()))
 
     def draw_cuts(draw: DrawFn, size: int) -> tuple[int, ...]:
         return tuple(draw(st.lists(st.integers(0, size), max_size=24)))
