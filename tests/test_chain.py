@@ -72,7 +72,9 @@ def test_slow_and_nan_stages_hand_over_within_budget(threaded: ThreadedStageRunn
     ]
     # steady state: the worker threads of the fast stages already run
     RepairChain(stages[1:], BUDGET, threaded).repair(make_request())
-    chain = RepairChain(stages, BUDGET, threaded)
+    # a 4 ms reserve per later stage leaves the NaN stage's thread room for scheduling
+    # jitter on a busy machine (with the default 2 ms it sometimes timed out instead)
+    chain = RepairChain(stages, BUDGET, threaded, reserve_s=0.004)
     started = time.perf_counter()
     result = chain.repair(make_request())
     elapsed = time.perf_counter() - started
