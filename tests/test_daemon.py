@@ -53,7 +53,7 @@ def pd0(n: int, drop: tuple[int, ...] = (), heading_cdeg: int = 4500) -> bytes:
             VariableLeader(
                 ensemble_number=n, time=T0 + timedelta(seconds=n), heading_cdeg=heading_cdeg
             ),
-            BottomTrack.from_si(beams, [10.0] * 4),
+            BottomTrack.from_si(beams, (10.0,) * 4),
         )
     )
 

@@ -37,7 +37,7 @@ def ensemble(
     fixed: FixedLeader | None = None,
     bottom: bool = True,
 ) -> Ensemble:
-    bt = BottomTrack.from_si(beams, [10.0, 10.5, 11.0, 11.5]) if bottom else None
+    bt = BottomTrack.from_si(beams, (10.0, 10.5, 11.0, 11.5)) if bottom else None
     when = T0 + timedelta(seconds=n if seconds is None else seconds)
     return Ensemble(
         fixed or FixedLeader(beam_angle_byte=20),
