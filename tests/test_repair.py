@@ -129,6 +129,32 @@ def test_projection_moves_only_along_the_free_direction(pair: tuple[int, int]) -
     assert cost(0.0) <= min(cost(-1e-4), cost(1e-4))
 
 
+@pytest.mark.parametrize("pair", PAIRS)
+def test_blend_takes_its_weight_of_the_inner_free_component(pair: tuple[int, int]) -> None:
+    previous = np.array([2.0, 0.0, 0.0])
+    truth = np.array([2.1, 0.2, -0.05])
+    beams = GEOMETRY.beams(truth)
+    history = GEOMETRY.beams(previous)[None]
+    n = constraint_line(GEOMETRY.matrix, pair).direction
+    req = request(history, beams, pair)
+    for weight in (0.0, 0.3, 1.0):
+        # the inner stage proposes the truth, whose free component is truth . n
+        stage = ProjectedEstimator(Fixed(beams), GEOMETRY, 0.1, "blend", weight)
+        v_hat = GEOMETRY.least_squares(stage.estimate(req))
+        expected = weight * (truth @ n) + (1 - weight) * (previous @ n)
+        assert v_hat @ n == pytest.approx(expected, abs=1e-12)
+    constrained = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(req)
+    np.testing.assert_allclose(
+        ProjectedEstimator(Fixed(beams), GEOMETRY, 0.1, "blend", 0.0).estimate(req), constrained
+    )
+
+
+def test_blend_weight_outside_the_unit_interval_is_refused() -> None:
+    for weight in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="weight"):
+            ProjectedEstimator(Fixed(np.zeros(4)), GEOMETRY, 0.1, "blend", weight)
+
+
 def test_constrained_needs_one_row() -> None:
     with pytest.raises(NotEnoughHistoryError):
         ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
@@ -140,7 +166,7 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
     manifest = read_manifest(models_dir())
     v = np.array([2.0, 0.1, 0.0])
     beams = GEOMETRY.beams(v)
-    chain = build_chain(["missbeamnet_projected"], 0.01, InlineStageRunner())
+    chain = build_chain(["missbeamnet_projected", "missbeamnet_blend"], 0.01, InlineStageRunner())
     assert chain.unavailable == ()
     for name in ("missbeamnet", "libeamsnet", "constrainednet"):
         stage = OnnxEstimator.load(name, models_dir(), manifest)
@@ -230,6 +256,19 @@ def test_mis_shaped_model_disables_the_stage(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text(json.dumps(manifest))
     (event,) = _disabled(tmp_path, "libeamsnet")
     assert "shape" in event["reason"]
+
+
+@pytest.mark.parametrize("weight", [None, 1.5, "0.5"])
+def test_blend_without_a_valid_weight_is_disabled(tmp_path: Path, weight: object) -> None:
+    manifest = _copy_models(tmp_path, "missbeamnet")
+    entry = manifest["stages"]["missbeamnet_blend"]
+    if weight is None:
+        del entry["weight"]
+    else:
+        entry["weight"] = weight
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    (event,) = _disabled(tmp_path, "missbeamnet_blend")
+    assert "blend weight" in event["reason"]
 
 
 def test_manifest_errors_are_model_errors(tmp_path: Path) -> None:

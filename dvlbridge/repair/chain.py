@@ -41,7 +41,13 @@ from dvlbridge.repair.base import (
 )
 from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import paper_geometry
-from dvlbridge.repair.manifest import MANIFEST, beam_sigma, read_manifest, stage_entry
+from dvlbridge.repair.manifest import (
+    MANIFEST,
+    beam_sigma,
+    blend_weight,
+    read_manifest,
+    stage_entry,
+)
 from dvlbridge.repair.onnxstage import OnnxEstimator
 from dvlbridge.resources import models_dir as shipped_models_dir
 
@@ -50,7 +56,10 @@ log = structlog.get_logger(__name__)
 #: Stages that need an ONNX model, and the model-based ones.
 NETWORK_STAGES = ("missbeamnet", "libeamsnet", "constrainednet")
 #: Stages that project a network's estimate onto the measured beams' constraint line.
-PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet"}
+PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet", "missbeamnet_blend": "missbeamnet"}
+#: Projected stages whose free component is blended with the constrained stage's, by the
+#: weight training fitted on validation (the manifest's ``weight``).
+BLENDED_STAGES = ("missbeamnet_blend",)
 MODEL_BASED_STAGES = ("constrained", "average")
 #: Estimators that run inline (bounded, microseconds): see the module docstring.
 _INLINE_TYPES = (AverageEstimator, ConstrainedEstimator)
@@ -257,9 +266,10 @@ def _load_stage(
     if manifest is None:
         raise ModelError(manifest_error)
     if name in PROJECTED_STAGES:
-        sigma = beam_sigma(stage_entry(manifest, name))
+        entry = stage_entry(manifest, name)
+        weight = blend_weight(entry) if name in BLENDED_STAGES else 1.0
         inner = OnnxEstimator.load(PROJECTED_STAGES[name], directory, manifest)
-        return ProjectedEstimator(inner, geometry, beam_sigma=sigma, name=name)
+        return ProjectedEstimator(inner, geometry, beam_sigma(entry), name, weight)
     return OnnxEstimator.load(name, directory, manifest)
 
 

@@ -66,17 +66,19 @@ class ConstraintLines:
         out[missing] = self.geometry.matrix[missing] @ velocity
         return out
 
-    def project(self, request: RepairRequest, estimate: Array) -> Array:
-        """Make estimated missing beams consistent with the measured ones.
-
-        Picks the velocity on the line whose missing beams are nearest (least
-        squares) to ``estimate``'s: the measured beams stay exact constraints.
-        """
+    def free_component(self, request: RepairRequest, estimate: Array) -> float:
+        """The ``t`` of the velocity on the request's line whose missing beams are
+        nearest (least squares) to ``estimate``'s."""
         missing = list(request.missing)
         rows = self.geometry.matrix[missing]
         slope = rows @ self.line(request.missing).direction
         offset = estimate[missing] - rows @ self.point(request)
-        return self.complete(request, float(slope @ offset / (slope @ slope)))
+        return float(slope @ offset / (slope @ slope))
+
+    def last_component(self, request: RepairRequest) -> float:
+        """``n . v_{k-1}``: the free component of the last complete history row."""
+        previous = self.geometry.least_squares(request.history[-1])
+        return float(self.line(request.missing).direction @ previous)
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,8 +114,7 @@ class ConstrainedEstimator:
         if len(request.history) < 1:
             raise NotEnoughHistoryError(self.name, 1, 0)
         lines = self.lines(request)
-        previous = lines.geometry.least_squares(request.history[-1])
-        return lines.complete(request, float(lines.line(request.missing).direction @ previous))
+        return lines.complete(request, lines.last_component(request))
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,16 +125,28 @@ class ProjectedEstimator:
     velocity; least squares over all four then lets the estimates pull the
     well-measured components. Keeping only the free component ``t`` the
     estimate implies removes that error.
+
+    With ``weight`` below 1 the free component is a blend,
+    ``t = weight * t_inner + (1 - weight) * n . v_{k-1}``: the inner estimate
+    shrunk towards the constrained stage's (see
+    :func:`dvlbridge.repair.evaluation.fit_blend_weight`).
     """
 
     inner: Estimator
     geometry: BeamGeometry
     beam_sigma: float
     name: str
+    weight: float = 1.0
     lines: _GeometryLines = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.weight <= 1.0:
+            raise ValueError(f"{self.name}: blend weight {self.weight} is outside [0, 1]")
         object.__setattr__(self, "lines", _GeometryLines(self.geometry))
 
     def estimate(self, request: RepairRequest) -> Array:
-        return self.lines(request).project(request, self.inner.estimate(request))
+        lines = self.lines(request)
+        t = lines.free_component(request, self.inner.estimate(request))
+        if self.weight < 1.0:
+            t = self.weight * t + (1.0 - self.weight) * lines.last_component(request)
+        return lines.complete(request, t)

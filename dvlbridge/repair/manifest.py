@@ -61,6 +61,13 @@ def beam_sigma(entry: dict[str, Any]) -> float:
     return float(value)
 
 
+def blend_weight(entry: dict[str, Any]) -> float:
+    value = entry.get("weight")
+    if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
+        raise ModelError(f"invalid blend weight {value!r}")
+    return float(value)
+
+
 def write_manifest(models_dir: Path, manifest: dict[str, Any]) -> Path:
     path = models_dir / MANIFEST
     path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")

@@ -19,7 +19,7 @@ from torch import Tensor
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.chain import PROJECTED_STAGES
+from dvlbridge.repair.chain import BLENDED_STAGES, PROJECTED_STAGES
 from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import (
     PAIRS,
@@ -30,7 +30,12 @@ from dvlbridge.repair.dataset import (
     split,
     windows,
 )
-from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
+from dvlbridge.repair.evaluation import (
+    StageReport,
+    evaluate_stage,
+    fit_blend_weight,
+    paper_protocol,
+)
 from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
 from dvlbridge.repair.onnxstage import INPUTS, OUTPUT, OnnxEstimator, expected_shapes, open_session
 from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
@@ -48,6 +53,10 @@ NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "constrainednet": lambda norm, geometry, n: ConstrainedNet(norm, geometry.matrix),
 }
 OPSET = 17
+BLEND_FIT = (
+    "least-squares weight of the projected network's velocity against the constrained "
+    "stage's, over all validation samples and pairs (paper protocol), clipped to [0, 1]"
+)
 
 
 @dataclass(frozen=True)
@@ -264,11 +273,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         return report.beam_rmse, {**_report_json(report), "score": score}
 
     stages: dict[str, Any] = {}
+    constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
     for name in ("average", "constrained"):
         probe: Estimator = (
             AverageEstimator(beam_sigma=1.0, history=config.history)
             if name == "average"
-            else ConstrainedEstimator(geometry, beam_sigma=1.0)
+            else constrained
         )
         sigma, metrics = validate(probe)
         stages[name] = {"beam_sigma": sigma, "validation": metrics}
@@ -301,8 +311,23 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "validation": metrics,
         }
         for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
-            sigma, metrics = validate(ProjectedEstimator(network, geometry, 1.0, projected))
-            stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
+            entry: dict[str, Any] = {"base": name}
+            weight = 1.0
+            if projected in BLENDED_STAGES:
+                projection = ProjectedEstimator(network, geometry, 1.0, name)
+                weight = fit_blend_weight(
+                    (
+                        paper_protocol(projection, [rec], geometry, pair),
+                        paper_protocol(constrained, [rec], geometry, pair),
+                    )
+                    for rec in val_recs
+                    for pair in PAIRS
+                )
+                progress.write(f"{projected}: blend weight {weight:.4f} on {name}\n")
+                entry |= {"weight": weight, "weight_fit": BLEND_FIT}
+            stage = ProjectedEstimator(network, geometry, 1.0, projected, weight)
+            sigma, metrics = validate(stage)
+            stages[projected] = {**entry, "beam_sigma": sigma, "validation": metrics}
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "history": config.history,
