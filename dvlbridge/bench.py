@@ -62,13 +62,12 @@ from dvlbridge.daemon import ThreadedStageRunner, make_chain
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
-from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Array, Estimator, RepairRequest
-from dvlbridge.repair.chain import DEFAULT_ORDER, RepairResult
-from dvlbridge.repair.constrained import ConstrainedEstimator
-from dvlbridge.repair.dataset import PAIRS, paper_geometry
-from dvlbridge.repair.manifest import beam_sigma, read_manifest, stage_entry
-from dvlbridge.repair.onnxstage import OnnxEstimator, network_inputs, with_missing
+from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
+from dvlbridge.repair.chain import load_stages as load_chain_stages
+from dvlbridge.repair.dataset import PAIRS
+from dvlbridge.repair.manifest import read_manifest, stage_entry
+from dvlbridge.repair.onnxstage import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
 from dvlbridge.snapir import load_trajectory
@@ -234,29 +233,11 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
 
 def load_stages(models: Path) -> tuple[dict[str, Estimator], dict[str, str]]:
     """Every estimator that loads from ``models``, and why the others do not."""
-    stages: dict[str, Estimator] = {}
-    unavailable: dict[str, str] = {}
-    try:
-        manifest = read_manifest(models)
-    except Exception as err:
-        return {}, {"manifest": str(err)}
-    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
-        try:
-            stages[name] = OnnxEstimator.load(name, models, manifest)
-        except Exception as err:  # a missing or damaged model: reported, not fatal
-            unavailable[name] = str(err)
-    for name in ("constrained", "average"):
-        try:
-            sigma = beam_sigma(stage_entry(manifest, name))
-        except Exception as err:
-            unavailable[name] = str(err)
-            continue
-        stages[name] = (
-            AverageEstimator(beam_sigma=sigma)
-            if name == "average"
-            else ConstrainedEstimator(paper_geometry(), beam_sigma=sigma)
-        )
-    return stages, unavailable
+    loaded = load_chain_stages(STAGE_NAMES, models)
+    return (
+        {s.name: s for s in loaded if not isinstance(s, UnavailableStage)},
+        {s.name: s.reason for s in loaded if isinstance(s, UnavailableStage)},
+    )
 
 
 def _check_output(name: str, request: RepairRequest, out: Array) -> None:
