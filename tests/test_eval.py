@@ -39,7 +39,7 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
         "constrained",
         "constrainednet",
         "missbeamnet_projected",
-        "missbeamnet_blend",
+        "blend",
     }
     for report in out["estimators"].values():
         assert set(report) == {"mean", "pairs", "outage"}

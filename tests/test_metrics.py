@@ -1,15 +1,13 @@
-"""The paper's metrics, and the fitted blend weight, on hand-computed cases."""
+"""The paper's metrics on hand-computed cases."""
 
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 import pytest
 
 from dvlbridge.metrics import Metrics, mean_metrics, velocity_metrics
-from dvlbridge.repair.evaluation import Repairs, fit_blend_weight
 
 
 def test_hand_computed_norm_metrics() -> None:
@@ -63,38 +61,3 @@ def test_mean_over_pairs_is_the_plain_mean() -> None:
 def test_shape_mismatch_is_refused() -> None:
     with pytest.raises(ValueError, match="equal"):
         velocity_metrics(np.zeros((3, 3)), np.zeros((2, 3)))
-
-
-def _repairs(velocity: np.ndarray[Any, Any], truth: np.ndarray[Any, Any]) -> Repairs:
-    return Repairs(velocity, truth, np.zeros((len(truth), 2)))
-
-
-def test_blend_weight_is_the_least_squares_combination() -> None:
-    rng = np.random.default_rng(5)
-    truth = rng.normal(size=(200, 3))
-    a = truth + rng.normal(scale=0.1, size=truth.shape)
-    b = truth + rng.normal(scale=0.2, size=truth.shape)
-    # independent errors of variance 1 and 4 units combine best at w = 4 / (1 + 4)
-    weight = fit_blend_weight([(_repairs(a, truth), _repairs(b, truth))])
-    assert weight == pytest.approx(0.8, abs=0.05)
-
-    def cost(w: float) -> float:
-        return float(np.sum((w * a + (1 - w) * b - truth) ** 2))
-
-    assert cost(weight) <= min(cost(weight - 1e-3), cost(weight + 1e-3))
-    # pooled over several sets of samples, and clipped to the unit interval
-    worse = truth + 0.5 * (b - truth)
-    pools = [(_repairs(a, truth), _repairs(b, truth)), (_repairs(a, truth), _repairs(worse, truth))]
-    assert 0.0 < fit_blend_weight(pools) < 1.0
-    # the same error, doubled, in the first estimate: the optimum w = -1 is clipped to 0
-    doubled = truth + 2 * (a - truth)
-    assert fit_blend_weight([(_repairs(doubled, truth), _repairs(a, truth))]) == 0.0
-    assert fit_blend_weight([(_repairs(a, truth), _repairs(doubled, truth))]) == 1.0
-
-
-def test_blend_weight_needs_the_same_samples_and_different_estimates() -> None:
-    truth = np.ones((4, 3))
-    with pytest.raises(ValueError, match="same samples"):
-        fit_blend_weight([(_repairs(truth, truth), _repairs(truth[:3], truth[:3]))])
-    with pytest.raises(ValueError, match="never differ"):
-        fit_blend_weight([(_repairs(truth, truth), _repairs(truth, truth))])

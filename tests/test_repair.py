@@ -101,7 +101,7 @@ class Fixed:
 @pytest.mark.parametrize("pair", PAIRS)
 def test_projection_keeps_a_consistent_estimate(pair: tuple[int, int]) -> None:
     beams = GEOMETRY.beams(np.array([1.5, 0.4, -0.1]))
-    stage = ProjectedEstimator(Fixed(beams), GEOMETRY, beam_sigma=0.1, name="p")
+    stage = ProjectedEstimator((Fixed(beams),), (1.0,), GEOMETRY, 0.1, "p")
     out = stage.estimate(request(np.empty((0, 4)), beams, pair))
     np.testing.assert_allclose(out, beams, atol=1e-12)
 
@@ -111,7 +111,7 @@ def test_projection_moves_only_along_the_free_direction(pair: tuple[int, int]) -
     truth = np.array([1.5, 0.4, -0.1])
     beams = GEOMETRY.beams(truth)
     proposal = beams + np.array([0.03, -0.02, 0.05, 0.01])  # inconsistent with the measured
-    stage = ProjectedEstimator(Fixed(proposal), GEOMETRY, beam_sigma=0.1, name="p")
+    stage = ProjectedEstimator((Fixed(proposal),), (1.0,), GEOMETRY, 0.1, "p")
     out = stage.estimate(request(np.empty((0, 4)), beams, pair))
     measured = [i for i in range(4) if i not in pair]
     np.testing.assert_array_equal(out[measured], beams[measured])
@@ -130,29 +130,48 @@ def test_projection_moves_only_along_the_free_direction(pair: tuple[int, int]) -
 
 
 @pytest.mark.parametrize("pair", PAIRS)
-def test_blend_takes_its_weight_of_the_inner_free_component(pair: tuple[int, int]) -> None:
+def test_blend_weighs_the_members_free_components_and_the_last_velocity(
+    pair: tuple[int, int],
+) -> None:
     previous = np.array([2.0, 0.0, 0.0])
     truth = np.array([2.1, 0.2, -0.05])
+    other = np.array([1.9, -0.3, 0.1])
     beams = GEOMETRY.beams(truth)
-    history = GEOMETRY.beams(previous)[None]
+    req = request(GEOMETRY.beams(previous)[None], beams, pair)
     n = constraint_line(GEOMETRY.matrix, pair).direction
-    req = request(history, beams, pair)
-    for weight in (0.0, 0.3, 1.0):
-        # the inner stage proposes the truth, whose free component is truth . n
-        stage = ProjectedEstimator(Fixed(beams), GEOMETRY, 0.1, "blend", weight)
-        v_hat = GEOMETRY.least_squares(stage.estimate(req))
-        expected = weight * (truth @ n) + (1 - weight) * (previous @ n)
-        assert v_hat @ n == pytest.approx(expected, abs=1e-12)
-    constrained = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(req)
+    members = (Fixed(beams), Fixed(GEOMETRY.beams(other)))
+
+    def free(stage: ProjectedEstimator) -> float:
+        return float(GEOMETRY.least_squares(stage.estimate(req)) @ n)
+
+    # each member alone is its projection: the truth's is exact, the other's is not
+    t_truth, t_other = (free(ProjectedEstimator((m,), (1.0,), GEOMETRY, 0.1, "p")) for m in members)
+    assert t_truth == pytest.approx(truth @ n, abs=1e-12)
+    assert abs(t_other - truth @ n) > 0.01
+    for weights in ((0.5, 0.2), (0.0, 0.0), (1.0, 0.0), (0.25, 0.75)):
+        rest = 1.0 - sum(weights)
+        expected = weights[0] * t_truth + weights[1] * t_other + rest * (previous @ n)
+        assert free(ProjectedEstimator(members, weights, GEOMETRY, 0.1, "b")) == pytest.approx(
+            expected, abs=1e-12
+        )
+    # with no weight on the members it is the constrained stage
     np.testing.assert_allclose(
-        ProjectedEstimator(Fixed(beams), GEOMETRY, 0.1, "blend", 0.0).estimate(req), constrained
+        ProjectedEstimator(members, (0.0, 0.0), GEOMETRY, 0.1, "blend").estimate(req),
+        ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(req),
+        atol=1e-12,
     )
 
 
-def test_blend_weight_outside_the_unit_interval_is_refused() -> None:
-    for weight in (-0.1, 1.5, float("nan")):
-        with pytest.raises(ValueError, match="weight"):
-            ProjectedEstimator(Fixed(np.zeros(4)), GEOMETRY, 0.1, "blend", weight)
+@pytest.mark.parametrize(
+    ("count", "weights"),
+    [(1, (-0.1,)), (1, (1.5,)), (1, (float("nan"),)), (2, (0.6, 0.6)), (2, (0.5,)), (0, ())],
+)
+def test_blend_weights_that_are_not_convex_are_refused(
+    count: int, weights: tuple[float, ...]
+) -> None:
+    members = tuple(Fixed(np.zeros(4)) for _ in range(count))
+    with pytest.raises(ValueError, match="convex"):
+        ProjectedEstimator(members, weights, GEOMETRY, 0.1, "blend")
 
 
 def test_constrained_needs_one_row() -> None:
@@ -166,7 +185,7 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
     manifest = read_manifest(models_dir())
     v = np.array([2.0, 0.1, 0.0])
     beams = GEOMETRY.beams(v)
-    chain = build_chain(["missbeamnet_projected", "missbeamnet_blend"], 0.01, InlineStageRunner())
+    chain = build_chain(["missbeamnet_projected", "blend"], 0.01, InlineStageRunner())
     assert chain.unavailable == ()
     for name in ("missbeamnet", "libeamsnet", "constrainednet"):
         stage = OnnxEstimator.load(name, models_dir(), manifest)
@@ -258,17 +277,37 @@ def test_mis_shaped_model_disables_the_stage(tmp_path: Path) -> None:
     assert "shape" in event["reason"]
 
 
-@pytest.mark.parametrize("weight", [None, 1.5, "0.5"])
-def test_blend_without_a_valid_weight_is_disabled(tmp_path: Path, weight: object) -> None:
+def _with_blend(tmp_path: Path, entry: dict[str, Any]) -> None:
     manifest = _copy_models(tmp_path, "missbeamnet")
-    entry = manifest["stages"]["missbeamnet_blend"]
-    if weight is None:
-        del entry["weight"]
-    else:
-        entry["weight"] = weight
+    manifest["stages"]["blend"] = {"beam_sigma": 0.03, **entry}
     (tmp_path / MANIFEST).write_text(json.dumps(manifest))
-    (event,) = _disabled(tmp_path, "missbeamnet_blend")
-    assert "blend weight" in event["reason"]
+
+
+def test_blend_loads_its_members(tmp_path: Path) -> None:
+    _with_blend(tmp_path, {"members": ["missbeamnet"], "weights": [0.5]})
+    chain = build_chain(["blend"], 0.01, InlineStageRunner(), tmp_path)
+    assert chain.unavailable == ()
+
+
+@pytest.mark.parametrize(
+    ("entry", "reason"),
+    [
+        ({"weights": [0.5]}, "blend members"),
+        ({"members": ["nosuchnet"], "weights": [0.5]}, "blend members"),
+        ({"members": ["missbeamnet", "missbeamnet"], "weights": [0.5, 0.5]}, "blend members"),
+        ({"members": ["missbeamnet"]}, "blend weights"),
+        ({"members": ["missbeamnet"], "weights": [1.5]}, "blend weights"),
+        ({"members": ["missbeamnet"], "weights": ["0.5"]}, "blend weights"),
+        ({"members": ["missbeamnet", "libeamsnet"], "weights": [0.5]}, "blend weights"),
+        ({"members": ["missbeamnet", "libeamsnet"], "weights": [0.5, 0.2]}, "No such file"),
+    ],
+)
+def test_blend_with_bad_members_or_weights_is_disabled(
+    tmp_path: Path, entry: dict[str, Any], reason: str
+) -> None:
+    _with_blend(tmp_path, entry)
+    (event,) = _disabled(tmp_path, "blend")
+    assert reason in event["reason"]
 
 
 def test_manifest_errors_are_model_errors(tmp_path: Path) -> None:
@@ -310,7 +349,9 @@ def test_constrained_solves_with_the_geometry_of_the_request(pair: tuple[int, in
     req = RepairRequest(np.tile(beams, (3, 1)), partial, pair, janus)
     for stage in (
         ConstrainedEstimator(GEOMETRY, beam_sigma=0.01),
-        ProjectedEstimator(AverageEstimator(beam_sigma=0.01), GEOMETRY, 0.01, "projected"),
+        ProjectedEstimator(
+            (AverageEstimator(beam_sigma=0.01),), (1.0,), GEOMETRY, 0.01, "projected"
+        ),
     ):
         np.testing.assert_allclose(stage.estimate(req), beams, atol=1e-12)
     # without it the configured geometry is used, and its answer is wrong

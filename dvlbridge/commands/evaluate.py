@@ -40,7 +40,7 @@ DEFAULT_ESTIMATORS = (
     "constrained",
     "constrainednet",
     "missbeamnet_projected",
-    "missbeamnet_blend",
+    "blend",
 )
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024

@@ -44,7 +44,7 @@ from dvlbridge.repair.dataset import paper_geometry
 from dvlbridge.repair.manifest import (
     MANIFEST,
     beam_sigma,
-    blend_weight,
+    blend_members,
     read_manifest,
     stage_entry,
 )
@@ -56,14 +56,14 @@ log = structlog.get_logger(__name__)
 #: Stages that need an ONNX model, and the model-based ones.
 NETWORK_STAGES = ("missbeamnet", "libeamsnet", "constrainednet")
 #: Stages that project a network's estimate onto the measured beams' constraint line.
-PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet", "missbeamnet_blend": "missbeamnet"}
-#: Projected stages whose free component is blended with the constrained stage's, by the
-#: weight training fitted on validation (the manifest's ``weight``).
-BLENDED_STAGES = ("missbeamnet_blend",)
+PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet"}
+#: Projected networks blended with the constrained stage; training chooses which, and the
+#: weights (the manifest's ``members`` and ``weights``).
+BLEND_STAGE = "blend"
 MODEL_BASED_STAGES = ("constrained", "average")
 #: Estimators that run inline (bounded, microseconds): see the module docstring.
 _INLINE_TYPES = (AverageEstimator, ConstrainedEstimator)
-STAGE_NAMES = (*NETWORK_STAGES, *PROJECTED_STAGES, *MODEL_BASED_STAGES)
+STAGE_NAMES = (*NETWORK_STAGES, *PROJECTED_STAGES, BLEND_STAGE, *MODEL_BASED_STAGES)
 DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "average")
 DEFAULT_BUDGET_S = 0.010
 #: Time kept back for each later available stage when a stage is given its timeout.
@@ -265,11 +265,15 @@ def _load_stage(
         return ConstrainedEstimator(geometry, beam_sigma=_model_based_sigma(name, manifest, path))
     if manifest is None:
         raise ModelError(manifest_error)
-    if name in PROJECTED_STAGES:
+    if name in PROJECTED_STAGES or name == BLEND_STAGE:
         entry = stage_entry(manifest, name)
-        weight = blend_weight(entry) if name in BLENDED_STAGES else 1.0
-        inner = OnnxEstimator.load(PROJECTED_STAGES[name], directory, manifest)
-        return ProjectedEstimator(inner, geometry, beam_sigma(entry), name, weight)
+        members, weights = (
+            blend_members(entry, NETWORK_STAGES)
+            if name == BLEND_STAGE
+            else ((PROJECTED_STAGES[name],), (1.0,))
+        )
+        networks = tuple(OnnxEstimator.load(m, directory, manifest) for m in members)
+        return ProjectedEstimator(networks, weights, geometry, beam_sigma(entry), name)
     return OnnxEstimator.load(name, directory, manifest)
 
 
@@ -329,7 +333,7 @@ def load_stages(
     except ModelError as err:
         manifest, manifest_error = None, str(err)
     dvl = paper_geometry() if geometry is None else geometry
-    networks = [n for n in order if n in NETWORK_STAGES or n in PROJECTED_STAGES]
+    networks = [n for n in order if n not in MODEL_BASED_STAGES]
     _warn_geometry(dvl, manifest, networks, directory)
     stages: list[Estimator | UnavailableStage] = []
     for name in order:

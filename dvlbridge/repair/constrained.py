@@ -119,34 +119,46 @@ class ConstrainedEstimator:
 
 @dataclass(frozen=True, eq=False)
 class ProjectedEstimator:
-    """Another stage's estimate, projected so the two measured beams hold exactly.
+    """Other stages' estimates, projected so the two measured beams hold exactly, and blended.
 
     A network's missing beams need not agree with the measured ones on one
     velocity; least squares over all four then lets the estimates pull the
-    well-measured components. Keeping only the free component ``t`` the
-    estimate implies removes that error.
-
-    With ``weight`` below 1 the free component is a blend,
-    ``t = weight * t_inner + (1 - weight) * n . v_{k-1}``: the inner estimate
-    shrunk towards the constrained stage's (see
-    :func:`dvlbridge.repair.evaluation.fit_blend_weight`).
+    well-measured components. Keeping only the free component ``t_i`` each
+    member's estimate implies removes that error. The answer's free
+    component is ``sum_i w_i t_i + (1 - sum_i w_i) n . v_{k-1}``: one member
+    of weight 1 is a plain projection; weights summing to less than 1 shrink
+    the members towards the constrained stage (see
+    :func:`dvlbridge.repair.blend.choose_blend`).
     """
 
-    inner: Estimator
+    members: tuple[Estimator, ...]
+    weights: tuple[float, ...]
     geometry: BeamGeometry
     beam_sigma: float
     name: str
-    weight: float = 1.0
     lines: _GeometryLines = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.weight <= 1.0:
-            raise ValueError(f"{self.name}: blend weight {self.weight} is outside [0, 1]")
+        weights = np.asarray(self.weights, dtype=np.float64)
+        if (
+            not self.members
+            or len(self.weights) != len(self.members)
+            or not np.all(weights >= 0.0)
+            or not weights.sum() <= 1.0 + 1e-9
+        ):
+            raise ValueError(
+                f"{self.name}: weights {self.weights} for {len(self.members)} members are not "
+                "a convex blend (each >= 0, at most 1 in total)"
+            )
         object.__setattr__(self, "lines", _GeometryLines(self.geometry))
 
     def estimate(self, request: RepairRequest) -> Array:
         lines = self.lines(request)
-        t = lines.free_component(request, self.inner.estimate(request))
-        if self.weight < 1.0:
-            t = self.weight * t + (1.0 - self.weight) * lines.last_component(request)
-        return lines.complete(request, t)
+        t = sum(
+            w * lines.free_component(request, m.estimate(request))
+            for w, m in zip(self.weights, self.members, strict=True)
+        )
+        rest = 1.0 - sum(self.weights)
+        if rest > 1e-9:
+            t += rest * lines.last_component(request)
+        return lines.complete(request, float(t))

@@ -12,7 +12,7 @@ eq. 5) and compared with the recording's true velocity.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +35,14 @@ class Repairs:
 
     def metrics(self) -> Metrics:
         return velocity_metrics(self.velocity, self.truth)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[Repairs]) -> Repairs:
+        return cls(
+            np.concatenate([p.velocity for p in parts]),
+            np.concatenate([p.truth for p in parts]),
+            np.concatenate([p.beam_error for p in parts]),
+        )
 
 
 def _repair(
@@ -101,22 +109,6 @@ def outage_protocol(
                 )
             start += duration + n
     return _collect(rows)
-
-
-def fit_blend_weight(pairs: Iterable[tuple[Repairs, Repairs]]) -> float:
-    """The weight ``w`` of the blend ``w v_a + (1 - w) v_b`` with the least squared
-    velocity-vector error over every ``(a, b)`` pair of repairs of the same samples
-    (the optimal combination of two forecasts), clipped to [0, 1]."""
-    num = den = 0.0
-    for a, b in pairs:
-        if a.truth.shape != b.truth.shape or not np.array_equal(a.truth, b.truth):
-            raise ValueError("the repairs to blend are not of the same samples")
-        diff = a.velocity - b.velocity
-        num += float(np.sum((a.truth - b.velocity) * diff))
-        den += float(np.sum(diff * diff))
-    if den == 0.0:
-        raise ValueError("the two estimates never differ: no blend weight to fit")
-    return min(max(num / den, 0.0), 1.0)
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,8 @@ Layout (written by ``dvlbridge train``)::
                                 "inputs": [{"name": "history", "shape": ["batch", 3, 4]}, ...],
                                 "outputs": [{"name": "missing", "shape": ["batch", 2]}],
                                 "normalisation": {...}, "beam_sigma": ..., "validation": {...}},
+                "blend": {"members": ["missbeamnet", ...], "weights": [...],
+                          "beam_sigma": ..., "validation": {...}},
                 "average": {"beam_sigma": ..., "validation": {...}}, ...}}
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,11 +64,26 @@ def beam_sigma(entry: dict[str, Any]) -> float:
     return float(value)
 
 
-def blend_weight(entry: dict[str, Any]) -> float:
-    value = entry.get("weight")
-    if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
-        raise ModelError(f"invalid blend weight {value!r}")
-    return float(value)
+def blend_members(
+    entry: dict[str, Any], networks: Sequence[str]
+) -> tuple[tuple[str, ...], tuple[float, ...]]:
+    """The blend's member networks and their weights (each >= 0, at most 1 in total)."""
+    members, weights = entry.get("members"), entry.get("weights")
+    if (
+        not isinstance(members, list)
+        or not members
+        or not all(isinstance(m, str) and m in networks for m in members)
+        or len(set(members)) != len(members)
+    ):
+        raise ModelError(f"invalid blend members {members!r} (networks: {', '.join(networks)})")
+    if (
+        not isinstance(weights, list)
+        or len(weights) != len(members)
+        or not all(isinstance(w, int | float) and w >= 0.0 for w in weights)
+        or not sum(weights) <= 1.0 + 1e-9
+    ):
+        raise ModelError(f"invalid blend weights {weights!r} for members {members}")
+    return tuple(members), tuple(float(w) for w in weights)
 
 
 def write_manifest(models_dir: Path, manifest: dict[str, Any]) -> Path:

@@ -19,11 +19,13 @@ from torch import Tensor
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.chain import BLENDED_STAGES, PROJECTED_STAGES
+from dvlbridge.repair.blend import choose_blend
+from dvlbridge.repair.chain import BLEND_STAGE, PROJECTED_STAGES
 from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import (
     PAIRS,
     VALIDATION_FRACTION,
+    Recording,
     Windows,
     paper_geometry,
     snapir_recordings,
@@ -31,9 +33,9 @@ from dvlbridge.repair.dataset import (
     windows,
 )
 from dvlbridge.repair.evaluation import (
+    Repairs,
     StageReport,
     evaluate_stage,
-    fit_blend_weight,
     paper_protocol,
 )
 from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
@@ -53,9 +55,11 @@ NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "constrainednet": lambda norm, geometry, n: ConstrainedNet(norm, geometry.matrix),
 }
 OPSET = 17
-BLEND_FIT = (
-    "least-squares weight of the projected network's velocity against the constrained "
-    "stage's, over all validation samples and pairs (paper protocol), clipped to [0, 1]"
+BLEND_SELECTION = (
+    "weights: least-squares combination of the projected networks' velocities with the "
+    "constrained stage's over all validation samples and pairs (paper protocol); members: the "
+    "set of networks with the lowest leave-one-recording-out vector RMSE on validation among "
+    "those whose weights form a convex blend"
 )
 
 
@@ -225,6 +229,59 @@ def _report_json(report: StageReport) -> dict[str, Any]:
     return {"beam_rmse": report.beam_rmse, **report.as_json()}
 
 
+def _blend(
+    constrained: Estimator,
+    projections: dict[str, ProjectedEstimator],
+    val_recs: Sequence[Recording],
+    geometry: BeamGeometry,
+    *,
+    validate: Callable[[Estimator], tuple[float, dict[str, Any]]],
+    progress: TextIO,
+) -> dict[str, Any]:
+    """The manifest entry of the blend stage, or none when no convex blend fits."""
+    candidates: dict[str, Estimator] = {"constrained": constrained, **projections}
+    try:
+        choice = choose_blend(
+            [
+                {
+                    name: Repairs.concatenate(
+                        [paper_protocol(stage, [rec], geometry, pair) for pair in PAIRS]
+                    )
+                    for name, stage in candidates.items()
+                }
+                for rec in val_recs
+            ],
+            "constrained",
+            list(projections),
+        )
+    except ValueError as err:
+        progress.write(f"{BLEND_STAGE}: not written: {err}\n")
+        return {}
+    progress.write(
+        f"{BLEND_STAGE}: {' + '.join(choice.members)}, weights "
+        f"{', '.join(f'{w:.4f}' for w in choice.weights)} (cross-validated vector RMSE "
+        f"{', '.join(f'{k} {v:.5f}' for k, v in choice.scores.items())})\n"
+    )
+    blend = ProjectedEstimator(
+        tuple(projections[m].members[0] for m in choice.members),
+        choice.weights,
+        geometry,
+        1.0,
+        BLEND_STAGE,
+    )
+    sigma, metrics = validate(blend)
+    return {
+        BLEND_STAGE: {
+            "members": list(choice.members),
+            "weights": list(choice.weights),
+            "selection": BLEND_SELECTION,
+            "cross_validated_vector_rmse": choice.scores,
+            "beam_sigma": sigma,
+            "validation": metrics,
+        }
+    }
+
+
 def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
     """Train, export and validate every network; write ``manifest.json``; return it."""
     started = time.perf_counter()
@@ -274,6 +331,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
 
     stages: dict[str, Any] = {}
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
+    projections: dict[str, ProjectedEstimator] = {}
     for name in ("average", "constrained"):
         probe: Estimator = (
             AverageEstimator(beam_sigma=1.0, history=config.history)
@@ -310,24 +368,15 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "beam_sigma": sigma,
             "validation": metrics,
         }
+        projections[name] = ProjectedEstimator((network,), (1.0,), geometry, 1.0, name)
         for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
-            entry: dict[str, Any] = {"base": name}
-            weight = 1.0
-            if projected in BLENDED_STAGES:
-                projection = ProjectedEstimator(network, geometry, 1.0, name)
-                weight = fit_blend_weight(
-                    (
-                        paper_protocol(projection, [rec], geometry, pair),
-                        paper_protocol(constrained, [rec], geometry, pair),
-                    )
-                    for rec in val_recs
-                    for pair in PAIRS
-                )
-                progress.write(f"{projected}: blend weight {weight:.4f} on {name}\n")
-                entry |= {"weight": weight, "weight_fit": BLEND_FIT}
-            stage = ProjectedEstimator(network, geometry, 1.0, projected, weight)
+            stage = ProjectedEstimator((network,), (1.0,), geometry, 1.0, projected)
             sigma, metrics = validate(stage)
-            stages[projected] = {**entry, "beam_sigma": sigma, "validation": metrics}
+            stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
+    if projections:
+        stages |= _blend(
+            constrained, projections, val_recs, geometry, validate=validate, progress=progress
+        )
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "history": config.history,

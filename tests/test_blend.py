@@ -1,0 +1,100 @@
+"""Fitting the blend's weights and choosing its members by cross-validation."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dvlbridge.repair.blend import choose_blend, fit_weights
+from dvlbridge.repair.evaluation import Repairs
+
+Arr = np.ndarray[Any, Any]
+
+
+def _repairs(velocity: Arr, truth: Arr) -> Repairs:
+    return Repairs(velocity, truth, np.zeros((len(truth), 2)))
+
+
+def _noisy(truth: Arr, sigma: float, rng: np.random.Generator) -> Arr:
+    return truth + rng.normal(scale=sigma, size=truth.shape)
+
+
+def test_weights_are_the_least_squares_combination() -> None:
+    rng = np.random.default_rng(5)
+    truth = rng.normal(size=(2000, 3))
+    base, a, b = (_noisy(truth, s, rng) for s in (0.2, 0.1, 0.2))
+    # independent errors of variance 4, 1 and 4: the best blend weighs them 1 : 4 : 1
+    w = fit_weights([_repairs(base, truth)], [[_repairs(a, truth)], [_repairs(b, truth)]])
+    np.testing.assert_allclose(w, [4 / 6, 1 / 6], atol=0.03)
+
+    def cost(weights: Arr) -> float:
+        return float(
+            np.sum((base + weights[0] * (a - base) + weights[1] * (b - base) - truth) ** 2)
+        )
+
+    for step in ([1e-3, 0], [0, 1e-3]):
+        assert cost(w) <= min(cost(w + step), cost(w - step))
+
+
+def test_weights_pool_every_set_of_samples() -> None:
+    rng = np.random.default_rng(6)
+    t1, t2 = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
+    base1, base2 = _noisy(t1, 0.2, rng), _noisy(t2, 0.2, rng)
+    # the member is perfect on the first set and as bad as the base on the second
+    member = [_repairs(t1, t1), _repairs(_noisy(t2, 0.2, rng), t2)]
+    (pooled,) = fit_weights([_repairs(base1, t1), _repairs(base2, t2)], [member])
+    (first,) = fit_weights([_repairs(base1, t1)], [[member[0]]])
+    assert first == pytest.approx(1.0)
+    assert 0.5 < pooled < first
+
+
+def test_weights_need_the_same_samples_and_estimates_that_differ() -> None:
+    truth = np.ones((4, 3))
+    with pytest.raises(ValueError, match="same samples"):
+        fit_weights([_repairs(truth, truth)], [[_repairs(truth[:3], truth[:3])]])
+    with pytest.raises(ValueError, match="differ"):
+        fit_weights([_repairs(truth, truth)], [[_repairs(truth, truth)]])
+
+
+def _recordings(rng: np.random.Generator, n: int = 4) -> list[dict[str, Repairs]]:
+    out = []
+    for _ in range(n):
+        truth = rng.normal(size=(200, 3))
+        base = _noisy(truth, 0.2, rng)
+        out.append(
+            {
+                "base": _repairs(base, truth),
+                "good": _repairs(_noisy(truth, 0.1, rng), truth),
+                # the base's own error, tripled: any weight on it must be negative
+                "junk": _repairs(truth + 3 * (base - truth), truth),
+            }
+        )
+    return out
+
+
+def test_choice_keeps_a_convex_blend_and_scores_each_set_on_held_out_recordings() -> None:
+    recs = _recordings(np.random.default_rng(7))
+    choice = choose_blend(recs, "base", ["good", "junk"])
+    assert choice.members == ("good",)
+    assert set(choice.scores) == {"good", "junk", "good+junk"}
+    (w,) = fit_weights([r["base"] for r in recs], [[r["good"] for r in recs]])
+    assert len(choice.weights) == 1
+    assert choice.weights[0] == pytest.approx(w)
+    # the score of a set is that of each recording repaired with weights fitted on the others
+    errors = []
+    for i, rec in enumerate(recs):
+        others = [r for j, r in enumerate(recs) if j != i]
+        (wi,) = fit_weights([r["base"] for r in others], [[r["good"] for r in others]])
+        v = rec["base"].velocity + wi * (rec["good"].velocity - rec["base"].velocity)
+        errors.append(np.sum((v - rec["base"].truth) ** 2, axis=1))
+    assert choice.scores["good"] == pytest.approx(float(np.sqrt(np.mean(np.concatenate(errors)))))
+
+
+def test_choice_needs_a_convex_set_and_two_recordings() -> None:
+    recs = _recordings(np.random.default_rng(8))
+    with pytest.raises(ValueError, match="convex"):
+        choose_blend(recs, "base", ["junk"])
+    with pytest.raises(ValueError, match="two recordings"):
+        choose_blend(recs[:1], "base", ["good"])
