@@ -7,7 +7,7 @@ sees errors that leave the norm unchanged (a lateral error).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -52,3 +52,11 @@ def mean_metrics(per_pair: Iterable[Metrics]) -> Metrics:
     if not rows:
         raise ValueError("no metrics to average")
     return Metrics(**{k: float(np.mean([r[k] for r in rows])) for k in NAMES})
+
+
+def geometric_mean(values: Sequence[float]) -> float:
+    """The selection score over validation recordings: each recording weighs the same.
+
+    A pooled RMSE would be decided by the most agitated recording alone.
+    """
+    return float(np.exp(np.mean(np.log(values))))

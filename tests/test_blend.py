@@ -52,10 +52,32 @@ def test_weights_pool_every_set_of_samples() -> None:
 
 def test_weights_need_the_same_samples_and_estimates_that_differ() -> None:
     truth = np.ones((4, 3))
+    base = _repairs(truth + 0.1, truth)
     with pytest.raises(ValueError, match="same samples"):
-        fit_weights([_repairs(truth, truth)], [[_repairs(truth[:3], truth[:3])]])
+        fit_weights([base], [[_repairs(truth[:3], truth[:3])]])
     with pytest.raises(ValueError, match="differ"):
-        fit_weights([_repairs(truth, truth)], [[_repairs(truth, truth)]])
+        fit_weights([base], [[base]])
+    with pytest.raises(ValueError, match="exact"):
+        fit_weights([_repairs(truth, truth)], [[base]])
+
+
+def test_every_set_of_samples_weighs_the_same() -> None:
+    rng = np.random.default_rng(9)
+    calm, agitated = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    # the member halves the base's error on the calm set and is no better on the agitated one,
+    # whose errors are a hundred times larger: pooled, the agitated set would decide alone
+    base = [_repairs(_noisy(calm, 0.01, rng), calm), _repairs(_noisy(agitated, 1.0, rng), agitated)]
+    member = [
+        _repairs(calm + 0.5 * (base[0].velocity - calm), calm),
+        _repairs(_noisy(agitated, 1.0, rng), agitated),
+    ]
+    (w,) = fit_weights(base, [member])
+    (calm_only,) = fit_weights(base[:1], [member[:1]])
+    (agitated_only,) = fit_weights(base[1:], [member[1:]])
+    assert calm_only == pytest.approx(2.0)
+    assert agitated_only == pytest.approx(0.5, abs=0.1)
+    # weighed the same, the relative errors (1 - w/2)^2 and (1 - w)^2 + w^2 are least at w = 2/3
+    assert w == pytest.approx(2 / 3, abs=0.05)
 
 
 def _recordings(rng: np.random.Generator, n: int = 4) -> list[dict[str, Repairs]]:
@@ -82,14 +104,15 @@ def test_choice_keeps_a_convex_blend_and_scores_each_set_on_held_out_recordings(
     (w,) = fit_weights([r["base"] for r in recs], [[r["good"] for r in recs]])
     assert len(choice.weights) == 1
     assert choice.weights[0] == pytest.approx(w)
-    # the score of a set is that of each recording repaired with weights fitted on the others
-    errors = []
+    # a set's score: each recording repaired with weights fitted on the others, the geometric
+    # mean of their RMSEs
+    rmse = []
     for i, rec in enumerate(recs):
         others = [r for j, r in enumerate(recs) if j != i]
         (wi,) = fit_weights([r["base"] for r in others], [[r["good"] for r in others]])
         v = rec["base"].velocity + wi * (rec["good"].velocity - rec["base"].velocity)
-        errors.append(np.sum((v - rec["base"].truth) ** 2, axis=1))
-    assert choice.scores["good"] == pytest.approx(float(np.sqrt(np.mean(np.concatenate(errors)))))
+        rmse.append(np.sqrt(np.mean(np.sum((v - rec["base"].truth) ** 2, axis=1))))
+    assert choice.scores["good"] == pytest.approx(float(np.exp(np.mean(np.log(rmse)))))
 
 
 def test_choice_needs_a_convex_set_and_two_recordings() -> None:

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from dvlbridge.geometry import BeamGeometry
+from dvlbridge.metrics import geometric_mean
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Estimator
 from dvlbridge.repair.blend import choose_blend
@@ -57,9 +58,10 @@ NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
 OPSET = 17
 BLEND_SELECTION = (
     "weights: least-squares combination of the projected networks' velocities with the "
-    "constrained stage's over all validation samples and pairs (paper protocol); members: the "
-    "set of networks with the lowest leave-one-recording-out vector RMSE on validation among "
-    "those whose weights form a convex blend"
+    "constrained stage's over the validation samples and pairs (paper protocol), every recording "
+    "weighing the same; members: the set of networks with the lowest geometric mean over "
+    "validation recordings of the leave-one-recording-out vector RMSE, among those whose weights "
+    "form a convex blend"
 )
 
 
@@ -122,14 +124,6 @@ def every_pair(data: Windows) -> Batch:
 def _loss(net: RepairNet, batch: Batch, scale: float) -> Tensor:
     out = net(batch.history, batch.current, batch.pair)
     return torch.mean(torch.square((out - batch.target) / scale))
-
-
-def geometric_mean(values: Sequence[float]) -> float:
-    """The selection score over validation recordings: each recording weighs the same.
-
-    A pooled RMSE would be decided by the most agitated recording alone.
-    """
-    return float(np.exp(np.mean(np.log(values))))
 
 
 @dataclass
