@@ -261,3 +261,13 @@ def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str,
         extra=["--config", str(config)],
     )
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=False)
+
+
+def test_blend_first_through_the_environment(tmp_path: Path, clean_env: dict[str, str]) -> None:
+    """The validation-chosen blend answers every two-beam ensemble when it is put first."""
+    link = tmp_path / "dvl"
+    env = {**clean_env, "DVLBRIDGE_REPAIR_ORDER": "blend,constrained,average"}
+    run = run_bridge_and_sim(tmp_path, env, str(link), ["--pty", "--link", str(link), *DROPS])
+    starting = run.logged("bridge.starting")[0]
+    assert starting["stages"][0] == "blend" and "blend" not in starting["unavailable"]
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
