@@ -65,6 +65,14 @@ def test_text_table_and_selected_estimators(
     assert code == 0
     text = capsys.readouterr().out
     assert "average" in text and "constrained" in text and "missbeamnet" not in text
+    rows: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        cells = line.split()
+        if cells and cells[0] in ("average", "constrained"):
+            rows.setdefault(cells[0], cells)  # the first table's row
+    # the change of RMSE against the average: none for the average, negative when better
+    assert rows["average"][6] == "-"
+    assert float(rows["constrained"][6].rstrip("%")) < 0
 
 
 def test_unknown_estimator_and_missing_file(tmp_path: Path) -> None:
