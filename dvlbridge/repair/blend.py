@@ -27,6 +27,7 @@ import numpy as np
 
 from dvlbridge.metrics import geometric_mean
 from dvlbridge.repair.base import Array
+from dvlbridge.repair.constrained import convex_weights
 from dvlbridge.repair.evaluation import Repairs
 
 
@@ -104,7 +105,7 @@ def choose_blend(
             score = geometric_mean(held_out)
             scores["+".join(subset)] = score
             w = fit(recordings, subset)
-            if np.all(w >= 0.0) and w.sum() <= 1.0:
+            if convex_weights(w, slack=0.0):  # as fitted, never rounded: no slack
                 valid.append((score, subset, w))
     if not valid:
         raise ValueError("no candidate set has weights forming a convex blend")

@@ -16,12 +16,23 @@ exactly with it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import Array, Estimator, NotEnoughHistoryError, RepairRequest
+
+#: Rounding slack on a blend's total weight: weights written by hand or read back from a
+#: manifest may sum a rounding error above 1.
+SUM_SLACK = 1e-9
+
+
+def convex_weights(weights: Sequence[float] | Array, *, slack: float = SUM_SLACK) -> bool:
+    """Each weight >= 0 (NaN is not), and at most 1 in total (plus ``slack``)."""
+    w = np.asarray(weights, dtype=np.float64)
+    return bool(np.all(w >= 0.0) and w.sum() <= 1.0 + slack)
 
 
 @dataclass(frozen=True)
@@ -139,12 +150,10 @@ class ProjectedEstimator:
     lines: _GeometryLines = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        weights = np.asarray(self.weights, dtype=np.float64)
         if (
             not self.members
             or len(self.weights) != len(self.members)
-            or not np.all(weights >= 0.0)
-            or not weights.sum() <= 1.0 + 1e-9
+            or not convex_weights(self.weights)
         ):
             raise ValueError(
                 f"{self.name}: weights {self.weights} for {len(self.members)} members are not "

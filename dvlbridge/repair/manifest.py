@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from dvlbridge.errors import ModelError
+from dvlbridge.repair.constrained import convex_weights
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -79,8 +80,8 @@ def blend_members(
     if (
         not isinstance(weights, list)
         or len(weights) != len(members)
-        or not all(isinstance(w, int | float) and w >= 0.0 for w in weights)
-        or not sum(weights) <= 1.0 + 1e-9
+        or not all(isinstance(w, int | float) for w in weights)
+        or not convex_weights(weights)
     ):
         raise ModelError(f"invalid blend weights {weights!r} for members {members}")
     return tuple(members), tuple(float(w) for w in weights)
