@@ -88,9 +88,9 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
     for name, r in reports.items():
         m = r.mean
         # the RMSE's change relative to the average estimator's: negative is better
-        change = f"{(m.rmse / base.mean.rmse - 1) * 100:+.1f}%" if base is not None else "-"
-        if r is base:
-            change = "-"
+        change = (
+            "-" if base is None or r is base else f"{(m.rmse / base.mean.rmse - 1) * 100:+.1f}%"
+        )
         row = f"{name:<23}{m.rmse:>9.5f}{m.mae:>9.5f}{m.r2:>8.4f}{m.vaf:>8.2f}{m.vector_rmse:>9.5f}"
         row += f"{change:>8}" + "".join(f"{r.outage[d].rmse:>9.5f}" for d in durations)
         lines.append(row)

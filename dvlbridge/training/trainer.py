@@ -225,7 +225,7 @@ def _report_json(report: StageReport) -> dict[str, Any]:
 
 def _blend(
     constrained: Estimator,
-    projections: dict[str, ProjectedEstimator],
+    networks: dict[str, OnnxEstimator],
     val_recs: Sequence[Recording],
     geometry: BeamGeometry,
     *,
@@ -233,7 +233,10 @@ def _blend(
     progress: TextIO,
 ) -> dict[str, Any]:
     """The manifest entry of the blend stage, or none when no convex blend fits."""
-    candidates: dict[str, Estimator] = {"constrained": constrained, **projections}
+    candidates: dict[str, Estimator] = {
+        "constrained": constrained,
+        **{n: ProjectedEstimator((net,), (1.0,), geometry, 1.0, n) for n, net in networks.items()},
+    }
     try:
         choice = choose_blend(
             [
@@ -246,7 +249,7 @@ def _blend(
                 for rec in val_recs
             ],
             "constrained",
-            list(projections),
+            list(networks),
         )
     except ValueError as err:
         progress.write(f"{BLEND_STAGE}: not written: {err}\n")
@@ -257,7 +260,7 @@ def _blend(
         f"{', '.join(f'{k} {v:.5f}' for k, v in choice.scores.items())})\n"
     )
     blend = ProjectedEstimator(
-        tuple(projections[m].members[0] for m in choice.members),
+        tuple(networks[m] for m in choice.members),
         choice.weights,
         geometry,
         1.0,
@@ -325,7 +328,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
 
     stages: dict[str, Any] = {}
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
-    projections: dict[str, ProjectedEstimator] = {}
+    networks: dict[str, OnnxEstimator] = {}
     for name in ("average", "constrained"):
         probe: Estimator = (
             AverageEstimator(beam_sigma=1.0, history=config.history)
@@ -362,14 +365,14 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "beam_sigma": sigma,
             "validation": metrics,
         }
-        projections[name] = ProjectedEstimator((network,), (1.0,), geometry, 1.0, name)
+        networks[name] = network
         for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
             stage = ProjectedEstimator((network,), (1.0,), geometry, 1.0, projected)
             sigma, metrics = validate(stage)
             stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
-    if projections:
+    if networks:
         stages |= _blend(
-            constrained, projections, val_recs, geometry, validate=validate, progress=progress
+            constrained, networks, val_recs, geometry, validate=validate, progress=progress
         )
     manifest: dict[str, Any] = {
         "format": FORMAT,
