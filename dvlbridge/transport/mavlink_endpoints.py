@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+from collections.abc import Callable
 
 import serial
 
@@ -103,94 +104,94 @@ class _SocketEndpoint(_CountingEndpoint):
             sock.close()
 
 
-class UdpOut(_SocketEndpoint):
+class _UdpEndpoint(_SocketEndpoint):
+    """What both UDP ends share: a non-blocking socket opened on demand, and an absent
+    peer (no buffer space, or an ICMP port-unreachable from an earlier datagram, reported
+    as refused) counted as a drop."""
+
+    def _open(self) -> socket.socket:
+        raise NotImplementedError
+
+    def _recv(self, sock: socket.socket) -> bytes:
+        raise NotImplementedError
+
     def maintain(self) -> None:
         if self._sock is not None:
             return
         try:
-            infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
-            family, kind, proto, _, address = infos[0]
-            sock = socket.socket(family, kind, proto)
-            sock.setblocking(False)
-            sock.connect(address)
+            sock = self._open()
         except OSError:
             self._stats.errors += 1
             return
         self._sock = sock
         self._stats.connects += 1
+
+    def _send_datagram(self, send: Callable[[], object]) -> bool:
+        try:
+            send()
+        except (BlockingIOError, ConnectionRefusedError):
+            return self._drop()
+        except OSError:
+            return self._drop(error=True)
+        self._stats.sent += 1
+        return True
+
+    def receive(self) -> bytes:
+        if self._sock is None:
+            return b""
+        try:
+            data = self._recv(self._sock)
+        except (BlockingIOError, ConnectionRefusedError):
+            return b""
+        except OSError:
+            self._stats.errors += 1
+            return b""
+        self._stats.bytes_in += len(data)
+        return data
+
+
+class UdpOut(_UdpEndpoint):
+    def _open(self) -> socket.socket:
+        infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
+        family, kind, proto, _, address = infos[0]
+        sock = socket.socket(family, kind, proto)
+        sock.setblocking(False)
+        sock.connect(address)
+        return sock
+
+    def _recv(self, sock: socket.socket) -> bytes:
+        return sock.recv(RECV_MAX)
 
     def send(self, data: bytes) -> bool:
         if self._sock is None:
             self.maintain()
-        if self._sock is None:
+        sock = self._sock
+        if sock is None:
             return self._drop()
-        try:
-            self._sock.send(data)
-        except (BlockingIOError, ConnectionRefusedError):
-            # refused: an ICMP port-unreachable from an earlier datagram; the peer is absent
-            return self._drop()
-        except OSError:
-            return self._drop(error=True)
-        self._stats.sent += 1
-        return True
-
-    def receive(self) -> bytes:
-        if self._sock is None:
-            return b""
-        try:
-            data = self._sock.recv(RECV_MAX)
-        except (BlockingIOError, ConnectionRefusedError):
-            return b""
-        except OSError:
-            self._stats.errors += 1
-            return b""
-        self._stats.bytes_in += len(data)
-        return data
+        return self._send_datagram(lambda: sock.send(data))
 
 
-class UdpIn(_SocketEndpoint):
+class UdpIn(_UdpEndpoint):
     def __init__(self, host: str, port: int) -> None:
         super().__init__(host, port)
         self._peer: tuple[str, int] | None = None
 
-    def maintain(self) -> None:
-        if self._sock is not None:
-            return
-        try:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.setblocking(False)
-            sock.bind((self.host, self.port))
-        except OSError:
-            self._stats.errors += 1
-            return
-        self._sock = sock
-        self._stats.connects += 1
+    def _open(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setblocking(False)
+        sock.bind((self.host, self.port))
+        return sock
+
+    def _recv(self, sock: socket.socket) -> bytes:
+        data, self._peer = sock.recvfrom(RECV_MAX)
+        return data
 
     def send(self, data: bytes) -> bool:
-        if self._sock is None or self._peer is None:
+        sock, peer = self._sock, self._peer
+        if sock is None or peer is None:
             return self._drop()
-        try:
-            self._sock.sendto(data, self._peer)
-        except (BlockingIOError, ConnectionRefusedError):
-            return self._drop()
-        except OSError:
-            return self._drop(error=True)
-        self._stats.sent += 1
-        return True
-
-    def receive(self) -> bytes:
-        if self._sock is None:
-            return b""
-        try:
-            data, self._peer = self._sock.recvfrom(RECV_MAX)
-        except (BlockingIOError, ConnectionRefusedError):
-            return b""
-        except OSError:
-            self._stats.errors += 1
-            return b""
-        self._stats.bytes_in += len(data)
-        return data
+        return self._send_datagram(lambda: sock.sendto(data, peer))
 
 
 class TcpClient(_SocketEndpoint):
