@@ -48,7 +48,7 @@ class Window:
         return cls(float(start), float(duration))
 
     def contains(self, t: float) -> bool:
-        return self.start <= t < self.start + self.duration
+        return self.start <= t < self.end
 
     @property
     def end(self) -> float:
