@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dvlbridge.cli import main
+from dvlbridge.repair.chain import STAGE_NAMES
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
@@ -32,15 +33,7 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     names = set(out["estimators"])
-    assert names == {
-        "missbeamnet",
-        "libeamsnet",
-        "average",
-        "constrained",
-        "constrainednet",
-        "missbeamnet_projected",
-        "blend",
-    }
+    assert names == set(STAGE_NAMES)  # every stage by default
     for report in out["estimators"].values():
         assert set(report) == {"mean", "pairs", "outage"}
         assert set(report["mean"]) == METRICS

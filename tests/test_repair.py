@@ -16,7 +16,7 @@ from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import NotEnoughHistoryError, RepairRequest
-from dvlbridge.repair.chain import InlineStageRunner, build_chain
+from dvlbridge.repair.chain import NETWORK_STAGES, InlineStageRunner, build_chain
 from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator, constraint_line
 from dvlbridge.repair.dataset import PAIRS, paper_geometry
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
@@ -187,7 +187,7 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
     beams = GEOMETRY.beams(v)
     chain = build_chain(["missbeamnet_projected", "blend"], 0.01, InlineStageRunner())
     assert chain.unavailable == ()
-    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
+    for name in NETWORK_STAGES:
         stage = OnnxEstimator.load(name, models_dir(), manifest)
         assert stage.beam_sigma == manifest["stages"][name]["beam_sigma"]
         out = stage.estimate(request(np.tile(beams, (3, 1)), beams, (1, 2)))

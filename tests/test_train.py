@@ -10,19 +10,26 @@ import pytest
 
 from dvlbridge.cli import main
 from dvlbridge.repair.base import RepairRequest
-from dvlbridge.repair.chain import InlineStageRunner, RepairResult, build_chain
+from dvlbridge.repair.chain import (
+    SEED_AVERAGED_STAGES,
+    InlineStageRunner,
+    RepairResult,
+    build_chain,
+)
 from dvlbridge.repair.manifest import read_manifest, sha256_file
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 
+def _smoke(out: Path, *extra: str) -> int:
+    base = ["train", "--epochs", "1", "--max-steps", "3", "--trajectories", "1,2"]
+    return main([*base, "--out", str(out), *extra])
+
+
 def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     out = tmp_path / "models"
-    code = main(
-        ["train", "--epochs", "1", "--max-steps", "3", "--trajectories", "1,2", "--out", str(out)]
-    )
-    assert code == 0
+    assert _smoke(out, "--seeds", "2") == 0
     manifest = read_manifest(out)
     assert manifest["training"]["trajectories"] == [1, 2]
     assert manifest["history"] == 3
@@ -33,12 +40,23 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
         assert [i["name"] for i in entry["inputs"]] == ["history", "current", "pair"]
         assert entry["beam_sigma"] > 0
         assert set(entry["validation"]["mean"]) == {"rmse", "mae", "r2", "vaf", "vector_rmse"}
+    for name in ("missbeamnet_seeds", "libeamsnet_seeds", "constrainednet_seeds"):
+        entry = manifest["stages"][name]
+        assert entry["seeds"] == 2
+        assert entry["steps"] == [3, 3]
+        assert entry["sha256"] == sha256_file(out / entry["file"])
+        single = manifest["stages"][name.removesuffix("_seeds")]
+        assert entry["parameters"] == 2 * single["parameters"]
+    assert set(manifest["stages"]["blend"]["members"]) <= set(SEED_AVERAGED_STAGES)
     for name in ("average", "constrained"):
         assert manifest["stages"][name]["beam_sigma"] > 0
     json.dumps(manifest)  # plain JSON all the way down
 
     chain = build_chain(
-        ["missbeamnet", "libeamsnet", "constrainednet"], 0.01, InlineStageRunner(), out
+        ["missbeamnet", "libeamsnet", "constrainednet", *SEED_AVERAGED_STAGES],
+        1.0,  # loading is under test, not speed: a generous budget on a busy machine
+        InlineStageRunner(),
+        out,
     )
     assert chain.unavailable == ()
     request = RepairRequest(
@@ -53,7 +71,37 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     assert np.all(np.isfinite(result.beams))
 
 
+def test_further_seeds_leave_the_first_network_as_it_was(tmp_path: Path) -> None:
+    """Every network's first seed trains before any further one: the single networks do not
+    depend on --seeds, and one seed makes no seed-averaged stage."""
+    assert _smoke(tmp_path / "one", "--seeds", "1", "--networks", "libeamsnet") == 0
+    assert _smoke(tmp_path / "two", "--seeds", "2", "--networks", "libeamsnet") == 0
+    one, two = read_manifest(tmp_path / "one"), read_manifest(tmp_path / "two")
+    assert one["stages"]["libeamsnet"]["sha256"] == two["stages"]["libeamsnet"]["sha256"]
+    assert "libeamsnet_seeds" not in one["stages"]
+    assert "libeamsnet_seeds" in two["stages"]
+    assert one["training"]["seeds"] == 1
+
+
 def test_bad_arguments_are_refused(tmp_path: Path) -> None:
+    assert main(["train", "--seeds", "0", "--out", str(tmp_path)]) == 2
     assert main(["train", "--networks", "nonsense", "--out", str(tmp_path)]) == 2
     assert main(["train", "--trajectories", "12,13", "--out", str(tmp_path)]) == 2
     assert not any(tmp_path.iterdir())
+
+
+def test_seed_average_is_the_mean_of_its_members() -> None:
+    torch = pytest.importorskip("torch")
+    from dvlbridge.training.networks import Normalisation, SeedAverage, libeamsnet  # noqa: PLC0415
+
+    norm = Normalisation(beam_mean=(0.5, 0.4, -0.3, -0.2), beam_std=0.3, step_std=0.02)
+    torch.manual_seed(1)
+    members = [libeamsnet(norm, 3).eval() for _ in range(3)]
+    history = torch.randn(5, 3, 4) * 0.3
+    current = torch.randn(5, 4) * 0.3
+    pair = torch.nn.functional.one_hot(torch.arange(5) % 6, 6).float()
+    with torch.no_grad():
+        outputs = [m(history, current, pair) for m in members]
+        mean = SeedAverage(members).eval()(history, current, pair)
+    assert not torch.allclose(outputs[0], outputs[1])
+    assert torch.allclose(mean, sum(outputs) / 3, atol=1e-6)

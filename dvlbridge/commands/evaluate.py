@@ -33,14 +33,12 @@ from dvlbridge.repair.dataset import (
 from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 
+#: The paper's three first, then every other stage.
 DEFAULT_ESTIMATORS = (
     "missbeamnet",
     "libeamsnet",
     "average",
-    "constrained",
-    "constrainednet",
-    "missbeamnet_projected",
-    "blend",
+    *(n for n in STAGE_NAMES if n not in ("missbeamnet", "libeamsnet", "average")),
 )
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
@@ -50,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--estimators",
         default=",".join(DEFAULT_ESTIMATORS),
-        help=f"comma-separated stages (default: all of {', '.join(STAGE_NAMES)})",
+        help=f"comma-separated stages (default: all, {', '.join(DEFAULT_ESTIMATORS)})",
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument(

@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of data noise and weights")
     parser.add_argument(
+        "--seeds",
+        type=int,
+        default=3,
+        help="also train each network from this many seeds in all and average them, for the "
+        "blend (default 3; 1: no seed-averaged networks)",
+    )
+    parser.add_argument(
         "--trajectories",
         default="1-11",
         help="Snapir trajectories to train and validate on, e.g. 1-11 or 1,2 (default 1-11)",
@@ -56,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
     if unknown or not networks:
         sys.stderr.write(f"unknown networks {unknown}; choose from {', '.join(NETWORKS)}\n")
         return 2
-    if args.epochs < 1 or (args.max_steps is not None and args.max_steps < 1):
-        sys.stderr.write("--epochs and --max-steps must be positive\n")
+    if args.epochs < 1 or args.seeds < 1 or (args.max_steps is not None and args.max_steps < 1):
+        sys.stderr.write("--epochs, --seeds and --max-steps must be positive\n")
         return 2
     try:
         trajectories = _trajectories(args.trajectories)
@@ -73,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         max_steps=args.max_steps,
         seed=args.seed,
+        seeds=args.seeds,
         networks=networks,
         trajectories=trajectories,
     )

@@ -53,12 +53,16 @@ from dvlbridge.resources import models_dir as shipped_models_dir
 
 log = structlog.get_logger(__name__)
 
+#: The networks training makes, each one model file.
+NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet")
+#: Each network averaged over several training seeds, one model file too.
+SEED_AVERAGED_STAGES = {f"{name}_seeds": name for name in NETWORKS}
 #: Stages that need an ONNX model, and the model-based ones.
-NETWORK_STAGES = ("missbeamnet", "libeamsnet", "constrainednet")
+NETWORK_STAGES = (*NETWORKS, *SEED_AVERAGED_STAGES)
 #: Stages that project a network's estimate onto the measured beams' constraint line.
 PROJECTED_STAGES = {"missbeamnet_projected": "missbeamnet"}
-#: Projected networks blended with the constrained stage; training chooses which, and the
-#: weights (the manifest's ``members`` and ``weights``).
+#: Projected networks (the seed-averaged ones, when trained) blended with the constrained
+#: stage; training chooses which, and the weights (the manifest's ``members`` and ``weights``).
 BLEND_STAGE = "blend"
 MODEL_BASED_STAGES = ("constrained", "average")
 #: Estimators that run inline (bounded, microseconds): see the module docstring.

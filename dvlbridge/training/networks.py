@@ -19,6 +19,7 @@ baseline.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -261,3 +262,19 @@ class ConstrainedNet(RepairNet):
         t = t0 + self.mlp(features) * scale
         beams = (v_p + t * n) @ self.matrix.T
         return torch.einsum("bi,bij->bj", beams, sel)
+
+
+class SeedAverage(nn.Module):
+    """The mean estimate of networks trained alike from different seeds, as one graph.
+
+    Each member's error is partly its own (its initial weights and batch
+    order); the mean keeps what they share, so it varies less than any one.
+    The interface is that of its members.
+    """
+
+    def __init__(self, members: Sequence[RepairNet]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, history: Tensor, current: Tensor, pair: Tensor) -> Tensor:
+        return torch.stack([m(history, current, pair) for m in self.members]).mean(dim=0)

@@ -21,7 +21,7 @@ from dvlbridge.metrics import geometric_mean
 from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import HISTORY, Estimator
 from dvlbridge.repair.blend import choose_blend
-from dvlbridge.repair.chain import BLEND_STAGE, PROJECTED_STAGES
+from dvlbridge.repair.chain import BLEND_STAGE, PROJECTED_STAGES, SEED_AVERAGED_STAGES
 from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.dataset import (
     PAIRS,
@@ -46,6 +46,7 @@ from dvlbridge.training.networks import (
     ConstrainedNet,
     Normalisation,
     RepairNet,
+    SeedAverage,
     libeamsnet,
     missbeamnet,
 )
@@ -75,6 +76,8 @@ class TrainConfig:
     batch: int = 4
     seed: int = 0
     max_steps: int | None = None
+    #: Each network is also trained from this many seeds in all and averaged (1: not).
+    seeds: int = 3
     networks: tuple[str, ...] = tuple(NETWORKS)
     trajectories: tuple[int, ...] = TRAIN_TRAJECTORIES
     validation_fraction: float = VALIDATION_FRACTION
@@ -132,6 +135,7 @@ class FitResult:
     best_epoch: int
     best_val_rmse: float
     steps: int
+    time_s: float
 
 
 def fit(
@@ -149,6 +153,7 @@ def fit(
     The score is the geometric mean over validation recordings of the RMSE
     of the estimated beams against the measured ones (m/s).
     """
+    fit_started = time.perf_counter()
     scale = net.step_std
     optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
     schedule = torch.optim.lr_scheduler.StepLR(
@@ -196,10 +201,16 @@ def fit(
             break
     net.load_state_dict(best[2])
     net.eval()
-    return FitResult(net=net, best_epoch=best[0], best_val_rmse=best[1], steps=steps)
+    return FitResult(
+        net=net,
+        best_epoch=best[0],
+        best_val_rmse=best[1],
+        steps=steps,
+        time_s=time.perf_counter() - fit_started,
+    )
 
 
-def export(net: RepairNet, path: Path, history: int) -> None:
+def export(net: torch.nn.Module, path: Path, history: int) -> None:
     example = (
         torch.zeros(1, history, 4),
         torch.zeros(1, 4),
@@ -326,6 +337,45 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         )
         return report.beam_rmse, {**_report_json(report), "score": score}
 
+    def fit_network(name: str, label: str, fit_rng: np.random.Generator) -> FitResult:
+        return fit(
+            label,
+            NETWORKS[name](norm, geometry, config.history),
+            train=train_windows,
+            val=val_batches,
+            config=config,
+            rng=fit_rng,
+            progress=progress,
+        )
+
+    def export_stage(
+        name: str, net: torch.nn.Module, results: Sequence[FitResult]
+    ) -> tuple[OnnxEstimator, dict[str, Any]]:
+        file = f"{name}.onnx"
+        export(net, config.out / file, config.history)
+        network = OnnxEstimator(name, 1.0, config.history, open_session(config.out / file))
+        sigma, metrics = validate(network)
+        return network, {
+            "file": file,
+            "sha256": sha256_file(config.out / file),
+            "inputs": [{"name": n, "shape": shapes[n], "dtype": "float32"} for n in INPUTS],
+            "outputs": [{"name": OUTPUT, "shape": shapes[OUTPUT], "dtype": "float32"}],
+            "normalisation": norm.as_dict(),
+            "parameters": sum(p.numel() for p in net.parameters()),
+            **(
+                {"best_epoch": results[0].best_epoch, "steps": results[0].steps}
+                if len(results) == 1
+                else {
+                    "seeds": len(results),
+                    "best_epoch": [r.best_epoch for r in results],
+                    "steps": [r.steps for r in results],
+                }
+            ),
+            "train_time_s": round(sum(r.time_s for r in results), 1),
+            "beam_sigma": sigma,
+            "validation": metrics,
+        }
+
     stages: dict[str, Any] = {}
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
     networks: dict[str, OnnxEstimator] = {}
@@ -337,42 +387,38 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         )
         sigma, metrics = validate(probe)
         stages[name] = {"beam_sigma": sigma, "validation": metrics}
+    trained: dict[str, list[FitResult]] = {}
     for name in config.networks:
-        net_started = time.perf_counter()
-        result = fit(
-            name,
-            NETWORKS[name](norm, geometry, config.history),
-            train=train_windows,
-            val=val_batches,
-            config=config,
-            rng=rng,
-            progress=progress,
-        )
-        file = f"{name}.onnx"
-        export(result.net, config.out / file, config.history)
-        network = OnnxEstimator(name, 1.0, config.history, open_session(config.out / file))
-        sigma, metrics = validate(network)
-        stages[name] = {
-            "file": file,
-            "sha256": sha256_file(config.out / file),
-            "inputs": [{"name": n, "shape": shapes[n], "dtype": "float32"} for n in INPUTS],
-            "outputs": [{"name": OUTPUT, "shape": shapes[OUTPUT], "dtype": "float32"}],
-            "normalisation": norm.as_dict(),
-            "parameters": sum(p.numel() for p in result.net.parameters()),
-            "best_epoch": result.best_epoch,
-            "steps": result.steps,
-            "train_time_s": round(time.perf_counter() - net_started, 1),
-            "beam_sigma": sigma,
-            "validation": metrics,
-        }
-        networks[name] = network
+        result = fit_network(name, name, rng)
+        networks[name], stages[name] = export_stage(name, result.net, [result])
+        trained[name] = [result]
         for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
-            stage = ProjectedEstimator((network,), (1.0,), geometry, 1.0, projected)
+            stage = ProjectedEstimator((networks[name],), (1.0,), geometry, 1.0, projected)
             sigma, metrics = validate(stage)
             stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
+    # The further seeds come after every network's first, which is then the same as
+    # without them.
+    for member in range(1, config.seeds):
+        torch.manual_seed(int(np.random.SeedSequence([config.seed, member]).generate_state(1)[0]))
+        member_rng = np.random.default_rng([config.seed, member])
+        for name in config.networks:
+            trained[name].append(fit_network(name, f"{name} seed {member}", member_rng))
+    averaged: dict[str, OnnxEstimator] = {}
+    if config.seeds > 1:
+        for stage_name, name in SEED_AVERAGED_STAGES.items():
+            if name in trained:
+                results = trained[name]
+                averaged[stage_name], stages[stage_name] = export_stage(
+                    stage_name, SeedAverage([r.net for r in results]).eval(), results
+                )
     if networks:
         stages |= _blend(
-            constrained, networks, val_recs, geometry, validate=validate, progress=progress
+            constrained,
+            averaged or networks,
+            val_recs,
+            geometry,
+            validate=validate,
+            progress=progress,
         )
     manifest: dict[str, Any] = {
         "format": FORMAT,
@@ -403,6 +449,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "recordings of the estimated-beam RMSE (score)",
             "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
             "pairs": "one model per network, told the pair; a random pair per window each epoch",
+            "seeds": config.seeds,
         },
         "seed": config.seed,
         "torch_version": torch.__version__,
