@@ -14,7 +14,7 @@ from conftest import REPO
     [
         ["ruff", "check", "."],
         ["ruff", "format", "--check", "."],
-        ["mypy"],  # packages and strictness come from pyproject.toml
+        ["mypy"],  # files and strictness come from pyproject.toml
     ],
     ids=["ruff-check", "ruff-format", "mypy"],
 )
