@@ -11,6 +11,7 @@ import pytest
 from dvlbridge.cli import main
 from dvlbridge.repair.base import RepairRequest
 from dvlbridge.repair.chain import (
+    NETWORKS,
     SEED_AVERAGED_STAGES,
     InlineStageRunner,
     RepairResult,
@@ -81,6 +82,12 @@ def test_further_seeds_leave_the_first_network_as_it_was(tmp_path: Path) -> None
     assert "libeamsnet_seeds" not in one["stages"]
     assert "libeamsnet_seeds" in two["stages"]
     assert one["training"]["seeds"] == 1
+
+
+def test_training_builds_every_network_the_chain_loads() -> None:
+    from dvlbridge.training.trainer import NETWORKS as BUILDERS  # noqa: PLC0415 (needs torch)
+
+    assert tuple(BUILDERS) == NETWORKS
 
 
 def test_bad_arguments_are_refused(tmp_path: Path) -> None:

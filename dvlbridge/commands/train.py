@@ -10,6 +10,7 @@ import json
 import sys
 from pathlib import Path
 
+from dvlbridge.repair.chain import NETWORKS as TRAINED_NETWORKS
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import TRAIN_TRAJECTORIES
 
@@ -37,8 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--networks",
-        default="missbeamnet,libeamsnet,constrainednet",
-        help="comma-separated networks to train (default: all)",
+        default=",".join(TRAINED_NETWORKS),
+        help=f"comma-separated networks to train (default: all, {','.join(TRAINED_NETWORKS)})",
     )
 
 
