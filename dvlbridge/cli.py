@@ -14,13 +14,16 @@ from collections.abc import Sequence
 
 #: name -> (module, one-line help). The module defines add_arguments() and run().
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("dvlbridge.commands.demo", "replay Snapir data through the whole bridge and report"),
+    "demo": (
+        "dvlbridge_lab.commands.demo",
+        "replay Snapir data through the bridge and report",
+    ),
     "decode": ("dvlbridge.commands.decode", "print the ensembles of a PD0 file as JSON lines"),
-    "train": ("dvlbridge.commands.train", "train MissBeamNet and LiBeamsNet, export ONNX"),
-    "eval": ("dvlbridge.commands.evaluate", "evaluate the estimators on held-out trajectories"),
-    "bench": ("dvlbridge.commands.bench", "measure latency, throughput and memory"),
-    "soak": ("dvlbridge.commands.soak", "replay 24 h of data through the daemon"),
-    "fuzz": ("dvlbridge.commands.fuzz", "fuzz the PD0 decoder"),
+    "train": ("dvlbridge_lab.commands.train", "train MissBeamNet and LiBeamsNet, export ONNX"),
+    "eval": ("dvlbridge_lab.commands.evaluate", "evaluate the estimators on held-out trajectories"),
+    "bench": ("dvlbridge_lab.commands.bench", "measure latency, throughput and memory"),
+    "soak": ("dvlbridge_lab.commands.soak", "replay 24 h of data through the daemon"),
+    "fuzz": ("dvlbridge_lab.commands.fuzz", "fuzz the PD0 decoder"),
 }
 #: The module behind plain ``dvlbridge [options]``.
 DEFAULT_COMMAND = ("dvlbridge.commands.run", "run the bridge")

@@ -31,13 +31,16 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from dvlbridge.frames import N_BEAMS
+
 Array = npt.NDArray[np.float64]
 Layout = Literal["paper", "janus"]
+#: Beam angle (deg) of the paper's layout: the geometry of the Snapir beams and of the
+#: shipped models, and the model-based stages' default when nothing else is known.
+PAPER_BEAM_ANGLE_DEG = 20.0
 
-N_BEAMS = 4
 
-
-def paper_beam_matrix(alpha_deg: float = 20.0) -> Array:
+def paper_beam_matrix(alpha_deg: float = PAPER_BEAM_ANGLE_DEG) -> Array:
     """Cohen & Klein eq. 1, frame x fwd / y stbd / z down; beam i at azimuth 45 + 90 (i-1)."""
     a = math.radians(alpha_deg)
     rows = []
@@ -182,3 +185,8 @@ def body_to_ned(velocity_body: Array, roll: float, pitch: float, yaw: float) -> 
     """Rotate a body-frame velocity to NED with the vehicle attitude (radians)."""
     out: Array = rotation_rpy(roll, pitch, yaw) @ velocity_body
     return out
+
+
+def paper_geometry() -> BeamGeometry:
+    """The paper's layout at its 20-degree beam angle."""
+    return BeamGeometry.create("paper", PAPER_BEAM_ANGLE_DEG)

@@ -558,3 +558,18 @@ def decode_all(
     if tail is not None:
         events.append(tail)
     return events, decoder.stats
+
+
+def split_ensembles(data: bytes) -> list[bytes]:
+    """Cut a clean PD0 recording into the raw bytes of its ensembles by their declared lengths.
+
+    Nothing is validated: this is for files known to be clean (use :class:`Pd0Decoder`
+    for anything else). A trailing piece shorter than a header is left out.
+    """
+    out: list[bytes] = []
+    pos = 0
+    while pos + 4 <= len(data):
+        (length,) = struct.unpack_from("<H", data, pos + 2)
+        out.append(data[pos : pos + length + CHECKSUM_BYTES])
+        pos += length + CHECKSUM_BYTES
+    return out

@@ -8,16 +8,17 @@ the order of calls, and adding one kind of fault never changes another.
 from __future__ import annotations
 
 import enum
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-N_BEAMS = 4
+from dvlbridge.frames import N_BEAMS
+from dvlbridge.pd0 import CHECKSUM_BYTES
+from dvlbridge.repair.base import PAIRS
 
 #: ``--drop-random``: a random dropout silences one of these beam pairs (0-based) ...
-RANDOM_DROP_PAIRS: tuple[tuple[int, int], ...] = tuple(itertools.combinations(range(N_BEAMS), 2))
+RANDOM_DROP_PAIRS = PAIRS
 #: ... for a duration drawn uniformly from this range (seconds of stream time).
 RANDOM_DROP_SECONDS = (2.0, 10.0)
 
@@ -25,7 +26,6 @@ RANDOM_DROP_SECONDS = (2.0, 10.0)
 FLIP_BYTES = (1, 3)
 #: ``--corrupt``: length of the garbage inserted before an ensemble (inclusive).
 GARBAGE_BYTES = (1, 64)
-CHECKSUM_BYTES = 2
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,14 +14,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dvlbridge import bench
 from dvlbridge.config import Config, RepairConfig
 from dvlbridge.frames import Ensemble
 from dvlbridge.pd0 import decode_all, encode
-from dvlbridge.repair.base import HISTORY
-from dvlbridge.repair.dataset import PAIRS
+from dvlbridge.repair.base import HISTORY, PAIRS
 from dvlbridge.repair.manifest import read_manifest
 from dvlbridge.resources import models_dir
+from dvlbridge_lab import bench
 
 MODELS = models_dir()
 HAVE_MODELS = all((MODELS / f"{n}.onnx").exists() for n in bench.TORCH_NETWORKS)

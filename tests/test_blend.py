@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dvlbridge.repair.blend import choose_blend, fit_weights
-from dvlbridge.repair.evaluation import Repairs
+from dvlbridge_lab.evaluation.protocols import Repairs
+from dvlbridge_lab.training.blend import choose_blend, fit_weights
 
 Arr = np.ndarray[Any, Any]
 

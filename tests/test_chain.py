@@ -10,9 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dvlbridge.daemon import ThreadedStageRunner
 from dvlbridge.errors import ConfigError
-from dvlbridge.repair.average import AverageEstimator
 from dvlbridge.repair.base import Array, Estimator, RepairRequest, StageTimeoutError
 from dvlbridge.repair.chain import (
     STAGE_NAMES,
@@ -23,6 +21,8 @@ from dvlbridge.repair.chain import (
     UnavailableStage,
     build_chain,
 )
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.runtime.bridge import ThreadedStageRunner
 
 BUDGET = 0.010
 MARGIN = 0.002

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dvlbridge.commands.fuzz import real_ensembles
-from dvlbridge.commands.soak import soak
 from dvlbridge.frames import Ensemble
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
 from dvlbridge.snapir import load_trajectory
+from dvlbridge_lab.commands.fuzz import real_ensembles
+from dvlbridge_lab.commands.soak import soak
 from firmware_sim.faults import Corruptor, Dropouts, FaultKind
 from firmware_sim.synth import stream
 

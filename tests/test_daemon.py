@@ -20,16 +20,16 @@ from typing import Any
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from support.loopback import LoopbackEndpoint, LoopbackSource
 
 from dvlbridge import config as config_module
 from dvlbridge.config import Config
-from dvlbridge.daemon import Bridge, Sources, sd_notify, watchdog_interval
 from dvlbridge.errors import TransportError
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.chain import RepairFailure, RepairResult
-from dvlbridge.transport.loopback import LoopbackEndpoint, LoopbackSource
+from dvlbridge.runtime.bridge import Bridge, Sources, sd_notify, watchdog_interval
 from dvlbridge.transport.mavlink_endpoints import (
     TcpClient,
     UdpIn,

@@ -2,7 +2,7 @@
 
 The process tests run the real daemon (``python -m dvlbridge.cli``) on the
 simulator's pseudo-terminal and listen for its MAVLink like an autopilot
-would (helpers from :mod:`dvlbridge.commands.soak`).
+would (helpers from :mod:`dvlbridge_lab.commands.soak`).
 """
 
 from __future__ import annotations
@@ -24,14 +24,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from structlog.testing import capture_logs
 
-from dvlbridge.commands.soak import BridgeProcess, MavlinkListener, SimProcess
-from dvlbridge.daemon import ThreadedStageRunner
-from dvlbridge.repair.average import AverageEstimator
-from dvlbridge.repair.base import Array, RepairRequest
+from dvlbridge.repair.base import PAIRS, Array, RepairRequest
 from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, load_stages
-from dvlbridge.repair.dataset import PAIRS
 from dvlbridge.repair.manifest import sha256_file, write_manifest
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.runtime.bridge import ThreadedStageRunner
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
+from dvlbridge_lab.commands.soak import BridgeProcess, MavlinkListener, SimProcess
 
 #: The issue's bounds.
 RECOVERY_S = 2.0

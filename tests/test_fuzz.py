@@ -10,9 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from dvlbridge import pd0
-from dvlbridge.commands import fuzz
-from dvlbridge.commands.fuzz import FuzzCase, check_case, mutate, repair
 from dvlbridge.pd0 import ErrorKind, Pd0Decoder, checksum
+from dvlbridge_lab.commands import fuzz
+from dvlbridge_lab.commands.fuzz import FuzzCase, check_case, mutate, repair
 
 CI_EXAMPLES = 300
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dvlbridge.metrics import Metrics, mean_metrics, velocity_metrics
+from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
 
 
 def test_hand_computed_norm_metrics() -> None:

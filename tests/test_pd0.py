@@ -12,8 +12,8 @@ import pytest
 from conftest import TEST_DATA
 from hypothesis import given
 from hypothesis import strategies as st
+from support.strategies import KNOWN_IDS, ensembles, u8, u16
 
-from dvlbridge.frame_strategies import KNOWN_IDS, ensembles, u8, u16
 from dvlbridge.frames import (
     BAD_VELOCITY,
     BottomTrack,

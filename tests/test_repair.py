@@ -13,14 +13,17 @@ import pytest
 import structlog
 
 from dvlbridge.errors import ModelError
-from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.average import AverageEstimator
-from dvlbridge.repair.base import NotEnoughHistoryError, RepairRequest
+from dvlbridge.geometry import BeamGeometry, paper_geometry
+from dvlbridge.repair.base import PAIRS, NotEnoughHistoryError, RepairRequest
 from dvlbridge.repair.chain import NETWORK_STAGES, InlineStageRunner, build_chain
-from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator, constraint_line
-from dvlbridge.repair.dataset import PAIRS, paper_geometry
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
-from dvlbridge.repair.onnxstage import OnnxEstimator
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.repair.stages.constrained import (
+    ConstrainedEstimator,
+    ProjectedEstimator,
+    constraint_line,
+)
+from dvlbridge.repair.stages.onnx import OnnxEstimator
 from dvlbridge.resources import models_dir
 
 GEOMETRY = paper_geometry()

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from dvlbridge.commands import soak
-from dvlbridge.commands.soak import BridgeLog, SimReport, account
 from dvlbridge.resources import models_dir
+from dvlbridge_lab.commands import soak
+from dvlbridge_lab.commands.soak import BridgeLog, SimReport, account
 
 #: Warnings a checkout without trained models adds (its network stages are disabled).
 NO_MODEL_WARNINGS = frozenset({"repair.stage_disabled", "repair.sigma_default"})

@@ -85,7 +85,7 @@ def test_further_seeds_leave_the_first_network_as_it_was(tmp_path: Path) -> None
 
 
 def test_training_builds_every_network_the_chain_loads() -> None:
-    from dvlbridge.training.trainer import NETWORKS as BUILDERS  # noqa: PLC0415 (needs torch)
+    from dvlbridge_lab.training.trainer import NETWORKS as BUILDERS  # noqa: PLC0415 (needs torch)
 
     assert tuple(BUILDERS) == NETWORKS
 
@@ -99,7 +99,7 @@ def test_bad_arguments_are_refused(tmp_path: Path) -> None:
 
 def test_seed_average_is_the_mean_of_its_members() -> None:
     torch = pytest.importorskip("torch")
-    from dvlbridge.training.networks import Normalisation, SeedAverage, libeamsnet  # noqa: PLC0415
+    from dvlbridge_lab.training.networks import Normalisation, SeedAverage, libeamsnet  # noqa: PLC0415
 
     norm = Normalisation(beam_mean=(0.5, 0.4, -0.3, -0.2), beam_std=0.3, step_std=0.02)
     torch.manual_seed(1)

@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = load()
         logs.configure(config.log.format, config.log.level)
-        from dvlbridge.daemon import Bridge  # noqa: PLC0415  (keeps --help light)
+        from dvlbridge.runtime.bridge import Bridge  # noqa: PLC0415  (keeps --help light)
 
         bridge = Bridge(config, reload=load)
     except ConfigError as err:

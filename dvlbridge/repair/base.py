@@ -7,18 +7,33 @@ are 0-based in code (beam 1 is index 0).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from dvlbridge.frames import N_BEAMS
 from dvlbridge.geometry import BeamGeometry
 
 Array = npt.NDArray[np.float64]
 
 #: Past beam vectors an estimator sees (the paper's N).
 HISTORY = 3
+#: Every missing-beam pair, 0-based, in the order of the networks' one-hot pair input.
+PAIRS: tuple[tuple[int, int], ...] = tuple(itertools.combinations(range(N_BEAMS), 2))
+
+
+def pair_label(pair: tuple[int, int]) -> str:
+    """``(0, 1)`` -> ``"1,2"``: beams are numbered from 1 outside the code."""
+    return f"{pair[0] + 1},{pair[1] + 1}"
+
+
+def pair_one_hot(pair: tuple[int, int]) -> Array:
+    out = np.zeros(len(PAIRS))
+    out[PAIRS.index(pair)] = 1.0
+    return out
 
 
 @dataclass(frozen=True, eq=False)

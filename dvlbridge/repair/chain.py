@@ -28,8 +28,7 @@ import numpy as np
 import structlog
 
 from dvlbridge.errors import ConfigError, ModelError
-from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.average import AverageEstimator
+from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import (
     Array,
     Estimator,
@@ -39,8 +38,6 @@ from dvlbridge.repair.base import (
     StageRunner,
     StageTimeoutError,
 )
-from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
-from dvlbridge.repair.dataset import paper_geometry
 from dvlbridge.repair.manifest import (
     MANIFEST,
     beam_sigma,
@@ -48,7 +45,9 @@ from dvlbridge.repair.manifest import (
     read_manifest,
     stage_entry,
 )
-from dvlbridge.repair.onnxstage import OnnxEstimator
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
+from dvlbridge.repair.stages.onnx import OnnxEstimator
 from dvlbridge.resources import models_dir as shipped_models_dir
 
 log = structlog.get_logger(__name__)

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from dvlbridge.errors import ModelError
-from dvlbridge.repair.constrained import convex_weights
+from dvlbridge.repair.stages.constrained import convex_weights
 
 MANIFEST = "manifest.json"
 FORMAT = 1

@@ -139,7 +139,7 @@ class ProjectedEstimator:
     component is ``sum_i w_i t_i + (1 - sum_i w_i) n . v_{k-1}``: one member
     of weight 1 is a plain projection; weights summing to less than 1 shrink
     the members towards the constrained stage (see
-    :func:`dvlbridge.repair.blend.choose_blend`).
+    :func:`dvlbridge_lab.training.blend.choose_blend`).
     """
 
     members: tuple[Estimator, ...]

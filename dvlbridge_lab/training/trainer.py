@@ -16,33 +16,37 @@ import onnx
 import torch
 from torch import Tensor
 
-from dvlbridge.geometry import BeamGeometry
-from dvlbridge.metrics import geometric_mean
-from dvlbridge.repair.average import AverageEstimator
-from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.blend import choose_blend
+from dvlbridge.geometry import BeamGeometry, paper_geometry
+from dvlbridge.repair.base import HISTORY, PAIRS, Estimator
 from dvlbridge.repair.chain import BLEND_STAGE, PROJECTED_STAGES, SEED_AVERAGED_STAGES
-from dvlbridge.repair.constrained import ConstrainedEstimator, ProjectedEstimator
-from dvlbridge.repair.dataset import (
-    PAIRS,
-    VALIDATION_FRACTION,
-    Recording,
-    Windows,
-    paper_geometry,
-    snapir_recordings,
-    split,
-    windows,
+from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
+from dvlbridge.repair.stages.onnx import (
+    INPUTS,
+    OUTPUT,
+    OnnxEstimator,
+    expected_shapes,
+    open_session,
 )
-from dvlbridge.repair.evaluation import (
+from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
+from dvlbridge_lab.evaluation.metrics import geometric_mean
+from dvlbridge_lab.evaluation.protocols import (
     Repairs,
     StageReport,
     evaluate_stage,
     paper_protocol,
 )
-from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
-from dvlbridge.repair.onnxstage import INPUTS, OUTPUT, OnnxEstimator, expected_shapes, open_session
-from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
-from dvlbridge.training.networks import (
+from dvlbridge_lab.training.blend import choose_blend
+from dvlbridge_lab.training.dataset import (
+    VALIDATION_FRACTION,
+    Recording,
+    Windows,
+    snapir_recordings,
+    split,
+    windows,
+)
+from dvlbridge_lab.training.networks import (
     ConstrainedNet,
     Normalisation,
     RepairNet,

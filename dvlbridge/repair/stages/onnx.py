@@ -19,8 +19,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from dvlbridge.errors import ModelError
-from dvlbridge.repair.base import Array, NotEnoughHistoryError, RepairRequest
-from dvlbridge.repair.dataset import PAIRS
+from dvlbridge.repair.base import PAIRS, Array, NotEnoughHistoryError, RepairRequest
 from dvlbridge.repair.manifest import beam_sigma, sha256_file, stage_entry
 
 INPUTS = ("history", "current", "pair")

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.metrics import Metrics, mean_metrics, velocity_metrics
-from dvlbridge.repair.base import HISTORY, Array, Estimator, RepairRequest
-from dvlbridge.repair.dataset import PAIRS, Recording, pair_label
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest, pair_label
+from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
+from dvlbridge_lab.training.dataset import Recording
 
 OUTAGE_DURATIONS = (1, 5, 10, 30)
 

@@ -4,7 +4,7 @@ The blend's free component is ``t_c + sum_i w_i (t_i - t_c)``: the
 constrained stage's ``t_c`` (the last velocity's) moved towards the
 projected networks' ``t_i``. Every validation recording weighs the same, as
 in the score that selects the networks' training epoch
-(:func:`~dvlbridge.metrics.geometric_mean`): the pooled errors would be
+(:func:`~dvlbridge_lab.evaluation.metrics.geometric_mean`): the pooled errors would be
 decided by the most agitated recording alone.
 
 * For a set of members, the weights are the least-squares combination of
@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dvlbridge.metrics import geometric_mean
 from dvlbridge.repair.base import Array
-from dvlbridge.repair.constrained import convex_weights
-from dvlbridge.repair.evaluation import Repairs
+from dvlbridge.repair.stages.constrained import convex_weights
+from dvlbridge_lab.evaluation.metrics import geometric_mean
+from dvlbridge_lab.evaluation.protocols import Repairs
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from dvlbridge import logs
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.geometry import BeamGeometry
+from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
 from dvlbridge.mavlink_out import (
     MSG_ID_ATTITUDE,
     SEVERITY_INFO,
@@ -90,7 +90,6 @@ MAX_AGE_US = 300_000
 BUDGET_OUTCOMES = frozenset({"timeout", "busy"})
 #: Beam angle of the chain's default geometry when the configuration leaves it to the
 #: instrument (requests carry the real one).
-DEFAULT_BEAM_ANGLE_DEG = 20.0
 
 
 class _StageWorker:
@@ -255,7 +254,7 @@ def make_chain(config: Config, runner: StageRunner) -> RepairChain:
     """
     dvl = config.dvl
     geometry = BeamGeometry.create(
-        dvl.layout, dvl.beam_angle_deg or DEFAULT_BEAM_ANGLE_DEG, dvl.convex is not False
+        dvl.layout, dvl.beam_angle_deg or PAPER_BEAM_ANGLE_DEG, dvl.convex is not False
     )
     return build_chain(
         config.repair.order, config.budget_s, runner, config.models_path, geometry=geometry

@@ -10,13 +10,13 @@ What is measured:
 * ``chain_latency_us``: one ensemble at a time, PD0 bytes -> decoder ->
   :class:`~dvlbridge.velocity.VelocitySolver` -> the daemon's repair chain
   (default order, two beams missing, stages on the daemon's
-  :class:`~dvlbridge.daemon.ThreadedStageRunner`) -> NED -> MAVLink bytes.
+  :class:`~dvlbridge.runtime.bridge.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
 * ``stage_latency_us``: each estimator's ``estimate`` alone, on the requests
   of the chain run; the stages are timed in turn on each request, so a burst
   of load on the machine hits all of them alike and their ratios hold.
 * ``torch_eager_us``: MissBeamNet and LiBeamsNet built from the training code
-  (:mod:`dvlbridge.training.networks`) with the weights read from the shipped
+  (:mod:`dvlbridge_lab.training.networks`) with the weights read from the shipped
   ONNX files' initializers (the training code saves no state dict), run in
   PyTorch eager mode on one thread with the same input preparation as the
   ONNX stage, interleaved with it.
@@ -26,7 +26,7 @@ What is measured:
   (the least disturbed by other processes).
 * ``e2e_ensembles_per_s`` / ``e2e_lost``: ``firmware-sim`` on a pty, the
   daemon as a subprocess, a UDP listener (the soak harness of
-  :mod:`dvlbridge.commands.soak`, whose per-ensemble accounting needs the
+  :mod:`dvlbridge_lab.commands.soak`, whose per-ensemble accounting needs the
   daemon's debug log; the daemon starts before the simulator). One run at
   the simulator's maximum speed shows what is lost when the daemon cannot
   keep up; paced runs then double the rate from 100/s until one loses an
@@ -56,22 +56,21 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from dvlbridge.commands.soak import QUIET_S, BridgeProcess, MavlinkListener, SimProcess, account
 from dvlbridge.config import Config
-from dvlbridge.daemon import ThreadedStageRunner, make_chain
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
-from dvlbridge.repair.base import HISTORY, Array, Estimator, RepairRequest
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
 from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
-from dvlbridge.repair.dataset import PAIRS
 from dvlbridge.repair.manifest import read_manifest, stage_entry
-from dvlbridge.repair.onnxstage import network_inputs, with_missing
+from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
+from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
 from dvlbridge.snapir import load_trajectory
 from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
+from dvlbridge_lab.commands.soak import QUIET_S, BridgeProcess, MavlinkListener, SimProcess, account
 from firmware_sim.cli import DEFAULT_TRAJECTORY
 from firmware_sim.synth import Generators, stream
 
@@ -318,7 +317,7 @@ def torch_stage(name: str, models: Path, manifest: dict[str, Any]) -> TorchStage
     import torch  # noqa: PLC0415
     from onnx import numpy_helper  # noqa: PLC0415
 
-    from dvlbridge.training.networks import (  # noqa: PLC0415
+    from dvlbridge_lab.training.networks import (  # noqa: PLC0415
         Normalisation,
         libeamsnet,
         missbeamnet,

@@ -19,19 +19,12 @@ from typing import Any
 import numpy as np
 
 from dvlbridge.errors import ConfigError
-from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import Estimator
+from dvlbridge.geometry import BeamGeometry, paper_geometry
+from dvlbridge.repair.base import PAIRS, Estimator, pair_label
 from dvlbridge.repair.chain import STAGE_NAMES, UnavailableStage, load_stages
-from dvlbridge.repair.dataset import (
-    PAIRS,
-    Recording,
-    pair_label,
-    paper_geometry,
-    recording,
-    snapir_recordings,
-)
-from dvlbridge.repair.evaluation import StageReport, evaluate_stage, paper_protocol
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
+from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
+from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
 
 #: The paper's three first, then every other stage.
 DEFAULT_ESTIMATORS = (

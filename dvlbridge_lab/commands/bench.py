@@ -1,6 +1,6 @@
 """``dvlbridge bench``: latency, throughput and memory of the bridge on this machine.
 
-The measuring code is :mod:`dvlbridge.bench`; this prints its result as JSON
+The measuring code is :mod:`dvlbridge_lab.bench`; this prints its result as JSON
 (``--json``) or as a summary with each target met or missed.
 """
 
@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dvlbridge.bench import BenchError, run_bench, targets_table  # noqa: PLC0415
+    from dvlbridge_lab.bench import BenchError, run_bench, targets_table  # noqa: PLC0415
 
     logs.configure("auto", "warning")  # stderr: stdout carries the result
     try:

@@ -6,7 +6,7 @@ them all:
 * ``history`` (batch, N, 4): the N past beam vectors, m/s, oldest first;
 * ``current`` (batch, 4): the current beams, m/s, 0 at the missing two;
 * ``pair`` (batch, 6): one-hot of the missing pair, in the order of
-  :data:`dvlbridge.repair.dataset.PAIRS`;
+  :data:`dvlbridge_lab.training.dataset.PAIRS`;
 * output ``missing`` (batch, 2): the two missing beams, m/s, in index order.
 
 One model is told which pair is missing instead of one model per pair: the
@@ -26,9 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dvlbridge.repair.base import Array
-from dvlbridge.repair.constrained import constraint_line
-from dvlbridge.repair.dataset import PAIRS
+from dvlbridge.repair.base import PAIRS, Array
+from dvlbridge.repair.stages.constrained import constraint_line
 
 INPUT_NAMES = ("history", "current", "pair")
 OUTPUT_NAME = "missing"

@@ -53,7 +53,7 @@ def _trajectories(text: str) -> tuple[int, ...]:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        from dvlbridge.training.trainer import NETWORKS, TrainConfig, train  # noqa: PLC0415
+        from dvlbridge_lab.training.trainer import NETWORKS, TrainConfig, train  # noqa: PLC0415
     except ImportError as err:
         sys.stderr.write(
             f"dvlbridge train needs the 'train' extra (pip install 'dvlbridge[train]'): {err}\n"

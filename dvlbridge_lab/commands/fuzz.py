@@ -52,6 +52,7 @@ from dvlbridge.pd0 import (
     checksum,
     decode_all,
     encode,
+    split_ensembles,
 )
 from dvlbridge.resources import data_dir
 from dvlbridge.snapir import load_trajectory
@@ -151,17 +152,6 @@ def check_case(case: FuzzCase) -> tuple[Outcome, list[str]]:
 
 
 # -- seeds ------------------------------------------------------------------
-
-
-def split_ensembles(data: bytes) -> list[bytes]:
-    """Cut a clean PD0 recording into the raw bytes of its ensembles (by declared length)."""
-    out: list[bytes] = []
-    pos = 0
-    while pos + 4 <= len(data):
-        (length,) = struct.unpack_from("<H", data, pos + 2)
-        out.append(data[pos : pos + length + CHECKSUM_BYTES])
-        pos += length + CHECKSUM_BYTES
-    return out
 
 
 @cache
@@ -269,8 +259,7 @@ def repair(buf: bytearray) -> bytes:
 def cases() -> SearchStrategy[FuzzCase]:
     """The hypothesis strategy of fuzz inputs (hypothesis is imported here: a test extra)."""
     from hypothesis import strategies as st  # noqa: PLC0415 (a test extra)
-
-    from dvlbridge.frame_strategies import ensembles  # noqa: PLC0415 (needs hypothesis)
+    from support.strategies import ensembles  # noqa: PLC0415 (needs hypothesis)
 
     mutation = st.tuples(
         st.sampled_from(sorted(MUTATIONS)),

@@ -8,7 +8,6 @@ and the beam vector at k (the one that loses two beams).
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -18,28 +17,9 @@ from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, Array
 from dvlbridge.snapir import BeamModel, load_trajectory
 
-#: Every missing-beam pair, 0-based, in the order of the networks' one-hot pair input.
-PAIRS: tuple[tuple[int, int], ...] = tuple((a, b) for a, b in itertools.combinations(range(4), 2))
 #: The last fifth of every training trajectory is held out to choose settings and measure
 #: beam_sigma: every recording (calm or agitated) is represented in validation.
 VALIDATION_FRACTION = 0.2
-#: Beam angle (deg) of the paper's layout: the geometry of the Snapir beams and shipped models.
-PAPER_BEAM_ANGLE_DEG = 20.0
-
-
-def paper_geometry() -> BeamGeometry:
-    return BeamGeometry.create("paper", PAPER_BEAM_ANGLE_DEG)
-
-
-def pair_label(pair: tuple[int, int]) -> str:
-    """``(0, 1)`` -> ``"1,2"``: beams are numbered from 1 outside the code."""
-    return f"{pair[0] + 1},{pair[1] + 1}"
-
-
-def pair_one_hot(pair: tuple[int, int]) -> Array:
-    out = np.zeros(len(PAIRS))
-    out[PAIRS.index(pair)] = 1.0
-    return out
 
 
 @dataclass(frozen=True, eq=False)

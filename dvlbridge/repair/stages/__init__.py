@@ -1,0 +1,1 @@
+"""The repair stages: model-based estimators and the ONNX networks."""

@@ -1,1 +1,0 @@
-"""Training of the repair networks (PyTorch; imported only by ``dvlbridge train``)."""

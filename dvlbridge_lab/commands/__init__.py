@@ -1,0 +1,1 @@
+"""Lab subcommands of the ``dvlbridge`` command line, one module each."""
