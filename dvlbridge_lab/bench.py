@@ -70,7 +70,8 @@ from dvlbridge.resources import models_dir as shipped_models_dir
 from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
 from dvlbridge.snapir import load_trajectory
 from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
-from dvlbridge_lab.commands.soak import QUIET_S, BridgeProcess, MavlinkListener, SimProcess, account
+from dvlbridge_lab.commands.soak import QUIET_S, account
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 from firmware_sim.cli import DEFAULT_TRAJECTORY
 from firmware_sim.synth import Generators, stream
 

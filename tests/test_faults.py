@@ -30,7 +30,7 @@ from dvlbridge.repair.manifest import sha256_file, write_manifest
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.runtime.bridge import ThreadedStageRunner
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
-from dvlbridge_lab.commands.soak import BridgeProcess, MavlinkListener, SimProcess
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
 #: The issue's bounds.
 RECOVERY_S = 2.0

@@ -8,8 +8,10 @@ from pathlib import Path
 import pytest
 
 from dvlbridge.resources import models_dir
+from dvlbridge_lab import harness
 from dvlbridge_lab.commands import soak
-from dvlbridge_lab.commands.soak import BridgeLog, SimReport, account
+from dvlbridge_lab.commands.soak import account
+from dvlbridge_lab.harness import BridgeLog, SimReport
 
 #: Warnings a checkout without trained models adds (its network stages are disabled).
 NO_MODEL_WARNINGS = frozenset({"repair.stage_disabled", "repair.sigma_default"})
@@ -18,8 +20,8 @@ MAX_STALE = 4
 
 def expected_warnings() -> frozenset[str]:
     if (models_dir() / "manifest.json").exists():
-        return soak.EXPECTED_WARNINGS
-    return soak.EXPECTED_WARNINGS | NO_MODEL_WARNINGS
+        return harness.EXPECTED_WARNINGS
+    return harness.EXPECTED_WARNINGS | NO_MODEL_WARNINGS
 
 
 def test_account_counts_from_the_first_traced_ensemble() -> None:
@@ -60,7 +62,7 @@ def test_sim_log_parsing(tmp_path: Path) -> None:
         "faults=2 random_dropouts=1 pty_bytes_written=10 pty_bytes_dropped=0 "
         "pty_writes_short=0 pty_writes_unplugged=3\n"
     )
-    sim = soak.SimProcess.__new__(soak.SimProcess)
+    sim = harness.SimProcess.__new__(harness.SimProcess)
     sim.log_path = log
     report = sim.report()
     assert report.stopped and report.sent == 9 and report.faults == 2

@@ -18,8 +18,7 @@ and ``velocity.none`` events, so the bridge runs at log level debug. The
 bridge flushes its input when it opens the port, so ensembles sent before it
 first connected are not counted as sent to it.
 
-Helpers here (:class:`SimProcess`, :class:`BridgeProcess`,
-:class:`MavlinkListener`) also drive the hardware-in-the-loop fault tests.
+The processes and the listener come from :mod:`dvlbridge_lab.harness`.
 """
 
 from __future__ import annotations
@@ -27,355 +26,37 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
-import json
-import os
-import re
-import select
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
-from datetime import datetime
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-from pymavlink.dialects.v20 import common as mavlink2
 
 from dvlbridge.repair.base import HISTORY
 
 #: Recorded time per ensemble (the Navigator pings at 1 Hz).
+from dvlbridge_lab.harness import (
+    EXPECTED_WARNINGS,
+    BridgeLog,
+    BridgeProcess,
+    MavlinkListener,
+    SimProcess,
+    SimReport,
+)
+
 ENSEMBLE_PERIOD_S = 1.0
 #: Messages after which the bridge counts as warmed up (models loaded, first repairs done).
 WARMUP_MESSAGES = 1000
 #: The run is over when no message has arrived for this long after the simulator ended.
 QUIET_S = 2.0
-#: SIGTERM must end the bridge within this (the issue asks for 1 s; the margin is for load).
-STOP_TIMEOUT_S = 5.0
 RSS_SAMPLE_S = 1.0
 #: Allowed RSS growth between warm-up and the end.
 MAX_RSS_GROWTH_KB = 5 * 1024
-#: Warnings the harness itself causes: the bridge starts before the simulator's
-#: pty exists, and the simulator hangs up at the end.
-EXPECTED_WARNINGS = frozenset({"serial.open_failed", "serial.lost"})
 #: A two-beam ensemble among the first ones the bridge sees cannot be repaired:
 #: the estimators need HISTORY complete beam vectors first. Counted apart.
 START_UP = "no_history_at_start"
-
-_KV = re.compile(r"(\w+)=('(?:[^'\\]|\\.)*'|\S+)")
-
-
-def _kv_line(line: str) -> dict[str, str]:
-    """One simulator log line (structlog key=value) as a dict of strings."""
-    return {k: v.strip("'") for k, v in _KV.findall(line)}
-
-
-def _parse_time(text: str) -> float:
-    """An ISO timestamp (``...Z``) as a Unix time."""
-    return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
-
-
-# -- the simulator -----------------------------------------------------------
-
-
-@dataclass
-class SimReport:
-    """What the simulator says it did (from its log)."""
-
-    sent: int = 0
-    faults: int = 0
-    lost: set[int] = field(default_factory=set)  # ensemble numbers destroyed by a fault
-    writes_unplugged: int = 0
-    writes_short: int = 0
-    bytes_dropped: int = 0
-    random_dropouts: int = 0
-    pty_opened: list[float] = field(default_factory=list)  # Unix times
-    pty_closed: list[float] = field(default_factory=list)
-    stopped: bool = False
-
-
-class SimProcess:
-    """``firmware-sim --pty --link LINK ...`` as a subprocess, logging to a file."""
-
-    def __init__(self, link: Path, args: Sequence[str], log_path: Path) -> None:
-        self.link = link
-        self.log_path = log_path
-        self._log = log_path.open("wb")
-        command = [sys.executable, "-m", "firmware_sim", "--pty", "--link", str(link), *args]
-        self.proc = subprocess.Popen(
-            command, stdout=subprocess.DEVNULL, stderr=self._log, start_new_session=True
-        )
-
-    def wait_for_link(self, timeout: float = 20.0) -> None:
-        deadline = time.monotonic() + timeout
-        while not self.link.exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"firmware-sim did not open its pty: see {self.log_path}")
-            time.sleep(0.01)
-
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            code = self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            code = self.proc.wait()
-        self._log.close()
-        return code
-
-    def report(self) -> SimReport:
-        out = SimReport()
-        for line in self.log_path.read_text(errors="replace").splitlines():
-            kv = _kv_line(line)
-            event = kv.get("event")
-            if event == "fault.injected" and kv.get("lost") == "True":
-                out.lost.add(int(kv["ensemble"]))
-            elif event == "pty.opened":
-                out.pty_opened.append(_parse_time(kv["timestamp"]))
-            elif event == "pty.closed":
-                out.pty_closed.append(_parse_time(kv["timestamp"]))
-            elif event == "sim.stopped":
-                out.stopped = True
-                out.sent = int(kv["ensembles"])
-                out.faults = int(kv["faults"])
-                out.random_dropouts = int(kv.get("random_dropouts", 0))
-                out.writes_unplugged = int(kv.get("pty_writes_unplugged", 0))
-                out.writes_short = int(kv.get("pty_writes_short", 0))
-                out.bytes_dropped = int(kv.get("pty_bytes_dropped", 0))
-        return out
-
-
-# -- the bridge --------------------------------------------------------------
-
-
-@dataclass
-class BridgeLog:
-    """The bridge's JSON log, digested."""
-
-    sent: list[int] = field(default_factory=list)  # ensemble numbers with a velocity sent
-    none: dict[int, str] = field(default_factory=dict)  # ensemble number -> reason
-    no_history: set[int] = field(default_factory=set)  # repairs failed for want of history
-    levels: Counter[str] = field(default_factory=Counter)
-    events: Counter[tuple[str, str]] = field(default_factory=Counter)  # (level, event)
-    unparsed: list[str] = field(default_factory=list)  # lines that are not JSON events
-    final: dict[str, Any] = field(default_factory=dict)  # the stats.final event
-    connected: list[float] = field(default_factory=list)  # Unix times of serial.connected
-    first_lines: dict[str, dict[str, Any]] = field(default_factory=dict)  # first per event
-
-    def unexpected(self, expected: frozenset[str] = EXPECTED_WARNINGS) -> Counter[tuple[str, str]]:
-        """Warning-or-worse events not explained by the injected faults."""
-        return Counter(
-            {
-                (level, event): n
-                for (level, event), n in self.events.items()
-                if level in ("warning", "error", "critical") and event not in expected
-            }
-        )
-
-    @property
-    def errors(self) -> int:
-        return self.levels["error"] + self.levels["critical"] + len(self.unparsed)
-
-
-class BridgeProcess:
-    """``dvlbridge --port PORT --mavlink URL`` as a subprocess, JSON logs to a file."""
-
-    def __init__(
-        self,
-        port: Path | str,
-        mavlink_url: str,
-        log_path: Path,
-        args: Sequence[str] = (),
-        env: dict[str, str] | None = None,
-    ) -> None:
-        self.log_path = log_path
-        self._log = log_path.open("wb")
-        command = [
-            sys.executable,
-            "-m",
-            "dvlbridge.cli",
-            "--port",
-            str(port),
-            "--mavlink",
-            mavlink_url,
-            "--log-format",
-            "json",
-            *args,
-        ]
-        full_env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
-        full_env.update(env or {})
-        self.proc = subprocess.Popen(
-            command,
-            stdout=subprocess.DEVNULL,
-            stderr=self._log,
-            env=full_env,
-            start_new_session=True,
-        )
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def rss_kb(self) -> int | None:
-        """Resident set size from /proc, None once the process is gone."""
-        try:
-            status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        except OSError:
-            return None
-        match = re.search(r"^VmRSS:\s+(\d+) kB", status, re.MULTILINE)
-        return int(match.group(1)) if match else None
-
-    def cpu_seconds(self) -> float | None:
-        """User plus system CPU time so far, None once the process is gone."""
-        try:
-            stat = Path(f"/proc/{self.proc.pid}/stat").read_text()
-        except OSError:
-            return None
-        fields = stat[stat.rindex(")") + 2 :].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-    def signal(self, sig: int) -> None:
-        self.proc.send_signal(sig)
-
-    def terminate(self, timeout: float = STOP_TIMEOUT_S) -> tuple[int | None, float]:
-        """SIGTERM; (exit code or None if it had to be killed, seconds until it exited)."""
-        start = time.monotonic()
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            code: int | None = self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            code = None
-        elapsed = time.monotonic() - start
-        self._log.close()
-        return code, elapsed
-
-    def log_lines(self) -> Iterator[dict[str, Any] | str]:
-        """Each log line as a JSON object, or as text when it is not one."""
-        with self.log_path.open(errors="replace") as f:
-            for line in f:
-                text = line.rstrip("\n")
-                if not text:
-                    continue
-                try:
-                    obj = json.loads(text)
-                except json.JSONDecodeError:
-                    yield text
-                    continue
-                yield obj if isinstance(obj, dict) else text
-
-    def digest(self) -> BridgeLog:
-        out = BridgeLog()
-        for item in self.log_lines():
-            if isinstance(item, str):
-                out.unparsed.append(item)
-                continue
-            event, level = str(item.get("event")), str(item.get("level"))
-            out.levels[level] += 1
-            out.events[(level, event)] += 1
-            out.first_lines.setdefault(event, item)
-            if event == "velocity.sent":
-                out.sent.append(int(item["ensemble"]))
-            elif event == "velocity.none":
-                out.none[int(item["ensemble"])] = str(item.get("reason"))
-            elif event == "repair.failed":
-                outcomes = {attempt[1] for attempt in item.get("attempts", [])}
-                if "no_history" in outcomes and outcomes <= {"no_history", "unavailable"}:
-                    out.no_history.add(int(item["ensemble"]))
-            elif event == "stats.final":
-                out.final = item
-            elif event == "serial.connected":
-                out.connected.append(_parse_time(str(item["timestamp"])))
-        return out
-
-
-# -- the MAVLink peer ----------------------------------------------------------
-
-
-class MavlinkListener:
-    """A UDP socket on 127.0.0.1 that counts the MAVLink messages sent to it.
-
-    Single-threaded: call :meth:`poll` (it waits up to ``timeout``) from the
-    driving loop. Arrival times of VISION_SPEED_ESTIMATE are kept only with
-    ``keep_times`` (tests), so a day-long soak holds counters, not lists.
-    """
-
-    def __init__(self, keep_times: bool = False, port: int = 0) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.setblocking(False)
-        self.port: int = self.sock.getsockname()[1]
-        self._mav = mavlink2.MAVLink(None)
-        self._mav.robust_parsing = True
-        self.counts: Counter[str] = Counter()
-        self.speed_times: list[float] = []
-        self.keep_times = keep_times
-        self.last_speed_at: float | None = None  # monotonic
-        self.bad = 0
-
-    @property
-    def url(self) -> str:
-        """Where the bridge should send: ``udpout:127.0.0.1:PORT``."""
-        return f"udpout:127.0.0.1:{self.port}"
-
-    @property
-    def speeds(self) -> int:
-        return self.counts["VISION_SPEED_ESTIMATE"]
-
-    def poll(self, timeout: float) -> None:
-        ready, _, _ = select.select([self.sock], [], [], timeout)
-        if not ready:
-            return
-        while True:
-            try:
-                data = self.sock.recv(65_536)
-            except BlockingIOError:
-                return
-            for msg in self._mav.parse_buffer(data) or []:
-                name = msg.get_type()
-                if name == "BAD_DATA":
-                    self.bad += 1
-                    continue
-                self.counts[name] += 1
-                if name == "VISION_SPEED_ESTIMATE":
-                    self.last_speed_at = time.monotonic()
-                    if self.keep_times:
-                        self.speed_times.append(time.time())
-
-    def wait(self, condition: Callable[[], bool], timeout: float) -> bool:
-        """Poll until ``condition()`` holds; False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not condition():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.poll(min(0.05, remaining))
-        return True
-
-    def drain_quiet(self, quiet_s: float, timeout: float) -> None:
-        """Receive until no VISION_SPEED_ESTIMATE arrived for ``quiet_s`` (or ``timeout``)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            last = self.last_speed_at or 0.0
-            if time.monotonic() - last >= quiet_s:
-                return
-            self.poll(0.05)
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 # -- accounting ------------------------------------------------------------------
