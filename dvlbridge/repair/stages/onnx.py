@@ -10,9 +10,15 @@ at load time.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+# onnxruntime (>= 1.2x) starts telemetry when it is imported: it writes a device id under
+# $HOME/.cache and may upload over HTTPS. The service has no writable home (ProtectSystem=
+# strict), where it fails with a non-JSON warning on stderr; a vehicle has no use for it.
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 import numpy as np
 import numpy.typing as npt
