@@ -24,6 +24,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("dvlbridge_lab.commands.bench", "measure latency, throughput and memory"),
     "soak": ("dvlbridge_lab.commands.soak", "replay 24 h of data through the daemon"),
     "fuzz": ("dvlbridge_lab.commands.fuzz", "fuzz the PD0 decoder"),
+    "sandbox-run": (
+        "dvlbridge_lab.commands.sandbox_run",
+        "run the bridge under the systemd unit's sandbox (as root, without systemd)",
+    ),
 }
 #: The module behind plain ``dvlbridge [options]``.
 DEFAULT_COMMAND = ("dvlbridge.commands.run", "run the bridge")

@@ -164,13 +164,17 @@ class BridgeProcess:
         log_path: Path,
         args: Sequence[str] = (),
         env: dict[str, str] | None = None,
+        *,
+        wrapper: Sequence[str] = (),
     ) -> None:
+        """``wrapper``: a subcommand that runs the bridge, e.g. ``sandbox-run ... --``."""
         self.log_path = log_path
         self._log = log_path.open("wb")
         command = [
             sys.executable,
             "-m",
             "dvlbridge.cli",
+            *wrapper,
             "--port",
             str(port),
             "--mavlink",

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from dvlbridge_lab.unitfile import parse_unit
+
 ROOT = Path(__file__).resolve().parent.parent
 UNIT = ROOT / "systemd" / "dvlbridge.service"
 SYSUSERS = ROOT / "systemd" / "dvlbridge.sysusers"
@@ -28,24 +30,6 @@ MAX_EXPOSURE = 2.0
 needs_analyze = pytest.mark.skipif(
     shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed"
 )
-
-
-def parse_unit(text: str) -> dict[str, dict[str, list[str]]]:
-    """Sections -> key -> every value assigned (systemd keys may repeat)."""
-    sections: dict[str, dict[str, list[str]]] = {}
-    current: dict[str, list[str]] | None = None
-    for raw in text.splitlines():
-        line = raw.strip()
-        if not line or line.startswith(("#", ";")):
-            continue
-        if line.startswith("[") and line.endswith("]"):
-            current = sections.setdefault(line[1:-1], {})
-            continue
-        assert current is not None, f"assignment outside a section: {line!r}"
-        key, sep, value = line.partition("=")
-        assert sep, f"not an assignment: {line!r}"
-        current.setdefault(key.strip(), []).append(value.strip())
-    return sections
 
 
 @pytest.fixture(scope="module")
