@@ -99,6 +99,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "decode_sim_per_s": (">=", 50_000.0),
     "rss_mb": ("<=", 120.0),
     "first_message_s": ("<=", 2.0),
+    "e2e_latency_p99_ms": ("<=", 2.0),
+    "e2e_latency_loaded_p99_ms": ("<=", 3.0),
 }
 
 
@@ -617,6 +619,8 @@ def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
         "decode_sim_per_s": result["decode_ensembles_per_s"]["sim"],
         "rss_mb": result["rss_mb"],
         "first_message_s": result["first_message_s"],
+        "e2e_latency_p99_ms": result["e2e_latency_ms"]["p99"],
+        "e2e_latency_loaded_p99_ms": result["e2e_latency_loaded_ms"]["p99"],
     }
     speedup = result["details"].get("onnx_speedup_p50") or {}
     for name in TORCH_NETWORKS:
@@ -720,6 +724,10 @@ def run_bench(
         saturated, steps = e2e_sweep(sizes, workdir, config_file)
         progress("start-up and memory")
         startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
+        progress("end-to-end latency, quiet and loaded")
+        from dvlbridge_lab.latency import latency_runs  # noqa: PLC0415  (it imports this module)
+
+        latency = latency_runs(quick, workdir / "latency", config_file)
     best = highest_lossless(steps)
     chosen = best if best is not None else steps[0]
     details["e2e"] = {
@@ -743,8 +751,12 @@ def run_bench(
         "e2e_lost": chosen.lost,
         "rss_mb": startup.rss_mb,
         "first_message_s": startup.first_message_s,
+        "e2e_latency_ms": latency["e2e_latency_ms"],
+        "e2e_latency_loaded_ms": latency["e2e_latency_loaded_ms"],
+        "ensemble_wire_ms_115200": latency["ensemble_wire_ms_115200"],
         "details": details,
     }
+    details["e2e_latency"] = latency["details"]
     details["targets"] = _verdicts(result)
     return result
 

@@ -15,6 +15,7 @@ import re
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -65,6 +66,9 @@ class SimReport:
     pty_opened: list[float] = field(default_factory=list)  # Unix times
     pty_closed: list[float] = field(default_factory=list)
     stopped: bool = False
+    #: with ``--log-writes``: ensemble number -> CLOCK_MONOTONIC ns before and after its write
+    write_ns: dict[int, tuple[int, int]] = field(default_factory=dict)
+    written_bytes: list[int] = field(default_factory=list)
 
 
 class SimProcess:
@@ -107,6 +111,9 @@ class SimProcess:
             event = kv.get("event")
             if event == "fault.injected" and kv.get("lost") == "True":
                 out.lost.add(int(kv["ensemble"]))
+            elif event == "ensemble.written":
+                out.write_ns[int(kv["ensemble"])] = (int(kv["began_ns"]), int(kv["written_ns"]))
+                out.written_bytes.append(int(kv["bytes"]))
             elif event == "pty.opened":
                 out.pty_opened.append(_parse_time(kv["timestamp"]))
             elif event == "pty.closed":
@@ -130,6 +137,8 @@ class BridgeLog:
     """The bridge's JSON log, digested."""
 
     sent: list[int] = field(default_factory=list)  # ensemble numbers with a velocity sent
+    sent_usec: dict[int, int] = field(default_factory=dict)  # message time_usec -> ensemble
+    sent_stage: dict[int, str] = field(default_factory=dict)  # ensemble -> stage that answered
     none: dict[int, str] = field(default_factory=dict)  # ensemble number -> reason
     no_history: set[int] = field(default_factory=set)  # repairs failed for want of history
     levels: Counter[str] = field(default_factory=Counter)
@@ -166,11 +175,14 @@ class BridgeProcess:
         env: dict[str, str] | None = None,
         *,
         wrapper: Sequence[str] = (),
+        launcher: Sequence[str] = (),
     ) -> None:
-        """``wrapper``: a subcommand that runs the bridge, e.g. ``sandbox-run ... --``."""
+        """``wrapper``: a subcommand that runs the bridge, e.g. ``sandbox-run ... --``;
+        ``launcher``: a command that execs the rest, e.g. :mod:`dvlbridge_lab.scheduled`."""
         self.log_path = log_path
         self._log = log_path.open("wb")
         command = [
+            *launcher,
             sys.executable,
             "-m",
             "dvlbridge.cli",
@@ -261,7 +273,10 @@ class BridgeProcess:
             out.events[(level, event)] += 1
             out.first_lines.setdefault(event, item)
             if event == "velocity.sent":
-                out.sent.append(int(item["ensemble"]))
+                ensemble = int(item["ensemble"])
+                out.sent.append(ensemble)
+                out.sent_usec[int(item["usec"])] = ensemble
+                out.sent_stage[ensemble] = str(item["stage"])
             elif event == "velocity.none":
                 out.none[int(item["ensemble"])] = str(item.get("reason"))
             elif event == "repair.failed":
@@ -276,6 +291,29 @@ class BridgeProcess:
 
 
 # -- the MAVLink peer ----------------------------------------------------------
+
+
+#: setsockopt(SOL_SOCKET, SO_TIMESTAMPNS, 1): the kernel stamps each datagram as it arrives,
+#: on CLOCK_REALTIME (asm-generic/socket.h; Python does not name it); a struct timespec.
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
+
+
+def _kernel_time_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+            seconds, nanoseconds = _TIMESPEC.unpack(data[: _TIMESPEC.size])
+            return int(seconds) * 1_000_000_000 + int(nanoseconds)
+    return None
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """One VISION_SPEED_ESTIMATE as received."""
+
+    usec: int  # its time_usec field
+    received_ns: int  # CLOCK_MONOTONIC when this process read the datagram
+    kernel_ns: int | None  # CLOCK_REALTIME when the kernel received it (SO_TIMESTAMPNS)
 
 
 class MavlinkListener:
@@ -295,6 +333,10 @@ class MavlinkListener:
         self._mav.robust_parsing = True
         self.counts: Counter[str] = Counter()
         self.speed_times: list[float] = []
+        #: with ``keep_times``: every VISION_SPEED_ESTIMATE, with the times of its datagram
+        self.speed_arrivals: list[Arrival] = []
+        if keep_times:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.keep_times = keep_times
         self.last_speed_at: float | None = None  # monotonic
         self.bad = 0
@@ -314,9 +356,11 @@ class MavlinkListener:
             return
         while True:
             try:
-                data = self.sock.recv(65_536)
+                data, ancillary, _, _ = self.sock.recvmsg(65_536, socket.CMSG_SPACE(_TIMESPEC.size))
             except BlockingIOError:
                 return
+            received_ns = time.monotonic_ns()
+            kernel_ns = _kernel_time_ns(ancillary)
             for msg in self._mav.parse_buffer(data) or []:
                 name = msg.get_type()
                 if name == "BAD_DATA":
@@ -327,6 +371,7 @@ class MavlinkListener:
                     self.last_speed_at = time.monotonic()
                     if self.keep_times:
                         self.speed_times.append(time.time())
+                        self.speed_arrivals.append(Arrival(int(msg.usec), received_ns, kernel_ns))
 
     def wait(self, condition: Callable[[], bool], timeout: float) -> bool:
         """Poll until ``condition()`` holds; False on timeout."""

@@ -2,8 +2,8 @@
 
 Each PATH is tried for writing (a file is created and removed); the report
 also holds the process's identity, its seccomp and privilege state from
-/proc, a mapping both writable and executable, socket families and a system
-call that the unit refuses.
+/proc, its scheduling, a mapping both writable and executable, socket
+families and a system call that the unit refuses.
 """
 
 from __future__ import annotations
@@ -82,6 +82,12 @@ def report(paths: list[str]) -> dict[str, Any]:
         "socket": {f: try_socket(f) for f in FAMILIES},
         "write_execute_mapping": try_write_execute(),
         "setpriority": try_lower_priority(),
+        "scheduler": {
+            "policy": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
+            "reset_on_fork": bool(os.sched_getscheduler(0) & os.SCHED_RESET_ON_FORK),
+            "priority": os.sched_getparam(0).sched_priority,
+            "nice": os.getpriority(os.PRIO_PROCESS, 0),
+        },
         "environment": dict(os.environ),
     }
 

@@ -11,6 +11,7 @@ import asyncio
 import logging
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pace.add_argument("--loop", action="store_true", help="repeat the trajectory forever")
     pace.add_argument("--count", type=_positive_int, help="stop after N ensembles")
+    pace.add_argument(
+        "--log-writes",
+        action="store_true",
+        help="log each ensemble's number and the CLOCK_MONOTONIC times (ns) just before and "
+        "just after the write of its bytes (event ensemble.written), to measure latency "
+        "downstream",
+    )
     faults = parser.add_argument_group("faults")
     faults.add_argument(
         "--drop",
@@ -218,6 +226,25 @@ async def _drain(pty: PtyOutput, stop: asyncio.Event) -> None:
         empty = empty + 1 if pty.unread() == 0 else 0
 
 
+def _write(
+    data: bytes, pty: PtyOutput | None, tcp: TcpOutput | None, file_out: FileOutput | None
+) -> tuple[int, int]:
+    """Write ``data`` to every output, the pty first.
+
+    Returns CLOCK_MONOTONIC (ns) just before and just after the pty took the
+    bytes (without a pty: around every write). The process can be preempted
+    between the write and the second reading, so only the first is sure to
+    come before the reader has the bytes.
+    """
+    began = written = time.monotonic_ns()
+    for output in (pty, tcp, file_out):
+        if output is not None:
+            output.write(data)
+            if output is pty:
+                written = time.monotonic_ns()
+    return began, written if pty is not None else time.monotonic_ns()
+
+
 async def _run(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -293,9 +320,15 @@ async def _run(args: argparse.Namespace) -> int:
                     kind=fault.kind.value,
                     lost=fault.lost,
                 )
-            for output in (pty, tcp, file_out):
-                if output is not None:
-                    output.write(data)
+            began_ns, written_ns = _write(data, pty, tcp, file_out)
+            if args.log_writes:
+                log.info(
+                    "ensemble.written",
+                    ensemble=sample.ensemble.variable.ensemble_number,
+                    began_ns=began_ns,
+                    written_ns=written_ns,
+                    bytes=len(data),
+                )
             sent += 1
         if pty is not None and not stop.is_set():
             await _drain(pty, stop)

@@ -67,7 +67,13 @@ def test_quick_run_has_the_documented_shape(quick_result: dict[str, Any]) -> Non
         "e2e_lost",
         "rss_mb",
         "first_message_s",
+        "e2e_latency_ms",
+        "e2e_latency_loaded_ms",
+        "ensemble_wire_ms_115200",
     } <= set(r)
+    _check_percentiles(r["e2e_latency_ms"], ("p50", "p99", "max"))
+    _check_percentiles(r["e2e_latency_loaded_ms"], ("p50", "p99", "max"))
+    assert _positive(r["ensemble_wire_ms_115200"])
     _check_percentiles(r["chain_latency_us"], ("p50", "p99", "max"))
     assert {"missbeamnet", "libeamsnet", "average", "constrained"} <= set(r["stage_latency_us"])
     for entry in r["stage_latency_us"].values():
@@ -103,6 +109,16 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
         assert max(lossless) == quick_result["e2e_ensembles_per_s"]
         assert quick_result["e2e_lost"] == 0
     assert set(d["targets"]) == set(bench.TARGETS)
+    # every latency is of a message matched to its ensemble, some of them network repairs
+    latency = d["e2e_latency"]
+    for run, load in (("quiet", 0), ("loaded", 2), ("loaded_default_scheduling", 2)):
+        entry = latency[run]
+        assert entry["matched"] == entry["messages"] > 0
+        assert entry["written"] >= entry["messages"]
+        assert entry["stages"].get("missbeamnet", 0) > 0
+        assert 0.0 < entry["repaired_share"] < 1.0
+        assert entry["load_processes"] == load
+    assert latency["bytes_per_ensemble"] > 0
     for diff in d["stages"]["torch_vs_onnx_max_abs_diff_m_s"].values():
         assert diff <= bench.TORCH_TOLERANCE
 

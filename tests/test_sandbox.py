@@ -144,6 +144,12 @@ def test_probe_sees_the_units_restrictions(dirs: Dirs) -> None:
         readonly, "EROFS"
     )
     assert dirs.state.stat().st_uid == ids.uid
+    # the unit's scheduling, set before the privileges were dropped, as systemd does
+    sched = UNIT.scheduling
+    policy = getattr(os, f"SCHED_{(sched.cpu_policy or 'other').upper()}")
+    assert probe["scheduler"]["policy"] == policy
+    assert probe["scheduler"]["priority"] == sched.cpu_priority
+    assert probe["scheduler"]["reset_on_fork"] == sched.reset_on_fork
     assert (
         probe["environment"]["PYTHONDONTWRITEBYTECODE"]
         == UNIT.environment["PYTHONDONTWRITEBYTECODE"]

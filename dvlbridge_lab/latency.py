@@ -1,0 +1,286 @@
+"""End-to-end latency: the last byte of an ensemble on the pty to its MAVLink datagram.
+
+``firmware-sim`` replays at :data:`RATE_HZ` ensembles/s on a pty with random
+two-beam dropouts (about 30 % of the time) and logs, per ensemble, the
+CLOCK_MONOTONIC times just before and just after the one ``write`` of its
+bytes (``--log-writes``). The time before is the reference: a pty takes the
+bytes at once, but the simulator may be preempted after the write and read
+the clock late (on a busy machine, after the daemon has already answered).
+The spread between the two is reported.
+The daemon reads the pty and sends VISION_SPEED_ESTIMATE over UDP to a
+listener in this process. CLOCK_MONOTONIC is one clock for every process of
+the machine.
+
+The moment of receipt is the kernel's: the listener's socket stamps each
+datagram as it arrives (SO_TIMESTAMPNS), so the figure is the daemon's and
+not the time this process, competing with the load like any other, takes to
+be scheduled and read it. That stamp is on CLOCK_REALTIME; it is moved to
+CLOCK_MONOTONIC by the offset between the two clocks, read at the start and
+the end of the run (the two readings and their spread are reported). The
+time at which the listener process read the datagram (CLOCK_MONOTONIC
+directly) is reported too, as ``read_by_listener_ms``.
+
+Each message is matched to its ensemble exactly: the daemon's debug log
+gives, for every ``velocity.sent``, the ensemble number and the message's
+``time_usec``, which the listener reads from the message. A message that does
+not match, or an ensemble matched twice, stops the benchmark.
+
+The run is repeated with :data:`LOAD_PROCESSES` CPU-bound processes at
+normal priority. The daemon is started through :mod:`dvlbridge_lab.scheduled`,
+which applies the unit's scheduling settings (``Nice=``,
+``CPUSchedulingPolicy=``, ...) before exec as systemd does; without root it
+cannot raise priority and the run says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge_lab import scheduled
+from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles
+from dvlbridge_lab.bench import _wait_for_event as wait_for_event
+from dvlbridge_lab.commands.soak import QUIET_S
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
+from dvlbridge_lab.unitfile import UNIT_PATH, ServiceUnit
+
+#: Ensembles per second: the recorded 1 Hz stream replayed ten times faster.
+RATE_HZ = 10.0
+#: Seconds of stream per measured run (quick: a smoke run).
+SECONDS, QUICK_SECONDS = 60.0, 10.0
+#: firmware-sim --drop-random: a dropout lasts 2-10 ensembles (6 on average), so starting one
+#: with probability p per ensemble outside a dropout keeps 6 / (6 + 1/p) of them in one: 30 %.
+DROP_RANDOM = 0.07
+#: CPU-bound processes of the loaded runs (the machine has two cores).
+LOAD_PROCESSES = 2
+#: The DVL's serial line: 115200 baud, 8N1 (ten bit times per byte).
+BAUD = 115_200
+BITS_PER_BYTE = 10
+#: The process a loaded run competes with.
+CPU_HOG = "while True:\n    pass\n"
+
+
+def wire_ms(nbytes: int, baud: int = BAUD) -> float:
+    """Time one ensemble of ``nbytes`` takes on the serial line."""
+    return nbytes * BITS_PER_BYTE / baud * 1e3
+
+
+def ms(samples_s: list[float]) -> dict[str, float]:
+    """p50, p99 and max in milliseconds."""
+    return {k: round(v / 1e3, 3) for k, v in percentiles(samples_s).items()}
+
+
+@contextlib.contextmanager
+def cpu_load(processes: int) -> Iterator[None]:
+    """``processes`` busy loops at normal priority for the duration of the block."""
+    hogs = [subprocess.Popen([sys.executable, "-c", CPU_HOG]) for _ in range(processes)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+@dataclass(frozen=True)
+class LatencyRun:
+    latency_s: list[float]
+    written: int  # ensembles the simulator wrote
+    write_s: list[float]  # time the simulator took to write each (its two clock readings)
+    read_s: list[float]  # write to the listener process reading the datagram
+    clock_offsets: list[ClockOffset]  # at the start and the end of the run
+    messages: int  # VISION_SPEED_ESTIMATE received
+    stages: Counter[str]  # stage that answered, per matched message
+    bytes_per_ensemble: int  # median
+    load: int
+    scheduling: str
+    load_average: list[float]
+
+    def summary(self) -> dict[str, Any]:
+        repaired = sum(n for stage, n in self.stages.items() if stage in STAGE_NAMES)
+        return {
+            "latency_ms": ms(self.latency_s),
+            "written": self.written,
+            "sim_write_ms": ms(self.write_s),
+            "read_by_listener_ms": ms(self.read_s),
+            "realtime_offset_drift_us": round(
+                (self.clock_offsets[1].offset_ns - self.clock_offsets[0].offset_ns) / 1e3, 3
+            ),
+            "realtime_offset_uncertainty_us": round(
+                max(o.uncertainty_ns for o in self.clock_offsets) / 1e3, 3
+            ),
+            "messages": self.messages,
+            "matched": len(self.latency_s),
+            "repaired_share": round(repaired / max(1, len(self.latency_s)), 3),
+            "stages": dict(self.stages),
+            "load_processes": self.load,
+            "scheduling": self.scheduling,
+            "load_average_end": self.load_average,
+        }
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """CLOCK_REALTIME minus CLOCK_MONOTONIC, from the closest of many back-to-back readings."""
+
+    offset_ns: int
+    uncertainty_ns: int  # the narrowest monotonic bracket around a realtime reading
+
+    @classmethod
+    def read(cls, tries: int = 2000) -> ClockOffset:
+        best: ClockOffset | None = None
+        for _ in range(tries):
+            before = time.monotonic_ns()
+            real = time.clock_gettime_ns(time.CLOCK_REALTIME)
+            after = time.monotonic_ns()
+            if best is None or after - before < best.uncertainty_ns:
+                best = cls(real - (before + after) // 2, after - before)
+        assert best is not None
+        return best
+
+
+def match(
+    arrivals: list[tuple[int, int]], sent_usec: dict[int, int], written_ns: dict[int, int]
+) -> tuple[list[float], list[int]]:
+    """Seconds from write to receipt per message, and the ensemble of each, matched exactly.
+
+    ``arrivals``: (time_usec, CLOCK_MONOTONIC ns received) per message;
+    ``sent_usec``: the daemon's time_usec -> ensemble number; ``written_ns``:
+    ensemble number -> CLOCK_MONOTONIC ns of its write.
+    """
+    latency, ensembles = [], []
+    for usec, received_ns in arrivals:
+        ensemble = sent_usec.get(usec)
+        if ensemble is None or ensemble not in written_ns:
+            raise BenchError(f"message time_usec={usec} matches no ensemble written")
+        delay_ns = received_ns - written_ns[ensemble]
+        if delay_ns <= 0:
+            raise BenchError(f"ensemble {ensemble} received before it was written")
+        latency.append(delay_ns / 1e9)
+        ensembles.append(ensemble)
+    if len(set(ensembles)) != len(ensembles):
+        raise BenchError("an ensemble was matched to two messages")
+    return latency, ensembles
+
+
+def _scheduling(unit: Path) -> tuple[list[str], str]:
+    """The launcher applying the unit's scheduling, and what it applies."""
+    settings = ServiceUnit.read(unit).scheduling
+    if os.geteuid() != 0:
+        return [], f"not applied (raising priority needs root): {settings}"
+    return scheduled.command(unit), f"as the unit: {settings}"
+
+
+def latency_run(
+    seconds: float,
+    workdir: Path,
+    config_file: Path,
+    *,
+    load: int = 0,
+    unit: Path | None = UNIT_PATH,
+    seed: int = 0,
+) -> LatencyRun:
+    """One run: simulator -> daemon (with the unit's scheduling, unless ``unit`` is None)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    listener = MavlinkListener(keep_times=True)
+    link = workdir / "dvl"
+    launcher, how = _scheduling(unit) if unit is not None else ([], "default (none applied)")
+    bridge = BridgeProcess(
+        link,
+        listener.url,
+        workdir / "bridge.log",
+        ["--attitude", "dvl", "--log-level", "debug", "--config", str(config_file)],
+        env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.05"},
+        launcher=launcher,
+    )
+    count = round(seconds * RATE_HZ)
+    sim_args = [
+        "--count", str(count), "--speed", f"{RATE_HZ:g}", "--drop-random", str(DROP_RANDOM),
+        "--seed", str(seed), "--log-writes",
+    ]  # fmt: skip
+    sim: SimProcess | None = None
+    try:
+        wait_for_event(bridge, "bridge.starting", timeout=60.0)
+        offsets = [ClockOffset.read()]
+        with cpu_load(load):
+            sim = SimProcess(link, sim_args, workdir / "sim.log")
+            sim.wait_for_link()
+            while sim.running() and bridge.running():
+                listener.poll(0.1)
+            listener.drain_quiet(QUIET_S, timeout=30.0)
+            load_average = [round(x, 2) for x in os.getloadavg()]
+        offsets.append(ClockOffset.read())
+    finally:
+        if sim is not None:
+            sim.stop()
+        code, _ = bridge.terminate()
+        listener.close()
+    if code != 0:
+        raise BenchError(f"the daemon exited with {code}: see {workdir}")
+    report, digest = sim.report(), bridge.digest()
+    began = {n: times[0] for n, times in report.write_ns.items()}
+    arrivals = listener.speed_arrivals
+    if any(a.kernel_ns is None for a in arrivals):
+        raise BenchError("a datagram came without the kernel's receive time")
+    offset = (offsets[0].offset_ns + offsets[1].offset_ns) // 2
+    kernel = [(a.usec, (a.kernel_ns or 0) - offset) for a in arrivals]
+    latency, ensembles = match(kernel, digest.sent_usec, began)
+    read, _ = match([(a.usec, a.received_ns) for a in arrivals], digest.sent_usec, began)
+    write_s = [(after - before) / 1e9 for before, after in report.write_ns.values()]
+    stages = Counter(digest.sent_stage[e] for e in ensembles)
+    if not latency or not stages[FIRST_STAGE]:
+        raise BenchError(f"no message repaired by {FIRST_STAGE}: {dict(stages)}; see {workdir}")
+    return LatencyRun(
+        latency_s=latency,
+        written=len(report.write_ns),
+        write_s=write_s,
+        read_s=read,
+        clock_offsets=offsets,
+        messages=listener.speeds,
+        stages=stages,
+        bytes_per_ensemble=round(statistics.median(report.written_bytes)),
+        load=load,
+        scheduling=how,
+        load_average=load_average,
+    )
+
+
+def latency_runs(quick: bool, workdir: Path, config_file: Path) -> dict[str, Any]:
+    """The quiet and the loaded run with the unit's scheduling, and a loaded one without it."""
+    seconds = QUICK_SECONDS if quick else SECONDS
+    started = time.monotonic()
+    quiet = latency_run(seconds, workdir / "quiet", config_file)
+    loaded = latency_run(seconds, workdir / "loaded", config_file, load=LOAD_PROCESSES)
+    default = latency_run(
+        seconds, workdir / "loaded-default", config_file, load=LOAD_PROCESSES, unit=None
+    )
+    nbytes = quiet.bytes_per_ensemble
+    return {
+        "e2e_latency_ms": ms(quiet.latency_s),
+        "e2e_latency_loaded_ms": ms(loaded.latency_s),
+        "ensemble_wire_ms_115200": round(wire_ms(nbytes), 3),
+        "details": {
+            "method": "firmware-sim --log-writes (CLOCK_MONOTONIC just before the one write of "
+            "the ensemble's bytes to the pty) to the kernel's receive time of the datagram at "
+            "the listener (SO_TIMESTAMPNS, moved to CLOCK_MONOTONIC); matched by time_usec "
+            "through the daemon's velocity.sent log lines",
+            "rate_hz": RATE_HZ,
+            "seconds_per_run": seconds,
+            "drop_random": DROP_RANDOM,
+            "bytes_per_ensemble": nbytes,
+            "quiet": quiet.summary(),
+            "loaded": loaded.summary(),
+            "loaded_default_scheduling": default.summary(),
+            "wall_s": round(time.monotonic() - started, 1),
+        },
+    }
