@@ -205,7 +205,8 @@ def latency_run(
     )
     count = round(seconds * RATE_HZ)
     sim_args = [
-        "--count", str(count), "--speed", f"{RATE_HZ:g}", "--drop-random", str(DROP_RANDOM),
+        "--loop", "--count", str(count), "--speed", f"{RATE_HZ:g}",
+        "--drop-random", str(DROP_RANDOM),
         "--seed", str(seed), "--log-writes",
     ]  # fmt: skip
     sim: SimProcess | None = None

@@ -114,6 +114,7 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
     for run, load in (("quiet", 0), ("loaded", 2), ("loaded_default_scheduling", 2)):
         entry = latency[run]
         assert entry["matched"] == entry["messages"] > 0
+        assert entry["written"] == latency["seconds_per_run"] * latency["rate_hz"]
         assert entry["written"] >= entry["messages"]
         assert entry["stages"].get("missbeamnet", 0) > 0
         assert 0.0 < entry["repaired_share"] < 1.0
