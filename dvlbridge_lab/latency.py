@@ -51,7 +51,14 @@ from dvlbridge_lab import scheduled
 from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles
 from dvlbridge_lab.bench import _wait_for_event as wait_for_event
 from dvlbridge_lab.commands.soak import QUIET_S
-from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
+from dvlbridge_lab.harness import (
+    Arrival,
+    BridgeLog,
+    BridgeProcess,
+    MavlinkListener,
+    SimProcess,
+    SimReport,
+)
 from dvlbridge_lab.unitfile import UNIT_PATH, ServiceUnit
 
 #: Ensembles per second: the recorded 1 Hz stream replayed ten times faster.
@@ -181,20 +188,24 @@ def _scheduling(unit: Path) -> tuple[list[str], str]:
     return scheduled.command(unit), f"as the unit: {settings}"
 
 
-def latency_run(
-    seconds: float,
-    workdir: Path,
-    config_file: Path,
-    *,
-    load: int = 0,
-    unit: Path | None = UNIT_PATH,
-    seed: int = 0,
-) -> LatencyRun:
-    """One run: simulator -> daemon (with the unit's scheduling, unless ``unit`` is None)."""
+@dataclass
+class _Stream:
+    """What one run recorded, before matching."""
+
+    sim: SimReport
+    bridge: BridgeLog
+    arrivals: list[Arrival]
+    offsets: list[ClockOffset]  # at the start and the end
+    load_average: list[float]
+
+
+def _stream(
+    seconds: float, workdir: Path, config_file: Path, *, load: int, launcher: list[str], seed: int
+) -> _Stream:
+    """Run the simulator into the daemon (started first) with ``load`` busy processes."""
     workdir.mkdir(parents=True, exist_ok=True)
     listener = MavlinkListener(keep_times=True)
     link = workdir / "dvl"
-    launcher, how = _scheduling(unit) if unit is not None else ([], "default (none applied)")
     bridge = BridgeProcess(
         link,
         listener.url,
@@ -203,11 +214,9 @@ def latency_run(
         env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.05"},
         launcher=launcher,
     )
-    count = round(seconds * RATE_HZ)
     sim_args = [
-        "--loop", "--count", str(count), "--speed", f"{RATE_HZ:g}",
-        "--drop-random", str(DROP_RANDOM),
-        "--seed", str(seed), "--log-writes",
+        "--loop", "--count", str(round(seconds * RATE_HZ)), "--speed", f"{RATE_HZ:g}",
+        "--drop-random", str(DROP_RANDOM), "--seed", str(seed), "--log-writes",
     ]  # fmt: skip
     sim: SimProcess | None = None
     try:
@@ -228,31 +237,43 @@ def latency_run(
         listener.close()
     if code != 0:
         raise BenchError(f"the daemon exited with {code}: see {workdir}")
-    report, digest = sim.report(), bridge.digest()
-    began = {n: times[0] for n, times in report.write_ns.items()}
-    arrivals = listener.speed_arrivals
-    if any(a.kernel_ns is None for a in arrivals):
+    return _Stream(sim.report(), bridge.digest(), listener.speed_arrivals, offsets, load_average)
+
+
+def latency_run(
+    seconds: float,
+    workdir: Path,
+    config_file: Path,
+    *,
+    load: int = 0,
+    unit: Path | None = UNIT_PATH,
+    seed: int = 0,
+) -> LatencyRun:
+    """One run: simulator -> daemon (with the unit's scheduling, unless ``unit`` is None)."""
+    launcher, how = _scheduling(unit) if unit is not None else ([], "default (none applied)")
+    run = _stream(seconds, workdir, config_file, load=load, launcher=launcher, seed=seed)
+    began = {n: times[0] for n, times in run.sim.write_ns.items()}
+    if any(a.kernel_ns is None for a in run.arrivals):
         raise BenchError("a datagram came without the kernel's receive time")
-    offset = (offsets[0].offset_ns + offsets[1].offset_ns) // 2
-    kernel = [(a.usec, (a.kernel_ns or 0) - offset) for a in arrivals]
-    latency, ensembles = match(kernel, digest.sent_usec, began)
-    read, _ = match([(a.usec, a.received_ns) for a in arrivals], digest.sent_usec, began)
-    write_s = [(after - before) / 1e9 for before, after in report.write_ns.values()]
-    stages = Counter(digest.sent_stage[e] for e in ensembles)
+    offset = (run.offsets[0].offset_ns + run.offsets[1].offset_ns) // 2
+    kernel = [(a.usec, (a.kernel_ns or 0) - offset) for a in run.arrivals]
+    latency, ensembles = match(kernel, run.bridge.sent_usec, began)
+    read, _ = match([(a.usec, a.received_ns) for a in run.arrivals], run.bridge.sent_usec, began)
+    stages = Counter(run.bridge.sent_stage[e] for e in ensembles)
     if not latency or not stages[FIRST_STAGE]:
         raise BenchError(f"no message repaired by {FIRST_STAGE}: {dict(stages)}; see {workdir}")
     return LatencyRun(
         latency_s=latency,
-        written=len(report.write_ns),
-        write_s=write_s,
+        written=len(run.sim.write_ns),
+        write_s=[(after - before) / 1e9 for before, after in run.sim.write_ns.values()],
         read_s=read,
-        clock_offsets=offsets,
-        messages=listener.speeds,
+        clock_offsets=run.offsets,
+        messages=len(run.arrivals),
         stages=stages,
-        bytes_per_ensemble=round(statistics.median(report.written_bytes)),
+        bytes_per_ensemble=round(statistics.median(run.sim.written_bytes)),
         load=load,
         scheduling=how,
-        load_average=load_average,
+        load_average=run.load_average,
     )
 
 
