@@ -31,6 +31,12 @@ What is measured:
   the simulator's maximum speed shows what is lost when the daemon cannot
   keep up; paced runs then double the rate from 100/s until one loses an
   ensemble and bisect below it: the highest lossless rate found.
+* ``e2e_latency_ms`` / ``e2e_latency_loaded_ms``: the last byte of an ensemble
+  written to the pty to the kernel's receipt of its VISION_SPEED_ESTIMATE at
+  the listener, at 10 ensembles/s with two-beam dropouts, without and with two
+  CPU-bound processes, the daemon under the unit's scheduling; beside them
+  ``ensemble_wire_ms_115200``, the ensemble's time on a 115200-baud line
+  (:mod:`dvlbridge_lab.latency`).
 * ``rss_mb`` / ``first_message_s``: the daemon's peak resident memory
   (VmHWM) once it has repaired ensembles with its networks, and the time
   from starting its process to the first VISION_SPEED_ESTIMATE received.
@@ -71,7 +77,7 @@ from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
 from dvlbridge.snapir import load_trajectory
 from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
 from dvlbridge_lab.commands.soak import QUIET_S, account
-from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
+from dvlbridge_lab.harness import BridgeLog, BridgeProcess, MavlinkListener, SimProcess, SimReport
 from firmware_sim.cli import DEFAULT_TRAJECTORY
 from firmware_sim.synth import Generators, stream
 
@@ -458,6 +464,38 @@ def _bridge(
     )
 
 
+def replay(
+    bridge: BridgeProcess,
+    listener: MavlinkListener,
+    sim_args: Sequence[str],
+    workdir: Path,
+    *,
+    drain_timeout: float,
+) -> tuple[SimReport, BridgeLog]:
+    """Once the daemon is up, run the simulator on its port until it ends; then stop both.
+
+    The listener receives until the simulator ends and the messages stop
+    (``drain_timeout`` at most), and is closed. A daemon that does not exit
+    with 0 on SIGTERM is an error.
+    """
+    sim: SimProcess | None = None
+    try:
+        _wait_for_event(bridge, "bridge.starting", timeout=60.0)
+        sim = SimProcess(Path(bridge.port), sim_args, workdir / "sim.log")
+        sim.wait_for_link()
+        while sim.running() and bridge.running():
+            listener.poll(0.1)
+        listener.drain_quiet(QUIET_S, timeout=drain_timeout)
+    finally:
+        if sim is not None:
+            sim.stop()
+        code, _ = bridge.terminate()
+        listener.close()
+    if code != 0:
+        raise BenchError(f"the daemon exited with {code}: see {workdir}")
+    return sim.report(), bridge.digest()
+
+
 def e2e_run(ensembles: int, speed: float | None, workdir: Path, config_file: Path) -> E2eRun:
     """Simulator -> daemon -> listener at ``speed`` ensembles/s (None: unpaced).
 
@@ -472,23 +510,8 @@ def e2e_run(ensembles: int, speed: float | None, workdir: Path, config_file: Pat
         link, listener, workdir, ["--log-level", "debug", "--config", str(config_file)]
     )
     pace = "max" if speed is None else f"{speed:g}"
-    sim: SimProcess | None = None
-    try:
-        _wait_for_event(bridge, "bridge.starting", timeout=60.0)
-        sim_args = ["--loop", "--count", str(ensembles), "--speed", pace]
-        sim = SimProcess(link, sim_args, workdir / "sim.log")
-        sim.wait_for_link()
-        while sim.running() and bridge.running():
-            listener.poll(0.1)
-        listener.drain_quiet(QUIET_S, timeout=60.0)
-    finally:
-        if sim is not None:
-            sim.stop()
-        code, _ = bridge.terminate()
-        listener.close()
-    if code != 0:
-        raise BenchError(f"the daemon exited with {code}: see {workdir}")
-    sim_report, digest = sim.report(), bridge.digest()
+    sim_args = ["--loop", "--count", str(ensembles), "--speed", pace]
+    sim_report, digest = replay(bridge, listener, sim_args, workdir, drain_timeout=60.0)
     offered, _, _ = account(sim_report, digest)
     if offered == 0 and speed is not None:
         raise BenchError(f"the daemon traced no ensemble: see {workdir}")

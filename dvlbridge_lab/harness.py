@@ -179,6 +179,7 @@ class BridgeProcess:
     ) -> None:
         """``wrapper``: a subcommand that runs the bridge, e.g. ``sandbox-run ... --``;
         ``launcher``: a command that execs the rest, e.g. :mod:`dvlbridge_lab.scheduled`."""
+        self.port = str(port)
         self.log_path = log_path
         self._log = log_path.open("wb")
         command = [

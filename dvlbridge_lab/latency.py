@@ -48,15 +48,12 @@ from typing import Any
 
 from dvlbridge.repair.chain import STAGE_NAMES
 from dvlbridge_lab import scheduled
-from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles
-from dvlbridge_lab.bench import _wait_for_event as wait_for_event
-from dvlbridge_lab.commands.soak import QUIET_S
+from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles, replay
 from dvlbridge_lab.harness import (
     Arrival,
     BridgeLog,
     BridgeProcess,
     MavlinkListener,
-    SimProcess,
     SimReport,
 )
 from dvlbridge_lab.unitfile import UNIT_PATH, ServiceUnit
@@ -218,26 +215,12 @@ def _stream(
         "--loop", "--count", str(round(seconds * RATE_HZ)), "--speed", f"{RATE_HZ:g}",
         "--drop-random", str(DROP_RANDOM), "--seed", str(seed), "--log-writes",
     ]  # fmt: skip
-    sim: SimProcess | None = None
-    try:
-        wait_for_event(bridge, "bridge.starting", timeout=60.0)
-        offsets = [ClockOffset.read()]
-        with cpu_load(load):
-            sim = SimProcess(link, sim_args, workdir / "sim.log")
-            sim.wait_for_link()
-            while sim.running() and bridge.running():
-                listener.poll(0.1)
-            listener.drain_quiet(QUIET_S, timeout=30.0)
-            load_average = [round(x, 2) for x in os.getloadavg()]
-        offsets.append(ClockOffset.read())
-    finally:
-        if sim is not None:
-            sim.stop()
-        code, _ = bridge.terminate()
-        listener.close()
-    if code != 0:
-        raise BenchError(f"the daemon exited with {code}: see {workdir}")
-    return _Stream(sim.report(), bridge.digest(), listener.speed_arrivals, offsets, load_average)
+    offsets = [ClockOffset.read()]
+    with cpu_load(load):
+        sim, digest = replay(bridge, listener, sim_args, workdir, drain_timeout=30.0)
+        load_average = [round(x, 2) for x in os.getloadavg()]
+    offsets.append(ClockOffset.read())
+    return _Stream(sim, digest, listener.speed_arrivals, offsets, load_average)
 
 
 def latency_run(
