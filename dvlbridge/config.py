@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
 from dvlbridge.errors import ConfigError
-from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.repair.registry import DEFAULT_ORDER, order_problems
 from dvlbridge.transport.mavlink_endpoints import parse_url
 
 ENV_PREFIX = "DVLBRIDGE_"
@@ -97,7 +97,7 @@ class DvlConfig:
 
 @dataclass(frozen=True)
 class RepairConfig:
-    order: tuple[str, ...] = _opt(("missbeamnet", "libeamsnet", "average"))
+    order: tuple[str, ...] = _opt(DEFAULT_ORDER)
     budget_ms: float = _opt(10.0, _between(0.1, 1000.0))
     models_dir: str = _opt("", doc="empty: the models shipped with dvlbridge")
 
@@ -290,13 +290,7 @@ def _cross_checks(config: Config) -> list[str]:
     problems = []
     if not config.serial.port:
         problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
-    if not config.repair.order:
-        problems.append("repair.order must name at least one stage")
-    unknown = [name for name in config.repair.order if name not in STAGE_NAMES]
-    if unknown:
-        problems.append(f"repair.order: unknown stages {unknown} (valid: {', '.join(STAGE_NAMES)})")
-    if len(set(config.repair.order)) != len(config.repair.order):
-        problems.append(f"repair.order names a stage twice: {list(config.repair.order)}")
+    problems += [f"repair.order: {p}" for p in order_problems(config.repair.order)]
     try:
         parse_url(config.mavlink.url)
     except ValueError as err:

@@ -60,16 +60,17 @@ from dvlbridge.config import Config
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
+from dvlbridge.pipeline import Pipeline, configured_chain
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
-from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
+from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
-from dvlbridge.repair.manifest import read_manifest, stage_entry
+from dvlbridge.repair.manifest import Manifest, read_manifest
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
-from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
+from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.snapir import load_trajectory
-from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
 from dvlbridge_lab.commands.soak import QUIET_S, account
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 from firmware_sim.cli import DEFAULT_TRAJECTORY
@@ -188,13 +189,16 @@ class ChainRun:
 
 
 def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRun:
-    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain."""
+    """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline."""
     runner = ThreadedStageRunner()
     try:
-        chain = make_chain(config, runner)
-        solver = VelocitySolver(config.dvl)
-        clock = MeasurementClock()
-        encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
+        mav = config.mavlink
+        pipeline = Pipeline(
+            config,
+            configured_chain(config, runner),
+            MavlinkEncoder(mav.system_id, mav.component_id),
+            boot_s=time.monotonic(),
+        )
         parser = mavlink2.MAVLink(None)
         decoder = Pd0Decoder()
         run = ChainRun([], [], Counter(), [])
@@ -204,31 +208,32 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
             event = decoder.next_event()
             if not isinstance(event, Ensemble):
                 raise BenchError(f"frame {i} did not decode: {event!r}")
-            step = solver.begin(event)
+            outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
+            elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
             if i < HISTORY:  # complete ensembles that fill the history
                 continue
-            if not isinstance(step, PendingRepair):
-                raise BenchError(f"frame {i}: expected a two-beam repair, got {step!r}")
-            result = chain.repair(step.request)
-            if not isinstance(result, RepairResult):
-                raise BenchError(f"frame {i}: the chain failed: {result.attempts}")
-            body = solver.finish(step, result.beams, result.stage, result.beam_sigma)
-            usec, _ = clock.map(event.variable.time, time.time_ns() // 1000)
-            message = encoder.vision_speed_estimate(to_ned(body, body.dvl_attitude, usec), 0)
-            elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
-            decoded = parser.parse_char(message)
-            if decoded is None or decoded.get_type() != "VISION_SPEED_ESTIMATE":
-                raise BenchError(f"frame {i}: the chain produced no VISION_SPEED_ESTIMATE")
-            if not np.all(np.isfinite([decoded.x, decoded.y, decoded.z])):
-                raise BenchError(f"frame {i}: non-finite velocity sent")
+            result, request = outputs.repair, outputs.request
+            if not isinstance(result, RepairResult) or request is None:
+                raise BenchError(f"frame {i}: expected a repaired two-beam ensemble, got {outputs}")
+            _check_sent(i, parser, outputs.messages)
             if i >= HISTORY + warmup:
                 run.latency_s.append(elapsed)
                 run.cpu_s.append(cpu)
                 run.stages[result.stage] += 1
-                run.requests.append(step.request)
+                run.requests.append(request)
         return run
     finally:
         runner.close()
+
+
+def _check_sent(i: int, parser: Any, messages: Sequence[bytes]) -> None:
+    """The frames of one ensemble hold one finite VISION_SPEED_ESTIMATE."""
+    decoded = [parser.parse_char(m) for m in messages]
+    vse = [m for m in decoded if m is not None and m.get_type() == "VISION_SPEED_ESTIMATE"]
+    if len(vse) != 1:
+        raise BenchError(f"frame {i}: the pipeline produced {len(vse)} VISION_SPEED_ESTIMATE")
+    if not np.all(np.isfinite([vse[0].x, vse[0].y, vse[0].z])):
+        raise BenchError(f"frame {i}: non-finite velocity sent")
 
 
 def load_stages(models: Path) -> tuple[dict[str, Estimator], dict[str, str]]:
@@ -312,28 +317,20 @@ def _lstm_weights(model: Any, prefix: str) -> dict[str, Array]:
     }
 
 
-def torch_stage(name: str, models: Path, manifest: dict[str, Any]) -> TorchStage:
+def torch_stage(name: str, models: Path, manifest: Manifest) -> TorchStage:
     """Build network ``name`` from the training code with the weights of its shipped ONNX file."""
     import onnx  # noqa: PLC0415  (the train extra)
     import torch  # noqa: PLC0415
     from onnx import numpy_helper  # noqa: PLC0415
 
-    from dvlbridge_lab.training.networks import (  # noqa: PLC0415
-        Normalisation,
-        libeamsnet,
-        missbeamnet,
-    )
+    from dvlbridge_lab.training.networks import libeamsnet, missbeamnet  # noqa: PLC0415
 
-    entry = stage_entry(manifest, name)
-    history = int(manifest["history"])
-    norm_fields = entry["normalisation"]
-    norm = Normalisation(
-        beam_mean=tuple(norm_fields["beam_mean"]),
-        beam_std=float(norm_fields["beam_std"]),
-        step_std=float(norm_fields["step_std"]),
-    )
-    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(norm, history)
-    model = onnx.load(str(models / entry["file"]))
+    entry = manifest.stage(name)
+    history = manifest.history
+    if entry.normalisation is None or entry.file is None:
+        raise BenchError(f"{name}: the manifest records no normalisation or file")
+    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(entry.normalisation, history)
+    model = onnx.load(str(models / entry.file))
     weights = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
     lstm = [k.rsplit(".", 1)[0] for k in net.state_dict() if k.endswith("weight_ih_l0")]
     for prefix in lstm:

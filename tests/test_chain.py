@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 from dvlbridge.errors import ConfigError
-from dvlbridge.repair.base import Array, Estimator, RepairRequest, StageTimeoutError
+from dvlbridge.repair.base import Array, Estimator, Outcome, RepairRequest, StageTimeoutError
 from dvlbridge.repair.chain import (
-    STAGE_NAMES,
     InlineStageRunner,
     RepairChain,
     RepairFailure,
@@ -21,8 +20,9 @@ from dvlbridge.repair.chain import (
     UnavailableStage,
     build_chain,
 )
+from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.runtime.bridge import ThreadedStageRunner
+from dvlbridge.runtime.threads import ThreadedStageRunner
 
 BUDGET = 0.010
 MARGIN = 0.002
@@ -35,6 +35,7 @@ class FakeStage:
     delay_s: float = 0.0
     value: float = 0.5
     fail: bool = False
+    inline: bool = False
 
     def estimate(self, request: RepairRequest) -> Array:
         if self.delay_s:
@@ -114,12 +115,12 @@ def test_measured_beams_are_kept_and_missing_ones_taken_from_the_stage() -> None
 @pytest.mark.parametrize(
     ("stage", "outcome"),
     [
-        (FakeStage("boom", fail=True), "error"),
-        (FakeStage("fast", value=42.0), "implausible"),
-        (FakeStage("inf", value=float("inf")), "nonfinite"),
+        (FakeStage("boom", fail=True), Outcome.ERROR),
+        (FakeStage("fast", value=42.0), Outcome.IMPLAUSIBLE),
+        (FakeStage("inf", value=float("inf")), Outcome.NONFINITE),
     ],
 )
-def test_bad_answers_hand_over(stage: FakeStage, outcome: str) -> None:
+def test_bad_answers_hand_over(stage: FakeStage, outcome: Outcome) -> None:
     chain = RepairChain([stage, AverageEstimator(beam_sigma=0.07)], BUDGET, InlineStageRunner())
     result = chain.repair(make_request())
     assert isinstance(result, RepairResult)

@@ -95,7 +95,7 @@ def test_every_problem_in_one_error(tmp_path: Path) -> None:
         "dvl.mounting_pitch_deg",
         "unknown key dvl.colour",
         "unknown section [nonsense]",
-        "repair.order must name at least one stage",
+        "repair.order: the repair order names no stage",
         "mavlink.heartbeat_hz",
         "DVLBRIDGE_TYPO",
         "serial.port is required",

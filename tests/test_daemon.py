@@ -29,7 +29,8 @@ from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.chain import RepairFailure, RepairResult
-from dvlbridge.runtime.bridge import Bridge, Sources, sd_notify, watchdog_interval
+from dvlbridge.runtime.bridge import Bridge, Sources
+from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.transport.mavlink_endpoints import (
     TcpClient,
     UdpIn,
@@ -148,7 +149,7 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     texts = [m.text for m in h.of_type("STATUSTEXT")]
     assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
     assert h.of_type("HEARTBEAT")
-    stats = h.bridge.stats
+    stats = h.bridge.pipeline.stats
     assert stats.ensembles == 9 and stats.velocities_sent == 7
     assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
     assert stats.no_velocity == {"too_few_beams": 2}
@@ -173,7 +174,7 @@ def test_real_capture_janus_head_and_its_bad_ensemble(tmp_path: Path) -> None:
     run_with(h, script)
     vse = h.of_type("VISION_SPEED_ESTIMATE")
     assert len(vse) == 10
-    assert h.bridge.stats.stages == {"measured": 9, "average": 1}
+    assert h.bridge.pipeline.stats.stages == {"measured": 9, "average": 1}
     for n, m in zip(range(200, 210), vse, strict=True):
         if n == 206:
             continue
@@ -218,7 +219,7 @@ class SlowChain:
 
 def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
     h = Harness(make_config(tmp_path))
-    h.bridge.chain = SlowChain()  # type: ignore[assignment]
+    h.bridge.pipeline.chain = SlowChain()  # type: ignore[assignment]
 
     async def script(h: Harness) -> None:
         await h.feed(*(pd0(n) for n in range(1, 4)), gap=0.05)
@@ -230,7 +231,7 @@ def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
     vse = h.of_type("VISION_SPEED_ESTIMATE")
     assert len(vse) == 9 - h.bridge.stats.queue_dropped
     # the newest ensemble always survives: the last message is ensemble 9's
-    assert h.bridge.stats.stages["slow"] == len(vse) - 3
+    assert h.bridge.pipeline.stats.stages["slow"] == len(vse) - 3
 
 
 def test_port_vanishes_and_returns(tmp_path: Path) -> None:
@@ -273,7 +274,7 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
     np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
     np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, yaw), atol=0.01)
     np.testing.assert_allclose(got[2], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
-    assert h.bridge.stats.attitude_fallbacks == 2
+    assert h.bridge.pipeline.stats.attitude_fallbacks == 2
     requests = h.of_type("COMMAND_LONG")
     assert requests and requests[0].command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
     assert requests[0].param1 == mavlink2.MAVLINK_MSG_ID_ATTITUDE
@@ -328,10 +329,10 @@ def test_sighup_reloads_and_bad_reload_keeps_running(tmp_path: Path) -> None:
         await h.feed(pd0(1))
         os.kill(os.getpid(), signal.SIGHUP)
         await asyncio.sleep(0.3)
-        assert h.bridge.chain.names == ("average", "constrained")
+        assert h.bridge.pipeline.chain.names == ("average", "constrained")
         os.kill(os.getpid(), signal.SIGHUP)  # an invalid file: the running config stays
         await asyncio.sleep(0.3)
-        assert h.bridge.chain.names == ("average", "constrained")
+        assert h.bridge.pipeline.chain.names == ("average", "constrained")
         await h.feed(pd0(2))
 
     run_with(h, script)
@@ -583,6 +584,6 @@ def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
         await asyncio.wait_for(task, 5)
 
     asyncio.run(main())
-    assert bridge.stats.velocities_sent == 8
+    assert bridge.pipeline.stats.velocities_sent == 8
     assert len([m for m in received if m.get_type() == "VISION_SPEED_ESTIMATE"]) == 3
     assert threading.active_count() < 20

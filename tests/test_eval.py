@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dvlbridge.cli import main
-from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.repair.registry import STAGE_NAMES
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}

@@ -26,9 +26,9 @@ from structlog.testing import capture_logs
 
 from dvlbridge.repair.base import PAIRS, Array, RepairRequest
 from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, load_stages
-from dvlbridge.repair.manifest import sha256_file, write_manifest
+from dvlbridge.repair.manifest import FORMAT, Manifest, sha256_file, write_manifest
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.runtime.bridge import ThreadedStageRunner
+from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
@@ -296,7 +296,9 @@ def _models(tmp_path: Path, broken: dict[str, str]) -> Path:
             _tiny_network(path)
         digest = sha256_file(path) if path.exists() else "0" * 64
         stages[name] = {"file": path.name, "sha256": digest, "beam_sigma": 0.03}
-    write_manifest(directory, {"format": 1, "history": 3, "stages": stages})
+    write_manifest(
+        directory, Manifest.from_json({"format": FORMAT, "history": 3, "stages": stages})
+    )
     return directory
 
 
@@ -357,6 +359,7 @@ class _Stalling:
 
     name = "stalling"
     beam_sigma = 0.01
+    inline = False
 
     def __init__(self) -> None:
         self.release = threading.Event()
@@ -418,6 +421,7 @@ class _Slow:
 
     name = "slow"
     beam_sigma = 0.01
+    inline = False
 
     def estimate(self, request: RepairRequest) -> Array:
         time.sleep(3 * BUDGET_S)

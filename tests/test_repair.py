@@ -15,8 +15,9 @@ import structlog
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import PAIRS, NotEnoughHistoryError, RepairRequest
-from dvlbridge.repair.chain import NETWORK_STAGES, InlineStageRunner, build_chain
+from dvlbridge.repair.chain import InlineStageRunner, build_chain
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
+from dvlbridge.repair.registry import network_names
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
     ConstrainedEstimator,
@@ -96,6 +97,7 @@ class Fixed:
     beams: np.ndarray[Any, Any]
     name: str = "fixed"
     beam_sigma: float = 0.1
+    inline: bool = True
 
     def estimate(self, request: RepairRequest) -> np.ndarray[Any, Any]:
         return self.beams.copy()
@@ -190,9 +192,9 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
     beams = GEOMETRY.beams(v)
     chain = build_chain(["missbeamnet_projected", "blend"], 0.01, InlineStageRunner())
     assert chain.unavailable == ()
-    for name in NETWORK_STAGES:
+    for name in network_names():
         stage = OnnxEstimator.load(name, models_dir(), manifest)
-        assert stage.beam_sigma == manifest["stages"][name]["beam_sigma"]
+        assert stage.beam_sigma == manifest.stage(name).beam_sigma
         out = stage.estimate(request(np.tile(beams, (3, 1)), beams, (1, 2)))
         assert out[0] == beams[0] and out[3] == beams[3]
         assert np.all(np.isfinite(out))
@@ -200,7 +202,8 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
 
 
 def _copy_models(tmp_path: Path, name: str = "libeamsnet") -> dict[str, Any]:
-    manifest = read_manifest(models_dir())
+    """The shipped manifest as raw JSON, with stage ``name``'s model copied beside it."""
+    manifest: dict[str, Any] = json.loads((models_dir() / MANIFEST).read_text())
     entry = manifest["stages"][name]
     (tmp_path / entry["file"]).write_bytes((models_dir() / entry["file"]).read_bytes())
     (tmp_path / MANIFEST).write_text(json.dumps(manifest))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -10,14 +9,10 @@ import pytest
 
 from dvlbridge.cli import main
 from dvlbridge.repair.base import RepairRequest
-from dvlbridge.repair.chain import (
-    NETWORKS,
-    SEED_AVERAGED_STAGES,
-    InlineStageRunner,
-    RepairResult,
-    build_chain,
-)
-from dvlbridge.repair.manifest import read_manifest, sha256_file
+from dvlbridge.repair.chain import InlineStageRunner, RepairResult, build_chain
+from dvlbridge.repair.manifest import Normalisation, read_manifest, sha256_file
+from dvlbridge.repair.registry import NETWORKS
+from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
@@ -32,26 +27,26 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     out = tmp_path / "models"
     assert _smoke(out, "--seeds", "2") == 0
     manifest = read_manifest(out)
-    assert manifest["training"]["trajectories"] == [1, 2]
-    assert manifest["history"] == 3
+    assert manifest.training["trajectories"] == [1, 2]
+    assert manifest.history == 3
     for name in ("missbeamnet", "libeamsnet", "constrainednet"):
-        entry = manifest["stages"][name]
-        assert entry["steps"] == 3
-        assert entry["sha256"] == sha256_file(out / entry["file"])
-        assert [i["name"] for i in entry["inputs"]] == ["history", "current", "pair"]
-        assert entry["beam_sigma"] > 0
-        assert set(entry["validation"]["mean"]) == {"rmse", "mae", "r2", "vaf", "vector_rmse"}
+        entry = manifest.stage(name)
+        assert entry.details["steps"] == 3
+        assert entry.file is not None and entry.sha256 == sha256_file(out / entry.file)
+        assert [i.name for i in entry.inputs] == ["history", "current", "pair"]
+        assert entry.beam_sigma > 0
+        assert set(entry.validation["mean"]) == {"rmse", "mae", "r2", "vaf", "vector_rmse"}
     for name in ("missbeamnet_seeds", "libeamsnet_seeds", "constrainednet_seeds"):
-        entry = manifest["stages"][name]
-        assert entry["seeds"] == 2
-        assert entry["steps"] == [3, 3]
-        assert entry["sha256"] == sha256_file(out / entry["file"])
-        single = manifest["stages"][name.removesuffix("_seeds")]
-        assert entry["parameters"] == 2 * single["parameters"]
-    assert set(manifest["stages"]["blend"]["members"]) <= set(SEED_AVERAGED_STAGES)
+        entry = manifest.stage(name)
+        assert entry.details["seeds"] == 2
+        assert entry.details["steps"] == [3, 3]
+        assert entry.file is not None and entry.sha256 == sha256_file(out / entry.file)
+        single = manifest.stage(name.removesuffix("_seeds"))
+        assert entry.details["parameters"] == 2 * single.details["parameters"]
+    assert set(manifest.stage("blend").members) <= set(SEED_AVERAGED_STAGES)
     for name in ("average", "constrained"):
-        assert manifest["stages"][name]["beam_sigma"] > 0
-    json.dumps(manifest)  # plain JSON all the way down
+        assert manifest.stage(name).beam_sigma > 0
+    assert read_manifest(out) == manifest  # the writer and the parser agree
 
     chain = build_chain(
         ["missbeamnet", "libeamsnet", "constrainednet", *SEED_AVERAGED_STAGES],
@@ -68,7 +63,7 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     result = chain.repair(request)
     assert isinstance(result, RepairResult)
     assert result.stage == "missbeamnet"
-    assert result.beam_sigma == manifest["stages"]["missbeamnet"]["beam_sigma"]
+    assert result.beam_sigma == manifest.stage("missbeamnet").beam_sigma
     assert np.all(np.isfinite(result.beams))
 
 
@@ -78,10 +73,10 @@ def test_further_seeds_leave_the_first_network_as_it_was(tmp_path: Path) -> None
     assert _smoke(tmp_path / "one", "--seeds", "1", "--networks", "libeamsnet") == 0
     assert _smoke(tmp_path / "two", "--seeds", "2", "--networks", "libeamsnet") == 0
     one, two = read_manifest(tmp_path / "one"), read_manifest(tmp_path / "two")
-    assert one["stages"]["libeamsnet"]["sha256"] == two["stages"]["libeamsnet"]["sha256"]
-    assert "libeamsnet_seeds" not in one["stages"]
-    assert "libeamsnet_seeds" in two["stages"]
-    assert one["training"]["seeds"] == 1
+    assert one.stage("libeamsnet").sha256 == two.stage("libeamsnet").sha256
+    assert "libeamsnet_seeds" not in one.stages
+    assert "libeamsnet_seeds" in two.stages
+    assert one.training["seeds"] == 1
 
 
 def test_training_builds_every_network_the_chain_loads() -> None:
@@ -99,7 +94,7 @@ def test_bad_arguments_are_refused(tmp_path: Path) -> None:
 
 def test_seed_average_is_the_mean_of_its_members() -> None:
     torch = pytest.importorskip("torch")
-    from dvlbridge_lab.training.networks import Normalisation, SeedAverage, libeamsnet  # noqa: PLC0415
+    from dvlbridge_lab.training.networks import SeedAverage, libeamsnet  # noqa: PLC0415
 
     norm = Normalisation(beam_mean=(0.5, 0.4, -0.3, -0.2), beam_std=0.3, step_std=0.02)
     torch.manual_seed(1)

@@ -7,6 +7,7 @@ are 0-based in code (beam 1 is index 0).
 
 from __future__ import annotations
 
+import enum
 import itertools
 from dataclasses import dataclass
 from typing import Protocol
@@ -70,11 +71,37 @@ class RepairRequest:
         return a, b
 
 
+class Outcome(enum.StrEnum):
+    """What one stage's attempt at one request came to (counted per stage by the chain)."""
+
+    OK = "ok"
+    TIMEOUT = "timeout"  # it did not answer within its share of the budget
+    BUSY = "busy"  # it is still working on an earlier request that ran out of time
+    ERROR = "error"  # it raised, or answered with the wrong shape
+    NONFINITE = "nonfinite"  # it answered NaN or infinity
+    IMPLAUSIBLE = "implausible"  # it answered a beam faster than any vehicle moves
+    NO_HISTORY = "no_history"  # the request holds fewer past beams than it needs
+    UNAVAILABLE = "unavailable"  # its model did not load
+
+    @property
+    def budget_miss(self) -> bool:
+        """The stage ran out of time (now or on an earlier request)."""
+        return self in (Outcome.TIMEOUT, Outcome.BUSY)
+
+
 class Estimator(Protocol):
-    """A repair stage. ``estimate`` returns the full (4,) beam vector."""
+    """A repair stage. ``estimate`` returns the full (4,) beam vector.
+
+    ``inline`` stages are a few numpy operations that cannot hang: the chain
+    calls them directly instead of through its :class:`StageRunner`, even when a
+    slower stage before them overran the budget.
+    """
 
     @property
     def name(self) -> str: ...
+
+    @property
+    def inline(self) -> bool: ...
 
     @property
     def beam_sigma(self) -> float:

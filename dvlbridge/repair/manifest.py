@@ -1,32 +1,42 @@
 """``models/manifest.json``: what each shipped model is, how it was made, and how good it is.
 
-Layout (written by ``dvlbridge train``)::
+:class:`Manifest` is the typed form, with one parser (:meth:`Manifest.from_json`)
+and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train``)::
 
-    {"format": 1, "history": 3, "pairs": [[0, 1], ...],
-     "geometry": {"layout": "paper", "beam_angle_deg": 20.0},
-     "training": {...}, "seed": ..., "torch_version": ..., "wall_time_s": ...,
+    {"format": 2, "history": 3, "pairs": [[0, 1], ...],
+     "geometry": {"layout": "paper", "beam_angle_deg": 20.0, "matrix": [[...], ...]},
+     "training": {...}, "provenance": {"seed": 0, "torch_version": ..., "wall_time_s": ...},
      "stages": {"missbeamnet": {"file": "missbeamnet.onnx", "sha256": "...",
                                 "inputs": [{"name": "history", "shape": ["batch", 3, 4]}, ...],
                                 "outputs": [{"name": "missing", "shape": ["batch", 2]}],
-                                "normalisation": {...}, "beam_sigma": ..., "validation": {...}},
-                "blend": {"members": ["missbeamnet", ...], "weights": [...],
-                          "beam_sigma": ..., "validation": {...}},
+                                "normalisation": {...}, "beam_sigma": ..., "validation": {...},
+                                "details": {"parameters": ..., ...}},
+                "missbeamnet_projected": {"base": "missbeamnet", ...},
+                "blend": {"members": ["missbeamnet", ...], "weights": [...], ...},
                 "average": {"beam_sigma": ..., "validation": {...}}, ...}}
+
+The whole file must parse for any stage to load. One stage's entry that does
+not (a missing or invalid field) disables that stage only: :meth:`Manifest.stage`
+raises :class:`~dvlbridge.errors.ModelError` with the reason.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dvlbridge.errors import ModelError
+from dvlbridge.geometry import Array
 from dvlbridge.repair.stages.constrained import convex_weights
 
 MANIFEST = "manifest.json"
-FORMAT = 1
+FORMAT = 2
 
 
 def sha256_file(path: Path) -> str:
@@ -37,57 +47,269 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
-def read_manifest(models_dir: Path) -> dict[str, Any]:
-    """The parsed manifest; :class:`ModelError` if missing, unreadable or of another format."""
+@dataclass(frozen=True)
+class TensorSpec:
+    """One input or output of an exported network; symbolic dimensions are strings."""
+
+    name: str
+    shape: tuple[int | str, ...]
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """A network's input scaling (inside its graph; recorded here): beam mean (4,), beam std
+    and one-step beam-change std (m/s), from the training windows."""
+
+    beam_mean: tuple[float, ...]
+    beam_std: float
+    step_std: float
+
+    @classmethod
+    def fit(cls, history: Array, current: Array) -> Normalisation:
+        """From training windows: history (K, N, 4) and current beams (K, 4)."""
+        beams = np.concatenate([history.reshape(-1, 4), current])
+        steps = current - history[:, -1, :]
+        return cls(
+            beam_mean=tuple(float(x) for x in beams.mean(axis=0)),
+            beam_std=float(beams.std()),
+            step_std=float(steps.std()),
+        )
+
+
+@dataclass(frozen=True)
+class StageEntry:
+    """One stage: its validated error, and its model file or the networks it is built from.
+
+    ``details`` holds what training reports about the stage (parameter count,
+    best epoch, steps, time, selection): recorded, never read by the bridge.
+    """
+
+    beam_sigma: float
+    validation: Mapping[str, Any] = field(default_factory=dict)
+    file: str | None = None
+    sha256: str | None = None
+    inputs: tuple[TensorSpec, ...] = ()
+    outputs: tuple[TensorSpec, ...] = ()
+    normalisation: Normalisation | None = None
+    base: str | None = None  # a projected stage's network
+    members: tuple[str, ...] = ()  # a blend's networks ...
+    weights: tuple[float, ...] = ()  # ... and their weights (each >= 0, at most 1 in total)
+    details: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.beam_sigma, int | float) and self.beam_sigma > 0):
+            raise ModelError(f"invalid beam_sigma {self.beam_sigma!r}")
+        members, weights = list(self.members), list(self.weights)
+        if (weights and not members) or len(set(members)) != len(members):
+            raise ModelError(f"invalid blend members {members}")
+        if len(weights) != len(members) or (members and not convex_weights(weights)):
+            raise ModelError(f"invalid blend weights {weights} for members {members}")
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.file is not None:
+            out |= {"file": self.file, "sha256": self.sha256}
+            out["inputs"] = [_tensor_json(t) for t in self.inputs]
+            out["outputs"] = [_tensor_json(t) for t in self.outputs]
+        if self.normalisation is not None:
+            n = self.normalisation
+            out["normalisation"] = {
+                "beam_mean": list(n.beam_mean),
+                "beam_std": n.beam_std,
+                "step_std": n.step_std,
+            }
+        if self.base is not None:
+            out["base"] = self.base
+        if self.members:
+            out |= {"members": list(self.members), "weights": list(self.weights)}
+        out |= {"beam_sigma": self.beam_sigma, "validation": dict(self.validation)}
+        if self.details:
+            out["details"] = dict(self.details)
+        return out
+
+    @classmethod
+    def from_json(cls, data: object) -> StageEntry:
+        """Parse one entry; :class:`ModelError` says what is wrong with it."""
+        if not isinstance(data, dict):
+            raise ModelError("not a table")
+        try:
+            norm = data.get("normalisation")
+            return cls(
+                beam_sigma=data["beam_sigma"],
+                validation=_mapping(data.get("validation", {}), "validation"),
+                file=_optional_str(data.get("file"), "file"),
+                sha256=_optional_str(data.get("sha256"), "sha256"),
+                inputs=tuple(_tensor(t) for t in data.get("inputs", ())),
+                outputs=tuple(_tensor(t) for t in data.get("outputs", ())),
+                normalisation=None
+                if norm is None
+                else Normalisation(
+                    tuple(float(x) for x in norm["beam_mean"]),
+                    float(norm["beam_std"]),
+                    float(norm["step_std"]),
+                ),
+                base=_optional_str(data.get("base"), "base"),
+                members=_strings(data.get("members", []), "blend members"),
+                weights=_numbers(data.get("weights", []), "blend weights"),
+                details=_mapping(data.get("details", {}), "details"),
+            )
+        except KeyError as err:
+            raise ModelError(f"no {err.args[0]}") from err
+        except (TypeError, ValueError) as err:
+            raise ModelError(str(err)) from err
+
+
+@dataclass(frozen=True)
+class ManifestGeometry:
+    """The beam layout the networks were trained on."""
+
+    layout: str
+    beam_angle_deg: float
+    matrix: tuple[tuple[float, ...], ...]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed manifest. Stage entries that did not parse are kept as their reason."""
+
+    history: int
+    pairs: tuple[tuple[int, int], ...]
+    geometry: ManifestGeometry | None
+    stages: Mapping[str, StageEntry | ModelError]
+    training: Mapping[str, Any] = field(default_factory=dict)
+    provenance: Mapping[str, Any] = field(default_factory=dict)
+
+    def stage(self, name: str) -> StageEntry:
+        """Stage ``name``'s entry; :class:`ModelError` if it is absent or did not parse."""
+        entry = self.stages.get(name)
+        if entry is None:
+            raise ModelError(f"the manifest has no entry for {name}")
+        if isinstance(entry, ModelError):
+            raise ModelError(f"the manifest's entry for {name}: {entry}")
+        return entry
+
+    def to_json(self) -> dict[str, Any]:
+        broken = [name for name, e in self.stages.items() if isinstance(e, ModelError)]
+        if broken:
+            raise ModelError(f"cannot write stage entries that did not parse: {broken}")
+        out: dict[str, Any] = {
+            "format": FORMAT,
+            "history": self.history,
+            "pairs": [list(p) for p in self.pairs],
+        }
+        if self.geometry is not None:
+            g = self.geometry
+            out["geometry"] = {
+                "layout": g.layout,
+                "beam_angle_deg": g.beam_angle_deg,
+                "matrix": [list(row) for row in g.matrix],
+            }
+        out |= {"training": dict(self.training), "provenance": dict(self.provenance)}
+        out["stages"] = {
+            name: e.to_json() for name, e in self.stages.items() if isinstance(e, StageEntry)
+        }
+        return out
+
+    @classmethod
+    def from_json(cls, data: object, where: str = MANIFEST) -> Manifest:
+        """Parse a whole manifest; :class:`ModelError` if it is not one of this format."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ModelError(f"{where}: not a format-{FORMAT} model manifest")
+        stages = data.get("stages")
+        if not isinstance(stages, dict):
+            raise ModelError(f"{where}: no stages table")
+        history = data.get("history")
+        if not isinstance(history, int) or isinstance(history, bool) or history < 1:
+            raise ModelError(f"{where}: invalid history {history!r}")
+        try:
+            pairs = tuple((int(a), int(b)) for a, b in data.get("pairs", ()))
+            geometry = _geometry(data.get("geometry"))
+            training = _mapping(data.get("training", {}), "training")
+            provenance = _mapping(data.get("provenance", {}), "provenance")
+        except (TypeError, ValueError, KeyError) as err:
+            raise ModelError(f"{where}: {err}") from err
+        return cls(
+            history=history,
+            pairs=pairs,
+            geometry=geometry,
+            stages={str(name): _entry(entry) for name, entry in stages.items()},
+            training=training,
+            provenance=provenance,
+        )
+
+
+def read_manifest(models_dir: Path) -> Manifest:
+    """The parsed manifest of ``models_dir``; :class:`ModelError` if missing or unreadable."""
     path = models_dir / MANIFEST
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ModelError(f"{path}: {err}") from err
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ModelError(f"{path}: not a format-{FORMAT} model manifest")
-    if not isinstance(data.get("stages"), dict):
-        raise ModelError(f"{path}: no stages table")
-    return data
+    return Manifest.from_json(data, str(path))
 
 
-def stage_entry(manifest: dict[str, Any], name: str) -> dict[str, Any]:
-    entry = manifest["stages"].get(name)
-    if not isinstance(entry, dict):
-        raise ModelError(f"the manifest has no entry for {name}")
-    return entry
-
-
-def beam_sigma(entry: dict[str, Any]) -> float:
-    value = entry.get("beam_sigma")
-    if not isinstance(value, int | float) or not value > 0:
-        raise ModelError(f"invalid beam_sigma {value!r}")
-    return float(value)
-
-
-def blend_members(
-    entry: dict[str, Any], networks: Sequence[str]
-) -> tuple[tuple[str, ...], tuple[float, ...]]:
-    """The blend's member networks and their weights (each >= 0, at most 1 in total)."""
-    members, weights = entry.get("members"), entry.get("weights")
-    if (
-        not isinstance(members, list)
-        or not members
-        or not all(isinstance(m, str) and m in networks for m in members)
-        or len(set(members)) != len(members)
-    ):
-        raise ModelError(f"invalid blend members {members!r} (networks: {', '.join(networks)})")
-    if (
-        not isinstance(weights, list)
-        or len(weights) != len(members)
-        or not all(isinstance(w, int | float) for w in weights)
-        or not convex_weights(weights)
-    ):
-        raise ModelError(f"invalid blend weights {weights!r} for members {members}")
-    return tuple(members), tuple(float(w) for w in weights)
-
-
-def write_manifest(models_dir: Path, manifest: dict[str, Any]) -> Path:
+def write_manifest(models_dir: Path, manifest: Manifest) -> Path:
     path = models_dir / MANIFEST
-    path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(manifest.to_json(), indent=2) + "\n", encoding="utf-8")
     return path
+
+
+# -- field parsers ---------------------------------------------------------------------------
+
+
+def _entry(data: object) -> StageEntry | ModelError:
+    try:
+        return StageEntry.from_json(data)
+    except ModelError as err:
+        return err
+
+
+def _geometry(data: object) -> ManifestGeometry | None:
+    if data is None:
+        return None
+    if not isinstance(data, dict):
+        raise TypeError("geometry is not a table")
+    matrix = tuple(tuple(float(x) for x in row) for row in data.get("matrix", ()))
+    return ManifestGeometry(str(data["layout"]), float(data["beam_angle_deg"]), matrix)
+
+
+def _tensor(data: object) -> TensorSpec:
+    if not isinstance(data, dict):
+        raise TypeError(f"tensor {data!r} is not a table")
+    shape = tuple(d if isinstance(d, int | str) else str(d) for d in data["shape"])
+    return TensorSpec(_str(data["name"], "tensor name"), shape, str(data.get("dtype", "float32")))
+
+
+def _tensor_json(t: TensorSpec) -> dict[str, Any]:
+    return {"name": t.name, "shape": list(t.shape), "dtype": t.dtype}
+
+
+def _mapping(value: object, what: str) -> Mapping[str, Any]:
+    if not isinstance(value, dict):
+        raise TypeError(f"{what} is not a table")
+    return value
+
+
+def _str(value: object, what: str) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"{what} {value!r} is not a string")
+    return value
+
+
+def _optional_str(value: object, what: str) -> str | None:
+    return None if value is None else _str(value, what)
+
+
+def _strings(values: object, what: str) -> tuple[str, ...]:
+    if not isinstance(values, list) or not all(isinstance(v, str) for v in values):
+        raise TypeError(f"invalid {what} {values!r}")
+    return tuple(values)
+
+
+def _numbers(values: object, what: str) -> tuple[float, ...]:
+    if not isinstance(values, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in values
+    ):
+        raise TypeError(f"invalid {what} {values!r}")
+    return tuple(float(v) for v in values)

@@ -21,18 +21,14 @@ import numpy as np
 from dvlbridge.errors import ConfigError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import PAIRS, Estimator, pair_label
-from dvlbridge.repair.chain import STAGE_NAMES, UnavailableStage, load_stages
+from dvlbridge.repair.chain import UnavailableStage, load_stages
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
 
 #: The paper's three first, then every other stage.
-DEFAULT_ESTIMATORS = (
-    "missbeamnet",
-    "libeamsnet",
-    "average",
-    *(n for n in STAGE_NAMES if n not in ("missbeamnet", "libeamsnet", "average")),
-)
+DEFAULT_ESTIMATORS = (*DEFAULT_ORDER, *(n for n in STAGE_NAMES if n not in DEFAULT_ORDER))
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
 

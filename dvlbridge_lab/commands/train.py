@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from dvlbridge.repair.chain import NETWORKS as TRAINED_NETWORKS
+from dvlbridge.repair.registry import NETWORKS as TRAINED_NETWORKS
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import TRAIN_TRAJECTORIES
 
@@ -87,11 +87,12 @@ def run(args: argparse.Namespace) -> int:
     )
     manifest = train(config)
     summary = {
-        name: {"beam_sigma": round(entry["beam_sigma"], 6), **entry["validation"]["mean"]}
-        for name, entry in manifest["stages"].items()
+        name: {"beam_sigma": round(entry.beam_sigma, 6), **entry.validation["mean"]}
+        for name in manifest.stages
+        for entry in (manifest.stage(name),)
     }
     sys.stderr.write(
-        f"wrote {out} in {manifest['wall_time_s']} s; validation (mean over pairs):\n"
+        f"wrote {out} in {manifest.provenance['wall_time_s']} s; validation (mean over pairs):\n"
         + json.dumps(summary, indent=2)
         + "\n"
     )

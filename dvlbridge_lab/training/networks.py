@@ -20,40 +20,17 @@ baseline.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from dvlbridge.repair.base import PAIRS, Array
+from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.stages.constrained import constraint_line
 
 INPUT_NAMES = ("history", "current", "pair")
 OUTPUT_NAME = "missing"
-
-
-@dataclass(frozen=True)
-class Normalisation:
-    """Beam mean (4,), beam std and one-step beam-change std (m/s), from training windows."""
-
-    beam_mean: tuple[float, float, float, float]
-    beam_std: float
-    step_std: float
-
-    @classmethod
-    def fit(cls, history: Array, current: Array) -> Normalisation:
-        beams = np.concatenate([history.reshape(-1, 4), current])
-        steps = current - history[:, -1, :]
-        mean = beams.mean(axis=0)
-        return cls(
-            beam_mean=(float(mean[0]), float(mean[1]), float(mean[2]), float(mean[3])),
-            beam_std=float(beams.std()),
-            step_std=float(steps.std()),
-        )
-
-    def as_dict(self) -> dict[str, object]:
-        return asdict(self)
 
 
 def _selection() -> Tensor:

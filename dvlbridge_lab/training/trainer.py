@@ -16,10 +16,21 @@ import onnx
 import torch
 from torch import Tensor
 
+from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator
-from dvlbridge.repair.chain import BLEND_STAGE, PROJECTED_STAGES, SEED_AVERAGED_STAGES
-from dvlbridge.repair.manifest import FORMAT, sha256_file, write_manifest
+from dvlbridge.repair.manifest import (
+    Manifest,
+    ManifestGeometry,
+    Normalisation,
+    StageEntry,
+    TensorSpec,
+    sha256_file,
+    write_manifest,
+)
+from dvlbridge.repair.registry import BLEND as BLEND_STAGE
+from dvlbridge.repair.registry import PROJECTED as PROJECTED_STAGES
+from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.stages.onnx import (
@@ -48,7 +59,6 @@ from dvlbridge_lab.training.dataset import (
 )
 from dvlbridge_lab.training.networks import (
     ConstrainedNet,
-    Normalisation,
     RepairNet,
     SeedAverage,
     libeamsnet,
@@ -246,7 +256,7 @@ def _blend(
     *,
     validate: Callable[[Estimator], tuple[float, dict[str, Any]]],
     progress: TextIO,
-) -> dict[str, Any]:
+) -> dict[str, StageEntry]:
     """The manifest entry of the blend stage, or none when no convex blend fits."""
     candidates: dict[str, Estimator] = {
         "constrained": constrained,
@@ -283,18 +293,17 @@ def _blend(
     )
     sigma, metrics = validate(blend)
     return {
-        BLEND_STAGE: {
-            "members": list(choice.members),
-            "weights": list(choice.weights),
-            "selection": BLEND_SELECTION,
-            "cross_validated_vector_rmse": choice.scores,
-            "beam_sigma": sigma,
-            "validation": metrics,
-        }
+        BLEND_STAGE: StageEntry(
+            members=tuple(choice.members),
+            weights=tuple(choice.weights),
+            beam_sigma=sigma,
+            validation=metrics,
+            details={"selection": BLEND_SELECTION, "cross_validated_vector_rmse": choice.scores},
+        )
     }
 
 
-def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
+def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     """Train, export and validate every network; write ``manifest.json``; return it."""
     started = time.perf_counter()
     torch.set_num_threads(1)
@@ -354,33 +363,35 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
 
     def export_stage(
         name: str, net: torch.nn.Module, results: Sequence[FitResult]
-    ) -> tuple[OnnxEstimator, dict[str, Any]]:
+    ) -> tuple[OnnxEstimator, StageEntry]:
         file = f"{name}.onnx"
         export(net, config.out / file, config.history)
         network = OnnxEstimator(name, 1.0, config.history, open_session(config.out / file))
         sigma, metrics = validate(network)
-        return network, {
-            "file": file,
-            "sha256": sha256_file(config.out / file),
-            "inputs": [{"name": n, "shape": shapes[n], "dtype": "float32"} for n in INPUTS],
-            "outputs": [{"name": OUTPUT, "shape": shapes[OUTPUT], "dtype": "float32"}],
-            "normalisation": norm.as_dict(),
-            "parameters": sum(p.numel() for p in net.parameters()),
-            **(
-                {"best_epoch": results[0].best_epoch, "steps": results[0].steps}
-                if len(results) == 1
-                else {
-                    "seeds": len(results),
-                    "best_epoch": [r.best_epoch for r in results],
-                    "steps": [r.steps for r in results],
-                }
-            ),
-            "train_time_s": round(sum(r.time_s for r in results), 1),
-            "beam_sigma": sigma,
-            "validation": metrics,
-        }
+        return network, StageEntry(
+            file=file,
+            sha256=sha256_file(config.out / file),
+            inputs=tuple(TensorSpec(n, tuple(shapes[n])) for n in INPUTS),
+            outputs=(TensorSpec(OUTPUT, tuple(shapes[OUTPUT])),),
+            normalisation=norm,
+            beam_sigma=sigma,
+            validation=metrics,
+            details={
+                "parameters": sum(p.numel() for p in net.parameters()),
+                **(
+                    {"best_epoch": results[0].best_epoch, "steps": results[0].steps}
+                    if len(results) == 1
+                    else {
+                        "seeds": len(results),
+                        "best_epoch": [r.best_epoch for r in results],
+                        "steps": [r.steps for r in results],
+                    }
+                ),
+                "train_time_s": round(sum(r.time_s for r in results), 1),
+            },
+        )
 
-    stages: dict[str, Any] = {}
+    stages: dict[str, StageEntry | ModelError] = {}
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
     networks: dict[str, OnnxEstimator] = {}
     for name in ("average", "constrained"):
@@ -390,7 +401,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             else constrained
         )
         sigma, metrics = validate(probe)
-        stages[name] = {"beam_sigma": sigma, "validation": metrics}
+        stages[name] = StageEntry(beam_sigma=sigma, validation=metrics)
     trained: dict[str, list[FitResult]] = {}
     for name in config.networks:
         result = fit_network(name, name, rng)
@@ -399,7 +410,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
             stage = ProjectedEstimator((networks[name],), (1.0,), geometry, 1.0, projected)
             sigma, metrics = validate(stage)
-            stages[projected] = {"base": name, "beam_sigma": sigma, "validation": metrics}
+            stages[projected] = StageEntry(base=name, beam_sigma=sigma, validation=metrics)
     # The further seeds come after every network's first, which is then the same as
     # without them.
     for member in range(1, config.seeds):
@@ -424,16 +435,16 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             validate=validate,
             progress=progress,
         )
-    manifest: dict[str, Any] = {
-        "format": FORMAT,
-        "history": config.history,
-        "pairs": [list(p) for p in PAIRS],
-        "geometry": {
-            "layout": geometry.layout,
-            "beam_angle_deg": geometry.beam_angle_deg,
-            "matrix": geometry.matrix.tolist(),
-        },
-        "training": {
+    manifest = Manifest(
+        history=config.history,
+        pairs=PAIRS,
+        geometry=ManifestGeometry(
+            geometry.layout,
+            geometry.beam_angle_deg,
+            tuple(tuple(float(x) for x in row) for row in geometry.matrix),
+        ),
+        stages=stages,
+        training={
             "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
             "beam_model": {
                 "scale": config.beam_model.scale,
@@ -455,12 +466,13 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "pairs": "one model per network, told the pair; a random pair per window each epoch",
             "seeds": config.seeds,
         },
-        "seed": config.seed,
-        "torch_version": torch.__version__,
-        "onnx_opset": OPSET,
-        "python": platform.python_version(),
-        "wall_time_s": round(time.perf_counter() - started, 1),
-        "stages": stages,
-    }
+        provenance={
+            "seed": config.seed,
+            "torch_version": torch.__version__,
+            "onnx_opset": OPSET,
+            "python": platform.python_version(),
+            "wall_time_s": round(time.perf_counter() - started, 1),
+        },
+    )
     write_manifest(config.out, manifest)
     return manifest

@@ -15,6 +15,11 @@ class AverageEstimator:
     history: int = HISTORY
     name: str = "average"
 
+    @property
+    def inline(self) -> bool:
+        """A mean of three rows: bounded, microseconds."""
+        return True
+
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < self.history:
             raise NotEnoughHistoryError(self.name, self.history, len(request.history))

@@ -121,6 +121,11 @@ class ConstrainedEstimator:
     def __post_init__(self) -> None:
         object.__setattr__(self, "lines", _GeometryLines(self.geometry))
 
+    @property
+    def inline(self) -> bool:
+        """A few (3, 4) array operations: bounded, microseconds."""
+        return True
+
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < 1:
             raise NotEnoughHistoryError(self.name, 1, 0)
@@ -160,6 +165,11 @@ class ProjectedEstimator:
                 "a convex blend (each >= 0, at most 1 in total)"
             )
         object.__setattr__(self, "lines", _GeometryLines(self.geometry))
+
+    @property
+    def inline(self) -> bool:
+        """Its members are networks: they run through the chain's runner."""
+        return False
 
     def estimate(self, request: RepairRequest) -> Array:
         lines = self.lines(request)

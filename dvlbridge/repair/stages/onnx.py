@@ -20,7 +20,7 @@ import onnxruntime as ort
 
 from dvlbridge.errors import ModelError
 from dvlbridge.repair.base import PAIRS, Array, NotEnoughHistoryError, RepairRequest
-from dvlbridge.repair.manifest import beam_sigma, sha256_file, stage_entry
+from dvlbridge.repair.manifest import Manifest, sha256_file
 
 INPUTS = ("history", "current", "pair")
 OUTPUT = "missing"
@@ -73,26 +73,29 @@ class OnnxEstimator:
     history: int
     session: ort.InferenceSession
 
+    @property
+    def inline(self) -> bool:
+        """A network: it runs through the chain's runner, under its deadline."""
+        return False
+
     @classmethod
-    def load(cls, name: str, models_dir: Path, manifest: dict[str, Any]) -> OnnxEstimator:
+    def load(cls, name: str, models_dir: Path, manifest: Manifest) -> OnnxEstimator:
         """Load stage ``name``; :class:`ModelError` says why it cannot be used."""
-        entry = stage_entry(manifest, name)
-        history = manifest.get("history")
-        if not isinstance(history, int) or history < 1:
-            raise ModelError(f"invalid history {history!r} in the manifest")
-        file = entry.get("file")
-        if not isinstance(file, str):
+        entry = manifest.stage(name)
+        if entry.file is None:
             raise ModelError(f"no model file named for {name}")
-        path = models_dir / file
+        path = models_dir / entry.file
         try:
             digest = sha256_file(path)
         except OSError as err:
             raise ModelError(f"{path}: {err.strerror or err}") from err
-        if digest != entry.get("sha256"):
+        if digest != entry.sha256:
             raise ModelError(f"{path}: sha256 {digest} does not match the manifest")
         session = open_session(path)
-        _check_graph(session, history)
-        return cls(name=name, beam_sigma=beam_sigma(entry), history=history, session=session)
+        _check_graph(session, manifest.history)
+        return cls(
+            name=name, beam_sigma=entry.beam_sigma, history=manifest.history, session=session
+        )
 
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < self.history:

@@ -1,0 +1,287 @@
+"""One ensemble in, the MAVLink frames to send out: the bridge's per-ensemble sequence (sans-IO).
+
+:class:`Pipeline` is the only place where an ensemble becomes a velocity:
+solve (:class:`~dvlbridge.velocity.VelocitySolver`), hand two-beam
+ensembles to the repair chain, finish the repaired beams, map the DVL's clock
+to the vehicle's, choose the attitude, rotate to NED and encode. The daemon,
+the benchmark and the evaluation all drive this object; none of them repeats
+the sequence.
+
+It does no I/O and starts no thread. Two-beam ensembles are handled in two
+steps so that the caller decides where the repair runs::
+
+    step = pipeline.receive(ensemble, arrival_us, now_s)
+    if isinstance(step, RepairNeeded):
+        step = pipeline.complete(step, pipeline.chain.repair(step.request), now_s)
+
+:meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
+runs the ``chain.repair`` call on its inference thread instead (the chain's
+stages keep their own deadline). ``arrival_us`` is the vehicle clock
+(CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
+monotonic clock, for the attitude's age and the distance sensor's boot time.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import structlog
+
+from dvlbridge.config import Config
+from dvlbridge.frames import Ensemble
+from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
+from dvlbridge.mavlink_out import SEVERITY_INFO, SEVERITY_WARNING, MavlinkEncoder
+from dvlbridge.repair.base import RepairRequest, StageRunner
+from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, build_chain
+from dvlbridge.velocity import (
+    Attitude,
+    BodyVelocity,
+    MeasurementClock,
+    NoVelocity,
+    PendingRepair,
+    VelocityEstimate,
+    VelocitySolver,
+    to_ned,
+)
+
+log = structlog.get_logger("dvlbridge")
+
+
+def configured_chain(config: Config, runner: StageRunner) -> RepairChain:
+    """The repair chain a configuration names, its network stages run by ``runner``.
+
+    The geometry given here is only the model-based stages' default: every
+    request carries the geometry of its own ensemble (with ``beam_angle_deg =
+    "auto"``, from the fixed leader), and those stages solve with that. It also
+    decides whether ``repair.geometry_mismatch`` is logged for the networks.
+    """
+    dvl = config.dvl
+    geometry = BeamGeometry.create(
+        dvl.layout, dvl.beam_angle_deg or PAPER_BEAM_ANGLE_DEG, dvl.convex is not False
+    )
+    return build_chain(
+        config.repair.order, config.budget_s, runner, config.models_path, geometry=geometry
+    )
+
+
+@dataclass
+class PipelineStats:
+    """What the pipeline counted; the daemon logs it in its ``stats`` event."""
+
+    ensembles: int = 0
+    velocities_sent: int = 0
+    stages: Counter[str] = field(default_factory=Counter)
+    no_velocity: Counter[str] = field(default_factory=Counter)
+    budget_misses: int = 0
+    attitude_fallbacks: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class RepairNeeded:
+    """Two beams are missing: run ``request`` through the chain, then :meth:`Pipeline.complete`."""
+
+    pending: PendingRepair
+    arrival_us: int
+
+    @property
+    def request(self) -> RepairRequest:
+        return self.pending.request
+
+
+@dataclass(frozen=True, eq=False)
+class Outputs:
+    """What one ensemble produced: frames to send, in order, and why."""
+
+    ensemble_number: int
+    messages: tuple[bytes, ...]
+    estimate: VelocityEstimate | None = None
+    reason: NoVelocity | None = None
+    #: For a two-beam ensemble: what the chain was asked, and what it answered.
+    request: RepairRequest | None = None
+    repair: RepairResult | RepairFailure | None = None
+
+
+class Pipeline:
+    """The per-ensemble sequence and its state: beam history, clock mapping, output state."""
+
+    def __init__(
+        self, config: Config, chain: RepairChain, encoder: MavlinkEncoder, *, boot_s: float = 0.0
+    ) -> None:
+        """``boot_s``: the monotonic time the bridge started (DISTANCE_SENSOR's boot time)."""
+        self.stats = PipelineStats()
+        self.encoder = encoder
+        self.reset_counter = 0
+        #: None before the first ensemble; then whether the last one gave a velocity.
+        self.velocity_ok: bool | None = None
+        self._clock = MeasurementClock()
+        self._discontinuity = False
+        self._autopilot: tuple[Attitude, float] | None = None  # (attitude, monotonic time)
+        self._attitude_source: str | None = None
+        self._boot_s = boot_s
+        self._take(config, chain)
+
+    def _take(self, config: Config, chain: RepairChain) -> None:
+        self.config = config
+        self.chain = chain
+        self.solver = VelocitySolver(config.dvl)
+
+    def reconfigure(self, config: Config, chain: RepairChain) -> None:
+        """Take a new configuration and chain (a reload): a discontinuity."""
+        self._take(config, chain)
+        self.mark_discontinuity()
+
+    def mark_discontinuity(self) -> None:
+        """An outage, a reconnect or a reload: forget the history and the clock mapping, and
+        increment ``reset_counter`` with the next velocity."""
+        self._discontinuity = True
+        self.solver.reset()
+        self._clock.reset()
+
+    # -- attitude ------------------------------------------------------------------
+
+    def autopilot_attitude(self, attitude: Attitude, now_s: float) -> None:
+        """The autopilot's latest ATTITUDE, received at monotonic time ``now_s``."""
+        self._autopilot = (attitude, now_s)
+
+    def attitude_fresh(self, now_s: float) -> bool:
+        """Whether the autopilot's attitude is recent enough to rotate by."""
+        return self._autopilot is not None and (
+            now_s - self._autopilot[1] <= self.config.attitude.stale_s
+        )
+
+    def _choose_attitude(self, body: BodyVelocity, now_s: float) -> Attitude:
+        if self.config.attitude.source == "dvl":
+            return body.dvl_attitude
+        fresh = self.attitude_fresh(now_s)
+        source = "autopilot" if fresh else "dvl"
+        if source != self._attitude_source:
+            self._attitude_source = source
+            if fresh:
+                log.info("attitude.autopilot")
+            else:
+                self.stats.attitude_fallbacks += 1
+                log.warning(
+                    "attitude.fallback_dvl",
+                    stale_s=self.config.attitude.stale_s,
+                    received=self._autopilot is not None,
+                )
+        if fresh and self._autopilot is not None:
+            return self._autopilot[0]
+        return body.dvl_attitude
+
+    # -- the sequence --------------------------------------------------------------
+
+    def handle(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs:
+        """The whole sequence in the calling thread (the repair included)."""
+        step = self.receive(ensemble, arrival_us, now_s)
+        if isinstance(step, RepairNeeded):
+            return self.complete(step, self.chain.repair(step.pending.request), now_s)
+        return step
+
+    def receive(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs | RepairNeeded:
+        """Solve what can be solved now; a two-beam ensemble comes back as :class:`RepairNeeded`."""
+        self.stats.ensembles += 1
+        step = self.solver.begin(ensemble)
+        if isinstance(step, PendingRepair):
+            return RepairNeeded(step, arrival_us)
+        return self._finish(ensemble, step, arrival_us, now_s)
+
+    def complete(
+        self, needed: RepairNeeded, result: RepairResult | RepairFailure, now_s: float
+    ) -> Outputs:
+        """The chain's answer to :class:`RepairNeeded`, turned into outputs."""
+        pending = needed.pending
+        self.stats.budget_misses += sum(a.outcome.budget_miss for a in result.attempts)
+        attempts = [(a.stage, str(a.outcome), round(a.latency_s * 1e3, 3)) for a in result.attempts]
+        number = pending.ensemble.variable.ensemble_number
+        step: BodyVelocity | NoVelocity
+        if isinstance(result, RepairFailure):
+            log.info(
+                "repair.failed", ensemble=number, missing=pending.request.missing, attempts=attempts
+            )
+            step = self.solver.repair_failed()
+        else:
+            log.debug(
+                "repair.done",
+                ensemble=number,
+                stage=result.stage,
+                missing=pending.request.missing,
+                latency_ms=round(result.latency_s * 1e3, 3),
+                attempts=attempts,
+            )
+            step = self.solver.finish(pending, result.beams, result.stage, result.beam_sigma)
+        return self._finish(
+            pending.ensemble, step, needed.arrival_us, now_s, needed=needed, repair=result
+        )
+
+    def _finish(
+        self,
+        ensemble: Ensemble,
+        step: BodyVelocity | NoVelocity,
+        arrival_us: int,
+        now_s: float,
+        *,
+        needed: RepairNeeded | None = None,
+        repair: RepairResult | RepairFailure | None = None,
+    ) -> Outputs:
+        number = ensemble.variable.ensemble_number
+        request = None if needed is None else needed.request
+        if isinstance(step, NoVelocity):
+            messages = self._no_velocity(number, step)
+            return Outputs(number, messages, reason=step, request=request, repair=repair)
+        usec, jump = self._clock.map(ensemble.variable.time, arrival_us)
+        if jump:
+            log.info("clock.rtc_discontinuity", ensemble=number)
+            self.mark_discontinuity()
+        estimate = to_ned(step, self._choose_attitude(step, now_s), usec)
+        messages = self._velocity(estimate, now_s)
+        return Outputs(number, messages, estimate=estimate, request=request, repair=repair)
+
+    def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
+        self.stats.no_velocity[reason.value] += 1
+        log.debug("velocity.none", ensemble=number, reason=reason.value)
+        messages: tuple[bytes, ...] = ()
+        if self.velocity_ok is not False:
+            self.velocity_ok = False
+            log.warning("velocity.lost", reason=reason.value, ensemble=number)
+            text = f"DVL: no velocity ({reason.value})"
+            messages = (self.encoder.statustext(SEVERITY_WARNING, text),)
+        self.mark_discontinuity()
+        return messages
+
+    def _velocity(self, estimate: VelocityEstimate, now_s: float) -> tuple[bytes, ...]:
+        encoder, mav = self.encoder, self.config.mavlink
+        messages: list[bytes] = []
+        if self._discontinuity:
+            self._discontinuity = False
+            self.reset_counter = (self.reset_counter + 1) % 256
+            encoder.forget()
+        if self.velocity_ok is False:
+            messages.append(encoder.statustext(SEVERITY_INFO, "DVL: velocity restored"))
+            log.info("velocity.restored", ensemble=estimate.body.ensemble_number)
+        self.velocity_ok = True
+        messages.append(encoder.vision_speed_estimate(estimate, self.reset_counter))
+        self.stats.velocities_sent += 1
+        self.stats.stages[estimate.body.stage] += 1
+        if mav.vision_position_delta and (delta := encoder.vision_position_delta(estimate)):
+            messages.append(delta)
+        if mav.odometry:
+            messages.append(encoder.odometry(estimate, self.reset_counter))
+        if mav.distance_sensor:
+            boot_ms = int((now_s - self._boot_s) * 1000)
+            if (distance := encoder.distance_sensor(estimate, boot_ms)) is not None:
+                messages.append(distance)
+        v = estimate.velocity_ned
+        log.debug(
+            "velocity.sent",
+            ensemble=estimate.body.ensemble_number,
+            stage=estimate.body.stage,
+            n_valid=estimate.body.n_valid,
+            usec=estimate.usec,
+            ned=[round(float(x), 4) for x in v],
+            sigma=round(estimate.sigma, 5),
+            attitude=estimate.attitude.source,
+            reset_counter=self.reset_counter,
+        )
+        return tuple(messages)

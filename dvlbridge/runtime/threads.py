@@ -1,0 +1,124 @@
+"""Worker threads of the bridge: one per repair stage, and single-thread executors.
+
+All of them are daemon threads: a stage that hangs in a model, or a port open
+that blocks in the kernel, can be abandoned, never joined, so it never delays
+the process's exit.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import Executor, Future
+from concurrent.futures import TimeoutError as FutureTimeoutError
+from typing import ParamSpec, TypeVar
+
+from dvlbridge.repair.base import (
+    Array,
+    Estimator,
+    RepairRequest,
+    StageBusyError,
+    StageTimeoutError,
+)
+
+P = ParamSpec("P")
+T = TypeVar("T")
+
+
+class _StageWorker:
+    """One daemon thread per stage: a hung stage can be abandoned, never joined."""
+
+    def __init__(self, name: str) -> None:
+        self._jobs: queue.SimpleQueue[tuple[Estimator, RepairRequest, Future[Array]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread = threading.Thread(target=self._loop, name=f"stage-{name}", daemon=True)
+        self._thread.start()
+        self.pending: Future[Array] | None = None
+
+    def _loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            stage, request, future = job
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(stage.estimate(request))
+            except BaseException as err:  # handed to the waiting caller
+                future.set_exception(err)
+
+    def submit(self, stage: Estimator, request: RepairRequest) -> Future[Array]:
+        future: Future[Array] = Future()
+        self._jobs.put((stage, request, future))
+        self.pending = future
+        return future
+
+    def stop(self) -> None:
+        self._jobs.put(None)
+
+
+class ThreadedStageRunner:
+    """A :class:`~dvlbridge.repair.base.StageRunner` that enforces the deadline.
+
+    Each stage runs on its own worker thread (onnxruntime releases the GIL
+    while it computes). A stage that overruns is abandoned for this frame
+    and reported busy until it finishes, so a hung model costs one timeout,
+    then an immediate hand-over on every later frame.
+    """
+
+    def __init__(self) -> None:
+        self._workers: dict[str, _StageWorker] = {}
+
+    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
+        worker = self._workers.get(stage.name)
+        if worker is None:
+            worker = self._workers[stage.name] = _StageWorker(stage.name)
+        elif worker.pending is not None and not worker.pending.done():
+            raise StageBusyError(stage.name)
+        future = worker.submit(stage, request)
+        try:
+            return future.result(timeout=max(0.0, timeout_s))
+        except FutureTimeoutError as err:
+            raise StageTimeoutError(stage.name) from err
+
+    def close(self) -> None:
+        for worker in self._workers.values():
+            worker.stop()
+        self._workers.clear()
+
+
+class DaemonExecutor(Executor):
+    """An executor with one daemon worker thread.
+
+    A call blocked in I/O (a serial open of ``socket://`` to an unreachable
+    host waits 5 s in pyserial) never delays the process's exit, which a
+    ThreadPoolExecutor's joined workers would.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._jobs: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            job()
+
+    def submit(self, fn: Callable[P, T], /, *args: P.args, **kwargs: P.kwargs) -> Future[T]:
+        future: Future[T] = Future()
+
+        def job() -> None:
+            if not future.set_running_or_notify_cancel():
+                return
+            try:
+                future.set_result(fn(*args, **kwargs))
+            except BaseException as err:  # handed to the waiting caller
+                future.set_exception(err)
+
+        self._jobs.put(job)
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._jobs.put(None)
+        if wait:
+            self._thread.join()
