@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -11,7 +12,13 @@ import numpy as np
 import pytest
 
 from dvlbridge.errors import ConfigError
-from dvlbridge.repair.base import Array, Estimator, Outcome, RepairRequest, StageTimeoutError
+from dvlbridge.repair.base import (
+    Array,
+    Outcome,
+    RepairRequest,
+    StageBusyError,
+    StageTimeoutError,
+)
 from dvlbridge.repair.chain import (
     InlineStageRunner,
     RepairChain,
@@ -25,7 +32,6 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.runtime.threads import ThreadedStageRunner
 
 BUDGET = 0.010
-MARGIN = 0.002
 
 
 @dataclass(frozen=True)
@@ -65,41 +71,77 @@ def outcomes(result: RepairResult | RepairFailure) -> list[tuple[str, str]]:
     return [(a.stage, a.outcome) for a in result.attempts]
 
 
-def test_slow_and_nan_stages_hand_over_within_budget(threaded: ThreadedStageRunner) -> None:
-    stages: list[Estimator] = [
-        FakeStage("slow", delay_s=0.2),
-        FakeStage("nan", value=float("nan")),
-        AverageEstimator(beam_sigma=0.07),
-    ]
-    # steady state: the worker threads of the fast stages already run
-    RepairChain(stages[1:], BUDGET, threaded).repair(make_request())
-    # a 4 ms reserve per later stage leaves the NaN stage's thread room for scheduling
-    # jitter on a busy machine (with the default 2 ms it sometimes timed out instead)
-    chain = RepairChain(stages, BUDGET, threaded, reserve_s=0.004)
-    started = time.perf_counter()
+class HungStage:
+    """A stage that blocks until released, as a model stuck in a kernel would."""
+
+    name = "hung"
+    beam_sigma = 0.05
+    inline = False
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.entered = threading.Event()
+
+    def estimate(self, request: RepairRequest) -> Array:
+        self.entered.set()
+        self.release.wait()
+        return np.full(4, 0.5)
+
+
+#: A deadline no healthy stage gets near, however busy the machine: these tests check which
+#: outcome the threaded runner reports, never how fast (``dvlbridge bench`` measures that).
+GENEROUS_S = 30.0
+
+
+def test_threaded_runner_reports_a_hung_stage_timed_out_then_busy(
+    threaded: ThreadedStageRunner,
+) -> None:
+    hung = HungStage()
+    with pytest.raises(StageTimeoutError):
+        threaded(hung, make_request(), 0.01)  # it cannot answer: it waits for release
+    assert hung.entered.is_set()
+    with pytest.raises(StageBusyError):  # still working on the first request
+        threaded(hung, make_request(), GENEROUS_S)
+    hung.release.set()
+    deadline = time.monotonic() + GENEROUS_S
+    while True:  # the worker finishes the abandoned request, then takes new ones again
+        try:
+            out = threaded(hung, make_request(), GENEROUS_S)
+            break
+        except StageBusyError:
+            assert time.monotonic() < deadline
+            hung.release.wait(0.001)
+    np.testing.assert_array_equal(out, np.full(4, 0.5))
+
+
+def test_hung_stage_hands_over_to_the_next_through_threads(threaded: ThreadedStageRunner) -> None:
+    hung = HungStage()
+    # two later stages, each with a GENEROUS_S reserve: the hung stage is given 50 ms, the
+    # NaN stage GENEROUS_S
+    chain = RepairChain(
+        [hung, FakeStage("nan", value=float("nan")), AverageEstimator(beam_sigma=0.07)],
+        2 * GENEROUS_S + 0.05,
+        threaded,
+        reserve_s=GENEROUS_S,
+    )
     result = chain.repair(make_request())
-    elapsed = time.perf_counter() - started
     assert isinstance(result, RepairResult)
-    assert outcomes(result) == [("slow", "timeout"), ("nan", "nonfinite"), ("average", "ok")]
-    assert result.stage == "average"
-    assert result.beam_sigma == 0.07
-    assert result.latency_s <= BUDGET + MARGIN
-    assert elapsed <= BUDGET + MARGIN
-    # the next frame finds the slow stage still busy and hands over at once
-    again = chain.repair(make_request())
-    assert outcomes(again)[0] == ("slow", "busy")
-    assert isinstance(again, RepairResult) and again.stage == "average"
-    assert again.latency_s <= BUDGET + MARGIN
+    assert outcomes(result) == [("hung", "timeout"), ("nan", "nonfinite"), ("average", "ok")]
+    assert result.stage == "average" and result.beam_sigma == 0.07
+    again = chain.repair(make_request())  # the hung stage is still busy: hand over at once
+    assert outcomes(again)[0] == ("hung", "busy")
+    hung.release.set()
 
 
 def test_nan_stage_hands_over_to_the_next(threaded: ThreadedStageRunner) -> None:
     chain = RepairChain(
-        [FakeStage("nan", value=float("nan")), AverageEstimator(beam_sigma=0.07)], BUDGET, threaded
+        [FakeStage("nan", value=float("nan")), AverageEstimator(beam_sigma=0.07)],
+        GENEROUS_S,
+        threaded,
     )
     result = chain.repair(make_request())
     assert isinstance(result, RepairResult)
     assert outcomes(result) == [("nan", "nonfinite"), ("average", "ok")]
-    assert result.latency_s <= BUDGET + MARGIN
 
 
 def test_measured_beams_are_kept_and_missing_ones_taken_from_the_stage() -> None:
