@@ -150,49 +150,72 @@ CLI_KEYS: dict[str, tuple[str, str]] = {
 Raw = dict[str, dict[str, tuple[Any, str, bool]]]
 
 
+def _to_bool(value: Any, from_text: bool, optional: bool) -> bool:
+    if isinstance(value, bool):
+        return value
+    if from_text and isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
+        return True
+    if from_text and isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
+        return False
+    raise ValueError("must be true or false" + (" or auto" if optional else ""))
+
+
+def _to_strings(value: Any, from_text: bool, optional: bool) -> tuple[str, ...]:
+    if from_text and isinstance(value, str):
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+        raise ValueError("must be a list of strings")
+    return tuple(value)
+
+
+def _to_float(value: Any, from_text: bool, optional: bool) -> float:
+    auto = " or auto" if optional else ""
+    if isinstance(value, bool):
+        raise ValueError("must be a number")
+    if from_text and isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"must be a number{auto}") from None
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"must be a finite number{auto}")
+    return float(value)
+
+
+def _to_int(value: Any, from_text: bool, optional: bool) -> int:
+    if from_text and isinstance(value, str):
+        try:
+            value = int(value, 0)
+        except ValueError:
+            raise ValueError("must be an integer") from None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError("must be an integer")
+    return value
+
+
+def _to_str(value: Any, from_text: bool, optional: bool) -> str:
+    if not isinstance(value, str):
+        raise ValueError("must be a string")
+    return value
+
+
+#: Converters by the first type named in a field's annotation (checked in this order).
+_CONVERTERS: tuple[tuple[str, Callable[[Any, bool, bool], Any]], ...] = (
+    ("bool", _to_bool),
+    ("tuple", _to_strings),
+    ("float", _to_float),
+    ("int", _to_int),
+)
+
+
 def _convert(value: Any, hint: Any, from_text: bool) -> Any:
     """Convert one raw value to the field's type; raises ValueError with a reason."""
     text = hint if isinstance(hint, str) else repr(hint)
     optional = "None" in text
     if optional and (value is None or (isinstance(value, str) and value.lower() == AUTO)):
         return None
-    if "bool" in text:
-        if isinstance(value, bool):
-            return value
-        if from_text and isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
-            return True
-        if from_text and isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError("must be true or false" + (" or auto" if optional else ""))
-    if "tuple" in text:
-        if from_text and isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-            raise ValueError("must be a list of strings")
-        return tuple(value)
-    if "float" in text:
-        if isinstance(value, bool):
-            raise ValueError("must be a number")
-        if from_text and isinstance(value, str):
-            try:
-                value = float(value)
-            except ValueError:
-                raise ValueError("must be a number" + (" or auto" if optional else "")) from None
-        if not isinstance(value, int | float) or not math.isfinite(value):
-            raise ValueError("must be a finite number" + (" or auto" if optional else ""))
-        return float(value)
-    if "int" in text:
-        if from_text and isinstance(value, str):
-            try:
-                value = int(value, 0)
-            except ValueError:
-                raise ValueError("must be an integer") from None
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError("must be an integer")
-        return value
-    if not isinstance(value, str):
-        raise ValueError("must be a string")
-    return value
+    convert = next((c for name, c in _CONVERTERS if name in text), _to_str)
+    return convert(value, from_text, optional)
 
 
 def _from_toml(path: Path, raw: Raw, problems: list[str]) -> None:
@@ -256,34 +279,38 @@ def load(
         if cli.get(dest) is not None:
             raw[section][key] = (cli[dest], f"--{dest.replace('_', '-')}", False)
 
-    sections: dict[str, Any] = {}
-    for section, cls in SECTIONS.items():
-        hints = get_type_hints(cls)
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        values: dict[str, Any] = {}
-        for key, (value, origin, from_text) in raw[section].items():
-            where = f"{section}.{key} ({origin})"
-            if key not in known:
-                problems.append(f"unknown key {section}.{key} ({origin})")
-                continue
-            try:
-                converted = _convert(value, hints[key], from_text)
-            except ValueError as err:
-                problems.append(f"{where}: {err}, got {value!r}")
-                continue
-            check = known[key].metadata.get("check")
-            reason = check(converted) if check is not None and converted is not None else None
-            if reason:
-                problems.append(f"{where}: {reason}, got {value!r}")
-                continue
-            values[key] = converted
-        sections[section] = cls(**values)
-
+    sections = {s: _section(s, cls, raw[s], problems) for s, cls in SECTIONS.items()}
     config = Config(**sections, source_file=config_file)
     problems += _cross_checks(config)
     if problems:
         raise ConfigError(problems)
     return config
+
+
+def _section(
+    section: str, cls: type[Any], raw: dict[str, tuple[Any, str, bool]], problems: list[str]
+) -> Any:
+    """One section's dataclass from its raw values; each bad value is a problem, not a field."""
+    hints = get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, (value, origin, from_text) in raw.items():
+        where = f"{section}.{key} ({origin})"
+        if key not in known:
+            problems.append(f"unknown key {section}.{key} ({origin})")
+            continue
+        try:
+            converted = _convert(value, hints[key], from_text)
+        except ValueError as err:
+            problems.append(f"{where}: {err}, got {value!r}")
+            continue
+        check = known[key].metadata.get("check")
+        reason = check(converted) if check is not None and converted is not None else None
+        if reason:
+            problems.append(f"{where}: {reason}, got {value!r}")
+            continue
+        values[key] = converted
+    return cls(**values)
 
 
 def _cross_checks(config: Config) -> list[str]:

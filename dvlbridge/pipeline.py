@@ -247,7 +247,10 @@ class Pipeline:
             log.warning("velocity.lost", reason=reason.value, ensemble=number)
             text = f"DVL: no velocity ({reason.value})"
             messages = (self.encoder.statustext(SEVERITY_WARNING, text),)
-        self.mark_discontinuity()
+        if reason is not NoVelocity.REPAIR_FAILED:
+            # A repair that came too late is one missing sample: the beam history is still the
+            # last complete beams (the solver keeps it), so the rest of the dropout is repaired.
+            self.mark_discontinuity()
         return messages
 
     def _velocity(self, estimate: VelocityEstimate, now_s: float) -> tuple[bytes, ...]:

@@ -433,12 +433,8 @@ class E2eRun:
 
 def _wait_for_event(bridge: BridgeProcess, event: str, timeout: float) -> None:
     """Until the daemon logged ``event``; BenchError if it exits or the time runs out."""
-    deadline = time.monotonic() + timeout
-    marker = f'"event": "{event}"'
-    while marker not in bridge.log_path.read_text(errors="replace"):
-        if not bridge.running() or time.monotonic() > deadline:
-            raise BenchError(f"the daemon did not log {event}: see {bridge.log_path}")
-        time.sleep(0.02)
+    if not bridge.wait_for_event(event, timeout):
+        raise BenchError(f"the daemon did not log {event}: see {bridge.log_path}")
 
 
 def _bridge(
@@ -545,15 +541,6 @@ def highest_lossless(runs: Sequence[E2eRun]) -> E2eRun | None:
     return max(lossless, key=lambda r: float(r.speed)) if lossless else None
 
 
-def _vm_hwm_kb(pid: int) -> int | None:
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return None
-    match = re.search(r"^VmHWM:\s+(\d+) kB", status, re.MULTILINE)
-    return int(match.group(1)) if match else None
-
-
 @dataclass(frozen=True)
 class StartupRun:
     first_message_s: float
@@ -584,7 +571,7 @@ def startup_run(messages: int, workdir: Path, config_file: Path) -> StartupRun:
         first = listener.last_speed_at - started
         if not listener.wait(lambda: listener.speeds >= messages, timeout=120.0):
             raise BenchError(f"fewer than {messages} messages: see {workdir}")
-        hwm = _vm_hwm_kb(bridge.pid)
+        hwm = bridge.peak_rss_kb()
         if hwm is None:
             raise BenchError("the daemon's /proc status is unreadable")
     finally:
@@ -626,6 +613,114 @@ def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _bench_decoder(sizes: Sizes, details: dict[str, Any]) -> dict[str, float]:
+    """Decoder rates on the real recording and on simulator ensembles (best of the repeats)."""
+    real = (data_dir() / "pd0" / f"{VMDAS}.ENR").read_bytes()
+    real_count = sum(isinstance(e, Ensemble) for e in decode_all(real)[0])
+    sim = sim_ensembles(sizes.sim_ensembles)
+    sim_rates = decode_rate(b"".join(encode(e) for e in sim), sim, sizes.decode_repeats)
+    real_rates = decode_rate(real, real_count, sizes.decode_repeats)
+    details["decode"] = {
+        VMDAS: {"ensembles": real_count, "bytes": len(real), **real_rates},
+        "sim": {"ensembles": len(sim), "bytes_each": len(encode(sim[0])), **sim_rates},
+        "repeats": sizes.decode_repeats,
+    }
+    return {VMDAS: real_rates["best"], "sim": sim_rates["best"]}
+
+
+def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> ChainRun:
+    """The product's pipeline on two-beam ensembles; it must answer with the first stage."""
+    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
+    details["chain"] = {
+        "ensembles": len(chain.latency_s),
+        "warmup": sizes.warmup,
+        "runner": "ThreadedStageRunner",
+        "cpu_us": percentiles(chain.cpu_s),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "answered_by": dict(chain.stages),
+    }
+    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
+        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
+    return chain
+
+
+def _torch_calls(
+    models: Path, stages: dict[str, Estimator]
+) -> tuple[dict[str, Callable[[RepairRequest], Array]], str]:
+    """The PyTorch-eager twins of the networks that loaded, and a note on what was used."""
+    if not torch_available():
+        return {}, "torch or onnx not importable (install the train extra)"
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    manifest = read_manifest(models)
+    calls: dict[str, Callable[[RepairRequest], Array]] = {
+        f"torch:{name}": torch_stage(name, models, manifest).estimate
+        for name in TORCH_NETWORKS
+        if name in stages
+    }
+    return calls, f"torch {torch.__version__}, 1 thread, weights from the ONNX initializers"
+
+
+def _bench_stages(
+    models: Path, requests: Sequence[RepairRequest], sizes: Sizes, details: dict[str, Any]
+) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]] | None]:
+    """Each stage alone, interleaved with its PyTorch twin; (stage latency, torch latency)."""
+    stages, unavailable = load_stages(models)
+    torch_calls, torch_note = _torch_calls(models, stages)
+    calls: dict[str, Callable[[RepairRequest], Array]] = {n: s.estimate for n, s in stages.items()}
+    calls |= torch_calls
+    for call in calls.values():  # warm-up
+        for request in requests[: sizes.warmup]:
+            call(request)
+    timings = time_interleaved(calls, requests)
+    stage_latency = {n: _p50_p99(timings[n]) for n in stages}
+    torch_latency: dict[str, dict[str, float]] = {}
+    diff: dict[str, float] = {}
+    speedup: dict[str, float] = {}
+    for key in torch_calls:
+        name = key.removeprefix("torch:")
+        torch_latency[name] = _p50_p99(timings[key])
+        diff[name] = max(
+            float(np.max(np.abs(calls[key](r) - calls[name](r)))) for r in requests[:200]
+        )
+        if diff[name] > TORCH_TOLERANCE:
+            raise BenchError(f"{name}: PyTorch and onnxruntime differ by {diff[name]:.2e} m/s")
+        speedup[name] = round(torch_latency[name]["p50"] / stage_latency[name]["p50"], 2)
+    details["stages"] = {
+        "requests": len(requests),
+        "unavailable": unavailable,
+        "torch": torch_note,
+        "torch_vs_onnx_max_abs_diff_m_s": diff,
+    }
+    details["onnx_speedup_p50"] = speedup or None
+    return stage_latency, torch_latency or None
+
+
+def _bench_processes(
+    models: Path, sizes: Sizes, details: dict[str, Any], progress: Callable[[str], None]
+) -> tuple[E2eRun, StartupRun]:
+    """The daemon as a process: the end-to-end sweep, then start-up and memory."""
+    with contextlib.ExitStack() as stack:
+        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
+        config_file = _models_config(models, workdir)
+        saturated, steps = e2e_sweep(sizes, workdir, config_file)
+        progress("start-up and memory")
+        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
+    best = highest_lossless(steps)
+    details["e2e"] = {
+        "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
+        "the highest lossless rate is e2e_ensembles_per_s",
+        "seconds_per_run": sizes.e2e_seconds,
+        "daemon_log_level": "debug (per-ensemble accounting)",
+        "max_speed": saturated.as_json(),
+        "sweep": [s.as_json() for s in steps],
+        "lossless_found": best is not None,
+    }
+    details["startup"] = {"messages": sizes.rss_messages, "stages": startup.stages}
+    return (best if best is not None else steps[0]), startup
+
+
 def run_bench(
     quick: bool = False,
     models: Path | None = None,
@@ -641,103 +736,22 @@ def run_bench(
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "models": str(models),
     }
-
     progress("decoder")
-    real = (data_dir() / "pd0" / f"{VMDAS}.ENR").read_bytes()
-    real_count = sum(isinstance(e, Ensemble) for e in decode_all(real)[0])
-    sim = sim_ensembles(sizes.sim_ensembles)
-    sim_rates = decode_rate(b"".join(encode(e) for e in sim), sim, sizes.decode_repeats)
-    real_rates = decode_rate(real, real_count, sizes.decode_repeats)
-    details["decode"] = {
-        VMDAS: {"ensembles": real_count, "bytes": len(real), **real_rates},
-        "sim": {"ensembles": len(sim), "bytes_each": len(encode(sim[0])), **sim_rates},
-        "repeats": sizes.decode_repeats,
-    }
-
+    decode = _bench_decoder(sizes, details)
     progress("repair chain")
-    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
-    details["chain"] = {
-        "ensembles": len(chain.latency_s),
-        "warmup": sizes.warmup,
-        "runner": "ThreadedStageRunner",
-        "cpu_us": percentiles(chain.cpu_s),
-        "load_average": [round(x, 2) for x in os.getloadavg()],
-        "answered_by": dict(chain.stages),
-    }
-    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
-        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
-
+    chain = _bench_pipeline(config, sizes, details)
     progress("stages")
-    stages, unavailable = load_stages(models)
-    calls: dict[str, Callable[[RepairRequest], Array]] = {n: s.estimate for n, s in stages.items()}
-    torch_note = "torch or onnx not importable (install the train extra)"
-    if torch_available():
-        import torch  # noqa: PLC0415
-
-        torch.set_num_threads(1)
-        manifest = read_manifest(models)
-        for name in TORCH_NETWORKS:
-            if name in stages:
-                calls[f"torch:{name}"] = torch_stage(name, models, manifest).estimate
-        torch_note = f"torch {torch.__version__}, 1 thread, weights from the ONNX initializers"
-    requests = chain.requests
-    for call in calls.values():  # warm-up
-        for request in requests[: sizes.warmup]:
-            call(request)
-    timings = time_interleaved(calls, requests)
-    stage_latency = {n: _p50_p99(timings[n]) for n in stages}
-    torch_latency: dict[str, dict[str, float]] | None = None
-    diff: dict[str, float] = {}
-    speedup: dict[str, float] = {}
-    if any(k.startswith("torch:") for k in calls):
-        torch_latency = {}
-        for name in TORCH_NETWORKS:
-            key = f"torch:{name}"
-            if key not in calls:
-                continue
-            torch_latency[name] = _p50_p99(timings[key])
-            diff[name] = max(
-                float(np.max(np.abs(calls[key](r) - calls[name](r)))) for r in requests[:200]
-            )
-            if diff[name] > TORCH_TOLERANCE:
-                raise BenchError(f"{name}: PyTorch and onnxruntime differ by {diff[name]:.2e} m/s")
-            speedup[name] = round(torch_latency[name]["p50"] / stage_latency[name]["p50"], 2)
-    details["stages"] = {
-        "requests": len(requests),
-        "unavailable": unavailable,
-        "torch": torch_note,
-        "torch_vs_onnx_max_abs_diff_m_s": diff,
-    }
-    details["onnx_speedup_p50"] = speedup or None
-
+    stage_latency, torch_latency = _bench_stages(models, chain.requests, sizes, details)
     progress("end to end")
-    with contextlib.ExitStack() as stack:
-        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
-        config_file = _models_config(models, workdir)
-        saturated, steps = e2e_sweep(sizes, workdir, config_file)
-        progress("start-up and memory")
-        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
-    best = highest_lossless(steps)
-    chosen = best if best is not None else steps[0]
-    details["e2e"] = {
-        "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
-        "the highest lossless rate is e2e_ensembles_per_s",
-        "seconds_per_run": sizes.e2e_seconds,
-        "daemon_log_level": "debug (per-ensemble accounting)",
-        "max_speed": saturated.as_json(),
-        "sweep": [s.as_json() for s in steps],
-        "lossless_found": best is not None,
-    }
-    details["startup"] = {"messages": sizes.rss_messages, "stages": startup.stages}
+    e2e, startup = _bench_processes(models, sizes, details, progress)
     details["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
-
     result: dict[str, Any] = {
         "chain_latency_us": percentiles(chain.latency_s),
         "stage_latency_us": stage_latency,
         "torch_eager_us": torch_latency,
-        "decode_ensembles_per_s": {VMDAS: real_rates["best"], "sim": sim_rates["best"]},
-        "e2e_ensembles_per_s": float(chosen.speed),
-        "e2e_lost": chosen.lost,
+        "decode_ensembles_per_s": decode,
+        "e2e_ensembles_per_s": float(e2e.speed),
+        "e2e_lost": e2e.lost,
         "rss_mb": startup.rss_mb,
         "first_message_s": startup.first_message_s,
         "details": details,

@@ -67,19 +67,46 @@ class SimReport:
     stopped: bool = False
 
 
-class SimProcess:
-    """``firmware-sim --pty --link LINK ...`` as a subprocess, logging to a file."""
+def proc_status_kb(pid: int, key: str) -> int | None:
+    """A ``kB`` field of ``/proc/PID/status`` (``VmRSS``, ``VmHWM``); None once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    match = re.search(rf"^{key}:\s+(\d+) kB", status, re.MULTILINE)
+    return int(match.group(1)) if match else None
 
-    def __init__(self, link: Path, args: Sequence[str], log_path: Path) -> None:
+
+class SimProcess:
+    """``firmware-sim`` as a subprocess, logging to a file.
+
+    With ``link``, it serves a pty behind that path (``--pty --link LINK``);
+    without, ``args`` name the output (``--tcp HOST:PORT``, ``--output FILE``).
+    """
+
+    def __init__(
+        self,
+        link: Path | None,
+        args: Sequence[str],
+        log_path: Path,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.link = link
         self.log_path = log_path
         self._log = log_path.open("wb")
-        command = [sys.executable, "-m", "firmware_sim", "--pty", "--link", str(link), *args]
+        output = [] if link is None else ["--pty", "--link", str(link)]
+        self.command = [sys.executable, "-m", "firmware_sim", *output, *args]
         self.proc = subprocess.Popen(
-            command, stdout=subprocess.DEVNULL, stderr=self._log, start_new_session=True
+            self.command,
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+            env=env,
+            start_new_session=True,
         )
 
     def wait_for_link(self, timeout: float = 20.0) -> None:
+        if self.link is None:
+            raise ValueError("the simulator was started without --link")
         deadline = time.monotonic() + timeout
         while not self.link.exists():
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -181,6 +208,7 @@ class BridgeProcess:
         ]
         full_env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
         full_env.update(env or {})
+        self.command = command
         self.proc = subprocess.Popen(
             command,
             stdout=subprocess.DEVNULL,
@@ -197,13 +225,22 @@ class BridgeProcess:
         return self.proc.poll() is None
 
     def rss_kb(self) -> int | None:
-        """Resident set size from /proc, None once the process is gone."""
-        try:
-            status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        except OSError:
-            return None
-        match = re.search(r"^VmRSS:\s+(\d+) kB", status, re.MULTILINE)
-        return int(match.group(1)) if match else None
+        """Resident set size, None once the process is gone."""
+        return proc_status_kb(self.proc.pid, "VmRSS")
+
+    def peak_rss_kb(self) -> int | None:
+        """Peak resident set size so far, None once the process is gone."""
+        return proc_status_kb(self.proc.pid, "VmHWM")
+
+    def wait_for_event(self, event: str, timeout: float) -> bool:
+        """Until the bridge logged ``event``; False if it exited or the time ran out first."""
+        deadline = time.monotonic() + timeout
+        marker = f'"event": "{event}"'
+        while marker not in self.log_path.read_text(errors="replace"):
+            if not self.running() or time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def cpu_seconds(self) -> float | None:
         """User plus system CPU time so far, None once the process is gone."""
@@ -282,7 +319,9 @@ class MavlinkListener:
     ``keep_times`` (tests), so a day-long soak holds counters, not lists.
     """
 
-    def __init__(self, keep_times: bool = False, port: int = 0) -> None:
+    def __init__(
+        self, keep_times: bool = False, port: int = 0, keep_messages: bool = False
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
@@ -292,6 +331,8 @@ class MavlinkListener:
         self.counts: Counter[str] = Counter()
         self.speed_times: list[float] = []
         self.keep_times = keep_times
+        #: Every decoded message, in arrival order, with ``keep_messages`` (tests, the demo).
+        self.messages: list[Any] | None = [] if keep_messages else None
         self.last_speed_at: float | None = None  # monotonic
         self.bad = 0
 
@@ -319,6 +360,8 @@ class MavlinkListener:
                     self.bad += 1
                     continue
                 self.counts[name] += 1
+                if self.messages is not None:
+                    self.messages.append(msg)
                 if name == "VISION_SPEED_ESTIMATE":
                     self.last_speed_at = time.monotonic()
                     if self.keep_times:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -10,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.stages import HungStage
 
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.base import (
@@ -71,23 +71,6 @@ def outcomes(result: RepairResult | RepairFailure) -> list[tuple[str, str]]:
     return [(a.stage, a.outcome) for a in result.attempts]
 
 
-class HungStage:
-    """A stage that blocks until released, as a model stuck in a kernel would."""
-
-    name = "hung"
-    beam_sigma = 0.05
-    inline = False
-
-    def __init__(self) -> None:
-        self.release = threading.Event()
-        self.entered = threading.Event()
-
-    def estimate(self, request: RepairRequest) -> Array:
-        self.entered.set()
-        self.release.wait()
-        return np.full(4, 0.5)
-
-
 #: A deadline no healthy stage gets near, however busy the machine: these tests check which
 #: outcome the threaded runner reports, never how fast (``dvlbridge bench`` measures that).
 GENEROUS_S = 30.0
@@ -111,7 +94,7 @@ def test_threaded_runner_reports_a_hung_stage_timed_out_then_busy(
         except StageBusyError:
             assert time.monotonic() < deadline
             hung.release.wait(0.001)
-    np.testing.assert_array_equal(out, np.full(4, 0.5))
+    np.testing.assert_array_equal(out, AverageEstimator(0.01).estimate(make_request()))
 
 
 def test_hung_stage_hands_over_to_the_next_through_threads(threaded: ThreadedStageRunner) -> None:

@@ -9,14 +9,8 @@ beam count and ``usec``) and joins it to the messages by ``usec``.
 from __future__ import annotations
 
 import itertools
-import json
-import os
-import signal
 import socket
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.geometry import body_to_ned
 from dvlbridge.snapir import Trajectory, load_trajectory
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
 pytestmark = pytest.mark.hil
 
@@ -69,21 +64,10 @@ class Run:
         return [e for e in self.events if e.get("event") == name]
 
 
-def read_events(path: Path) -> list[dict[str, Any]]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
-
-
 @pytest.fixture
-def clean_env() -> Iterator[dict[str, str]]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
-    env["DVLBRIDGE_SERIAL_RECONNECT_MAX_S"] = "0.1"  # the test starts the bridge first
-    yield env
+def clean_env() -> dict[str, str]:
+    """The bridge's settings for these tests (the harness drops the caller's DVLBRIDGE_*)."""
+    return {"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.1"}  # the test starts the bridge first
 
 
 def run_bridge_and_sim(
@@ -94,80 +78,28 @@ def run_bridge_and_sim(
     extra: list[str] | None = None,
 ) -> Run:
     """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
-    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    udp.bind(("127.0.0.1", 0))
-    udp.settimeout(0.1)
-    log_path = tmp_path / "bridge.log"
-    bridge_cmd = [
-        sys.executable,
-        "-m",
-        "dvlbridge.cli",
-        "--port",
-        port_arg,
-        "--attitude",
-        "dvl",
-        "--mavlink",
-        f"udpout:127.0.0.1:{udp.getsockname()[1]}",
-        "--budget-ms",
-        "200",
-        "--log-format",
-        "json",
-        "--log-level",
-        "debug",
-        *(extra or []),
-    ]
+    listener = MavlinkListener(keep_messages=True)
+    args = ["--attitude", "dvl", "--budget-ms", "200", "--log-level", "debug", *(extra or [])]
+    bridge = BridgeProcess(port_arg, listener.url, tmp_path / "bridge.log", args, env=env)
+    sim: SimProcess | None = None
     run = Run()
-    parser = mavlink2.MAVLink(None)
-    with log_path.open("w") as log:
-        bridge = subprocess.Popen(bridge_cmd, stderr=log, env=env)
-    sim = None
     try:
-        deadline = time.monotonic() + 60
-        while '"bridge.starting"' not in log_path.read_text():
-            assert bridge.poll() is None, log_path.read_text()
-            assert time.monotonic() < deadline, "the bridge did not start"
-            time.sleep(0.05)
-        sim = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "firmware_sim",
-                "--trajectory",
-                str(TRAJECTORY),
-                "--speed",
-                SPEED,
-                "--count",
-                str(COUNT),
-                "--seed",
-                "3",
-                *sim_args,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            env=env,
-        )
-        done_at = None
+        assert bridge.wait_for_event("bridge.starting", timeout=60), bridge.log_path.read_text()
+        stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
+        sim = SimProcess(None, [*stream, "--seed", "3", *sim_args], tmp_path / "sim.log")
         deadline = time.monotonic() + 30
-        while done_at is None or time.monotonic() - done_at < 1.0:
+        while sim.running():
             assert time.monotonic() < deadline, "the simulator did not finish"
-            if done_at is None and sim.poll() is not None:
-                done_at = time.monotonic()
-            try:
-                data = udp.recv(65_536)
-            except TimeoutError:
-                continue
-            run.messages += parser.parse_buffer(data) or []
-        start = time.monotonic()
-        bridge.send_signal(signal.SIGTERM)
-        run.exit_code = bridge.wait(timeout=5)
-        run.stop_s = time.monotonic() - start
+            listener.poll(0.1)
+        listener.drain_quiet(1.0, timeout=30)
     finally:
-        for proc in (sim, bridge):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        udp.close()
-    run.events = read_events(log_path)
+        if sim is not None:
+            sim.stop()
+        run.exit_code, run.stop_s = bridge.terminate()
+        listener.close()
+    assert listener.messages is not None
+    run.messages = listener.messages
+    run.events = [e for e in bridge.log_lines() if isinstance(e, dict)]
     return run
 
 

@@ -10,31 +10,29 @@ the end a summary: messages, counts and RMSE per stage.
 
 Which stage answered is not in the MAVLink message: the demo reads it from
 the bridge's own per-ensemble debug log (``velocity.sent``, JSON), joined
-to the messages by ``usec``.
+to the messages by ``usec``. The processes and the listener are the lab's
+harness (:mod:`dvlbridge_lab.harness`).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
-import os
-import selectors
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.geometry import body_to_ned
 from dvlbridge.snapir import TEST_TRAJECTORIES, Trajectory, load_trajectory
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
 #: Two-beam dropouts (beams 1-based, START:DURATION in recording seconds), one single-beam loss.
 DROPOUTS = ("1,2@30:10", "2,3@90:20", "1,4@170:30", "3,4@250:15", "2@300:5", "1,3@330:12")
@@ -78,49 +76,50 @@ class Sent:
 
 
 @dataclass
-class Listener:
-    """Collects MAVLink messages and the bridge's JSON log lines."""
+class View:
+    """The MAVLink messages received, joined with the bridge's log lines for them by ``usec``."""
 
     trajectory: Trajectory
-    parser: Any = field(default_factory=lambda: mavlink2.MAVLink(None))
-    messages: dict[int, Any] = field(default_factory=dict)  # usec -> VISION_SPEED_ESTIMATE
-    logged: dict[int, tuple[int, str]] = field(default_factory=dict)  # usec -> (ensemble, stage)
-    counts: Counter[str] = field(default_factory=Counter)
-    no_velocity: int = 0
-    usec_in_order: bool = True
-    last_usec: int = 0
-    log_tail: bytes = b""
-    errors: list[str] = field(default_factory=list)
+    messages: list[Any]
+    events: list[dict[str, Any]]
 
-    def datagram(self, data: bytes) -> None:
-        for msg in self.parser.parse_buffer(data) or ():
-            kind = msg.get_type()
-            self.counts[kind] += 1
-            if kind == "VISION_SPEED_ESTIMATE":
-                self.usec_in_order &= msg.usec > self.last_usec
-                self.last_usec = msg.usec
-                self.messages[msg.usec] = msg
+    @property
+    def counts(self) -> Counter[str]:
+        return Counter(m.get_type() for m in self.messages)
 
-    def log_bytes(self, data: bytes) -> None:
-        *lines, self.log_tail = (self.log_tail + data).split(b"\n")
-        for line in lines:
-            try:
-                event = json.loads(line)
-            except ValueError:
-                continue
-            name = event.get("event")
-            if name == "velocity.sent":
-                self.logged[int(event["usec"])] = (int(event["ensemble"]), str(event["stage"]))
-            elif name == "velocity.none":
-                self.no_velocity += 1
-            elif event.get("level") in ("error", "critical"):
-                self.errors.append(line.decode(errors="replace"))
+    @property
+    def speeds(self) -> list[Any]:
+        return [m for m in self.messages if m.get_type() == "VISION_SPEED_ESTIMATE"]
+
+    @property
+    def usec_in_order(self) -> bool:
+        usec = [m.usec for m in self.speeds]
+        return all(b > a for a, b in itertools.pairwise(usec))
+
+    @property
+    def logged(self) -> dict[int, tuple[int, str]]:
+        """usec -> (ensemble, stage) of every ``velocity.sent`` event."""
+        return {
+            int(e["usec"]): (int(e["ensemble"]), str(e["stage"]))
+            for e in self.events
+            if e.get("event") == "velocity.sent"
+        }
+
+    @property
+    def no_velocity(self) -> int:
+        return sum(e.get("event") == "velocity.none" for e in self.events)
+
+    @property
+    def errors(self) -> list[dict[str, Any]]:
+        return [e for e in self.events if e.get("level") in ("error", "critical")]
 
     def joined(self) -> list[Sent]:
+        logged = self.logged
         out = []
-        for usec in sorted(self.messages.keys() & self.logged.keys()):
-            msg = self.messages[usec]
-            ensemble, stage = self.logged[usec]
+        for msg in self.speeds:
+            if msg.usec not in logged:
+                continue
+            ensemble, stage = logged[msg.usec]
             sigma = math.sqrt(
                 max(0.0, msg.covariance[0] + msg.covariance[4] + msg.covariance[8]) / 3
             )
@@ -138,20 +137,13 @@ def _fmt(v: np.ndarray) -> str:
     return " ".join(f"{x:+6.3f}" for x in v)
 
 
-def _clean_env() -> dict[str, str]:
-    """The user's environment without DVLBRIDGE_* settings: the demo is reproducible."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
-    env["DVLBRIDGE_SERIAL_RECONNECT_MAX_S"] = "0.1"  # find the simulator's pty quickly
-    return env
-
-
-def _print_line(elapsed: float, listener: Listener) -> None:
-    sent = listener.joined()
+def _print_line(elapsed: float, view: View) -> None:
+    sent = view.joined()
     if not sent:
         print(f"[{elapsed:4.0f} s] waiting for messages", flush=True)
         return
     last = sent[-1]
-    ins, _ = listener.truth(last.ensemble)
+    ins, _ = view.truth(last.ensemble)
     err = float(np.linalg.norm(last.ned - ins))
     print(
         f"[{elapsed:4.0f} s] ensemble {last.ensemble:4d} {last.stage:<12} "
@@ -160,23 +152,21 @@ def _print_line(elapsed: float, listener: Listener) -> None:
     )
 
 
-def _summary(
-    listener: Listener, sim_code: int | None, count: int, args: argparse.Namespace
-) -> None:
-    sent = listener.joined()
+def _summary(view: View, sim_code: int | None, count: int, args: argparse.Namespace) -> None:
+    sent = view.joined()
     print()
     print(f"summary: trajectory {args.trajectory} at {args.speed:g}x")
-    c = listener.counts
+    c = view.counts
     print(
         f"  MAVLink received: VISION_SPEED_ESTIMATE {c['VISION_SPEED_ESTIMATE']}, "
         f"HEARTBEAT {c['HEARTBEAT']}, STATUSTEXT {c['STATUSTEXT']}; "
-        f"usec increasing: {'yes' if listener.usec_in_order else 'NO'}"
+        f"usec increasing: {'yes' if view.usec_in_order else 'NO'}"
     )
-    decoded = len(listener.logged) + listener.no_velocity
+    decoded = len(view.logged) + view.no_velocity
     print(
         f"  ensembles: {count} sent by the simulator, {decoded} decoded by the bridge "
         f"(it opens the port while the first go by); "
-        f"{listener.no_velocity} without velocity (fewer than 2 beams)"
+        f"{view.no_velocity} without velocity (fewer than 2 beams)"
     )
     if not sent:
         print("  no velocity was received")
@@ -189,7 +179,7 @@ def _summary(
         groups.setdefault(s.stage, []).append(s)
     groups["all"] = sent
     for stage, items in groups.items():
-        truths = [listener.truth(s.ensemble) for s in items]
+        truths = [view.truth(s.ensemble) for s in items]
         e_ins = np.array([s.ned - t[0] for s, t in zip(items, truths, strict=True)])
         e_dvl = np.array([s.ned - t[1] for s, t in zip(items, truths, strict=True)])
         rmse_ins = math.sqrt(float(np.mean(np.sum(e_ins**2, axis=1))))
@@ -200,8 +190,8 @@ def _summary(
     print("  velocity rotated by its attitude, 'INS' the navigation-grade truth.")
     if sim_code not in (0, None):
         print(f"  the simulator exited with status {sim_code}")
-    for line in listener.errors:
-        print(f"  bridge error: {line}")
+    for event in view.errors:
+        print(f"  bridge error: {json.dumps(event)}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -210,123 +200,68 @@ def run(args: argparse.Namespace) -> int:
         return 2
     trajectory = load_trajectory(args.trajectory)
     count = min(len(trajectory.time), math.ceil(args.duration * args.speed))
-    listener = Listener(trajectory)
-    with (
-        tempfile.TemporaryDirectory(prefix="dvlbridge-demo-") as tmp,
-        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp,
-    ):
-        udp.bind(("127.0.0.1", 0))
-        udp.setblocking(False)
+    sim_args = [
+        *("--trajectory", str(args.trajectory), "--speed", f"{args.speed:g}"),
+        *("--count", str(count), "--seed", str(args.seed)),
+        *(arg for drop in DROPOUTS for arg in ("--drop", drop)),
+    ]
+    listener = MavlinkListener(keep_messages=True)
+    with tempfile.TemporaryDirectory(prefix="dvlbridge-demo-") as tmp:
         link = Path(tmp) / "dvl"
-        bridge_cmd = [
-            sys.executable,
-            "-m",
-            "dvlbridge.cli",
-            "--port",
-            str(link),
-            "--attitude",
-            "dvl",
-            "--mavlink",
-            f"udpout:127.0.0.1:{udp.getsockname()[1]}",
-            "--log-format",
-            "json",
-            "--log-level",
-            "debug",
-        ]
-        sim_cmd = [
-            sys.executable,
-            "-m",
-            "firmware_sim",
-            "--trajectory",
-            str(args.trajectory),
-            "--pty",
-            "--link",
-            str(link),
-            "--speed",
-            f"{args.speed:g}",
-            "--count",
-            str(count),
-            "--seed",
-            str(args.seed),
-        ]
-        for drop in DROPOUTS:
-            sim_cmd += ["--drop", drop]
-        print(f"bridge:    {' '.join(bridge_cmd[2:])}")
-        print(f"simulator: {' '.join(sim_cmd[2:])}", flush=True)
-        bridge = subprocess.Popen(bridge_cmd, stderr=subprocess.PIPE, env=_clean_env())
-        sim: subprocess.Popen[bytes] | None = None
+        bridge = BridgeProcess(
+            link,
+            listener.url,
+            Path(tmp) / "bridge.log",
+            ["--attitude", "dvl", "--log-level", "debug"],
+            env={"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.1"},  # find the simulator's pty quickly
+        )
+        print(f"bridge:    {' '.join(bridge.command[2:])}")
+        sim: SimProcess | None = None
         try:
-            sim = _run_session(args, bridge, sim_cmd, udp, listener)
+            if not bridge.wait_for_event("bridge.starting", START_TIMEOUT_S):
+                print("dvlbridge demo: the bridge did not start", file=sys.stderr)
+                sys.stderr.write(bridge.log_path.read_text(errors="replace"))
+                return 1
+            sim = SimProcess(link, sim_args, Path(tmp) / "sim.log")
+            print(f"simulator: {' '.join(sim.command[2:])}", flush=True)
+            _watch(args, bridge, sim, listener, trajectory)
         finally:
-            for proc in (sim, bridge):
-                if proc is not None and proc.poll() is None:
-                    proc.terminate()
-            for proc in (sim, bridge):
-                if proc is not None:
-                    try:
-                        proc.wait(timeout=5)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
-        if sim is None:
-            print("dvlbridge demo: the bridge did not start", file=sys.stderr)
-            return 1
-        _summary(listener, sim.returncode, count, args)
-    return 0 if listener.messages else 1
+            sim_code = None if sim is None else sim.stop()
+            bridge.terminate()
+            listener.close()
+        view = View(trajectory, listener.messages or [], _events(bridge))
+        _summary(view, sim_code, count, args)
+    return 0 if view.speeds else 1
 
 
-def _run_session(
+def _events(bridge: BridgeProcess) -> list[dict[str, Any]]:
+    return [e for e in bridge.log_lines() if isinstance(e, dict)]
+
+
+def _watch(
     args: argparse.Namespace,
-    bridge: subprocess.Popen[bytes],
-    sim_cmd: list[str],
-    udp: socket.socket,
-    listener: Listener,
-) -> subprocess.Popen[bytes] | None:
-    """Wait for the bridge, start the simulator, print once a second; returns the simulator."""
-    assert bridge.stderr is not None
-    selector = selectors.DefaultSelector()
-    selector.register(udp, selectors.EVENT_READ, "udp")
-    selector.register(bridge.stderr, selectors.EVENT_READ, "log")
+    bridge: BridgeProcess,
+    sim: SimProcess,
+    listener: MavlinkListener,
+    trajectory: Trajectory,
+) -> None:
+    """Receive until the simulator is done (and a drain after it); print once a second."""
     started = time.monotonic()
-    sim: subprocess.Popen[bytes] | None = None
-    sim_done_at: float | None = None
     next_line = 0.0
-    try:
-        while True:
-            for key, _ in selector.select(timeout=0.1):
-                if key.data == "udp":
-                    listener.datagram(udp.recv(65_536))
-                    continue
-                data = os.read(bridge.stderr.fileno(), 65_536)
-                if not data:
-                    selector.unregister(bridge.stderr)
-                listener.log_bytes(data)
-                if sim is None and b'"bridge.starting"' in data:
-                    sim = subprocess.Popen(
-                        sim_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-                    )
-                    started = time.monotonic()
-            now = time.monotonic()
-            if bridge.poll() is not None:
-                print(
-                    f"dvlbridge demo: the bridge exited with status {bridge.returncode}",
-                    file=sys.stderr,
-                )
-                sys.stderr.write(listener.log_tail.decode(errors="replace"))
-                return sim
-            if sim is None:
-                if now - started > START_TIMEOUT_S:
-                    return None
-                continue
-            elapsed = now - started
-            if elapsed >= next_line:
-                _print_line(elapsed, listener)
-                next_line += 1.0
-            if sim_done_at is None and sim.poll() is not None:
-                sim_done_at = now
-            if (sim_done_at is not None and now - sim_done_at > DRAIN_S) or (
-                elapsed > args.duration + DRAIN_S
-            ):
-                return sim
-    finally:
-        selector.close()
+    sim_done_at: float | None = None
+    while bridge.running():
+        listener.poll(0.1)
+        now = time.monotonic()
+        elapsed = now - started
+        if elapsed >= next_line:
+            _print_line(elapsed, View(trajectory, listener.messages or [], _events(bridge)))
+            next_line += 1.0
+        if sim_done_at is None and not sim.running():
+            sim_done_at = now
+        if (sim_done_at is not None and now - sim_done_at > DRAIN_S) or (
+            elapsed > args.duration + DRAIN_S
+        ):
+            return
+    print(
+        f"dvlbridge demo: the bridge exited with status {bridge.proc.returncode}", file=sys.stderr
+    )
