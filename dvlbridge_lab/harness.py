@@ -27,10 +27,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from dvlbridge.repair.base import Outcome
+
 #: Recorded time per ensemble (the Navigator pings at 1 Hz).
 
 #: SIGTERM must end the bridge within this (the service asks for 1 s; the margin is for load).
 STOP_TIMEOUT_S = 5.0
+#: A repair whose attempts all came to these failed for want of history (start-up).
+FOR_WANT_OF_HISTORY = frozenset({Outcome.NO_HISTORY, Outcome.UNAVAILABLE})
 #: Warnings the harness itself causes: the bridge starts before the simulator's
 #: pty exists, and the simulator hangs up at the end.
 EXPECTED_WARNINGS = frozenset({"serial.open_failed", "serial.lost"})
@@ -298,8 +302,8 @@ class BridgeProcess:
             elif event == "velocity.none":
                 out.none[int(item["ensemble"])] = str(item.get("reason"))
             elif event == "repair.failed":
-                outcomes = {attempt[1] for attempt in item.get("attempts", [])}
-                if "no_history" in outcomes and outcomes <= {"no_history", "unavailable"}:
+                outcomes = {Outcome(attempt[1]) for attempt in item.get("attempts", [])}
+                if Outcome.NO_HISTORY in outcomes and outcomes <= FOR_WANT_OF_HISTORY:
                     out.no_history.add(int(item["ensemble"]))
             elif event == "stats.final":
                 out.final = item

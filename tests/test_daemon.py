@@ -12,6 +12,7 @@ import socket
 import threading
 import time
 import tty
+from collections import Counter
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -28,6 +29,7 @@ from dvlbridge.errors import TransportError
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
+from dvlbridge.repair.base import Outcome
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.runtime.bridge import Bridge, Sources
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
@@ -209,6 +211,9 @@ class SlowChain:
 
     names = ("slow",)
     unavailable = ()
+
+    def __init__(self) -> None:
+        self.counts: Counter[tuple[str, Outcome]] = Counter()
 
     def repair(self, request: Any) -> RepairResult | RepairFailure:
         time.sleep(0.3)

@@ -325,6 +325,7 @@ class Bridge:
             stages=dict(p.stages),
             no_velocity=dict(p.no_velocity),
             budget_misses=p.budget_misses,
+            repair_outcomes={f"{s}:{o}": n for (s, o), n in self.pipeline.chain.counts.items()},
             queue_dropped=s.queue_dropped,
             checksum_errors=d.checksum_errors,
             decode_errors=d.header_errors + d.length_errors + d.malformed + d.truncated,
