@@ -85,6 +85,7 @@ class Harness:
         self.parser = mavlink2.MAVLink(None)
         self.messages: list[Any] = []
         self.autopilot = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.pushed = 0
 
     def collect(self) -> list[Any]:
         self.endpoint.peer.setblocking(False)
@@ -102,17 +103,41 @@ class Harness:
         msg = mavlink2.MAVLink_attitude_message(0, roll, pitch, yaw, 0, 0, 0)
         self.endpoint.peer.send(msg.pack(self.autopilot))
 
-    async def feed(self, *chunks: bytes, gap: float = 0.03) -> None:
+    async def feed(self, *chunks: bytes, gap: float | None = None) -> None:
+        """Push each chunk and wait until the bridge has dealt with it; with ``gap``, push
+        them ``gap`` seconds apart whether or not the bridge keeps up, then wait."""
         for chunk in chunks:
             self.source.push(chunk)
-            await asyncio.sleep(gap)
-        await asyncio.sleep(0.2)
+            self.pushed += len(chunk)
+            if gap is None:
+                await self.settle()
+            else:
+                await asyncio.sleep(gap)
+        await self.settle()
+
+    def idle(self) -> bool:
+        """Every byte pushed was read and decoded, and every ensemble came to an outcome."""
+        b, p = self.bridge, self.bridge.pipeline.stats
+        done = p.velocities_sent + sum(p.no_velocity.values()) + b.stats.internal_errors
+        return b._decoder.stats.bytes_in >= self.pushed and b._queue.empty() and done == p.ensembles
+
+    async def settle(self) -> None:
+        await until(self.idle)
+
+
+async def until(condition: Callable[[], bool], timeout: float = 30.0) -> None:
+    """Wait until ``condition()`` holds, letting the bridge's tasks run; fail after ``timeout``
+    (far beyond any step here: reaching it means the condition never came true)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"{condition} never held"
+        await asyncio.sleep(0.002)
 
 
 def run_with(harness: Harness, script: Callable[[Harness], Awaitable[None]]) -> None:
     async def main() -> None:
         task = asyncio.create_task(harness.bridge.run())
-        await asyncio.sleep(0.05)
+        await until(lambda: harness.source.is_open)
         try:
             await script(harness)
         finally:
@@ -227,9 +252,8 @@ def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
     h.bridge.pipeline.chain = SlowChain()  # type: ignore[assignment]
 
     async def script(h: Harness) -> None:
-        await h.feed(*(pd0(n) for n in range(1, 4)), gap=0.05)
+        await h.feed(*(pd0(n) for n in range(1, 4)))
         await h.feed(*(pd0(n, drop=(0, 3)) for n in range(4, 10)), gap=0.02)
-        await asyncio.sleep(1.0)
 
     run_with(h, script)
     assert h.bridge.stats.queue_dropped >= 2
@@ -245,9 +269,9 @@ def test_port_vanishes_and_returns(tmp_path: Path) -> None:
     async def script(h: Harness) -> None:
         await h.feed(pd0(1), pd0(2))
         h.source.unplug()
-        await asyncio.sleep(0.3)
+        await until(lambda: not h.source.is_open)  # the read failed: the port is gone
         h.source.replug()
-        await asyncio.sleep(0.5)  # backoff: at most a few hundred ms here
+        await until(lambda: h.source.opens == 2)  # reopened after the backoff
         await h.feed(pd0(3), pd0(4))
 
     run_with(h, script)
@@ -268,9 +292,9 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
     async def script(h: Harness) -> None:
         await h.feed(pd0(1))  # no ATTITUDE yet: the DVL's heading (45)
         h.send_attitude(0.0, 0.0, yaw)
-        await asyncio.sleep(0.05)
+        await until(lambda: h.bridge.pipeline.attitude_fresh(time.monotonic()))
         await h.feed(pd0(2))  # fresh autopilot attitude (120)
-        await asyncio.sleep(0.4)
+        await until(lambda: not h.bridge.pipeline.attitude_fresh(time.monotonic()))
         await h.feed(pd0(3))  # stale: back to the DVL's
 
     run_with(h, script)
@@ -323,20 +347,24 @@ def test_optional_messages_off_by_default(tmp_path: Path) -> None:
 
 
 def test_sighup_reloads_and_bad_reload_keeps_running(tmp_path: Path) -> None:
-    orders = iter(["average,constrained", "nonsense"])
+    orders = ["average,constrained", "nonsense"]
+    reloads: list[str] = []
 
     def reload() -> Config:
-        return make_config(tmp_path, DVLBRIDGE_REPAIR_ORDER=next(orders))
+        reloads.append(orders[len(reloads)])
+        return make_config(tmp_path, DVLBRIDGE_REPAIR_ORDER=reloads[-1])
+
+    def reloading() -> bool:
+        return any(task.get_name() == "reload" for task in h.bridge._tasks)
 
     h = Harness(make_config(tmp_path), reload=reload)
 
     async def script(h: Harness) -> None:
         await h.feed(pd0(1))
         os.kill(os.getpid(), signal.SIGHUP)
-        await asyncio.sleep(0.3)
-        assert h.bridge.pipeline.chain.names == ("average", "constrained")
+        await until(lambda: h.bridge.pipeline.chain.names == ("average", "constrained"))
         os.kill(os.getpid(), signal.SIGHUP)  # an invalid file: the running config stays
-        await asyncio.sleep(0.3)
+        await until(lambda: len(reloads) == 2 and not reloading())
         assert h.bridge.pipeline.chain.names == ("average", "constrained")
         await h.feed(pd0(2))
 
@@ -350,7 +378,7 @@ def test_sigterm_stops_quickly(tmp_path: Path) -> None:
 
     async def main() -> float:
         task = asyncio.create_task(h.bridge.run())
-        await asyncio.sleep(0.1)
+        await until(lambda: h.source.is_open)
         start = time.monotonic()
         os.kill(os.getpid(), signal.SIGTERM)
         await asyncio.wait_for(task, 2)
@@ -388,17 +416,18 @@ def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     path = tmp_path / "notify"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(path))
-    sock.settimeout(2.0)
+    sock.setblocking(False)
     monkeypatch.setenv("NOTIFY_SOCKET", str(path))
     monkeypatch.setenv("WATCHDOG_USEC", "200000")
     h = Harness(make_config(tmp_path))
+    got: list[str] = []
 
     async def script(h: Harness) -> None:
-        await asyncio.sleep(0.5)
+        loop = asyncio.get_running_loop()
+        while got.count("WATCHDOG=1") < 3:  # pinged again and again, every 0.1 s
+            got.append((await asyncio.wait_for(loop.sock_recv(sock, 100), 30)).decode())
 
     run_with(h, script)
-    got = []
-    sock.setblocking(False)
     while True:
         try:
             got.append(sock.recv(100).decode())
@@ -406,7 +435,7 @@ def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPa
             break
     sock.close()
     assert got[0] == "READY=1"
-    assert got.count("WATCHDOG=1") >= 3  # every 0.1 s for 0.5 s
+    assert got.count("WATCHDOG=1") >= 3
     assert got[-1] == "STOPPING=1"
 
 
