@@ -1,0 +1,88 @@
+"""The typed model manifest: one parser, one writer, and a bad entry costing only its stage."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dvlbridge.errors import ModelError
+from dvlbridge.repair.manifest import (
+    FORMAT,
+    MANIFEST,
+    Manifest,
+    StageEntry,
+    read_manifest,
+    write_manifest,
+)
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES, order_problems
+from dvlbridge.resources import models_dir
+
+
+def shipped() -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((models_dir() / MANIFEST).read_text())
+    return data
+
+
+def test_the_shipped_manifest_parses_whole_and_writes_back_the_same(tmp_path: Path) -> None:
+    manifest = read_manifest(models_dir())
+    assert all(isinstance(e, StageEntry) for e in manifest.stages.values())
+    assert set(manifest.stages) <= set(STAGE_NAMES)
+    write_manifest(tmp_path, manifest)
+    assert read_manifest(tmp_path) == manifest
+    assert json.loads((tmp_path / MANIFEST).read_text()) == shipped()
+
+
+@pytest.mark.parametrize(
+    ("entry", "reason"),
+    [
+        ({}, "no beam_sigma"),
+        ({"beam_sigma": 0}, "invalid beam_sigma"),
+        ({"beam_sigma": "0.1"}, "invalid beam_sigma"),
+        ({"beam_sigma": 0.1, "file": 7}, "file 7 is not a string"),
+        ({"beam_sigma": 0.1, "inputs": [{"shape": [1]}]}, "no name"),
+        ({"beam_sigma": 0.1, "normalisation": {"beam_std": 1}}, "no beam_mean"),
+        ({"beam_sigma": 0.1, "validation": []}, "validation is not a table"),
+    ],
+)
+def test_a_bad_entry_disables_only_its_stage(entry: dict[str, Any], reason: str) -> None:
+    data = shipped()
+    data["stages"]["libeamsnet"] = entry
+    manifest = Manifest.from_json(data)
+    with pytest.raises(ModelError, match=reason):
+        manifest.stage("libeamsnet")
+    assert manifest.stage("missbeamnet").beam_sigma > 0
+    with pytest.raises(ModelError, match="did not parse"):
+        manifest.to_json()  # what did not parse is never written back
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"format": 1}, "not a format-2"),
+        ({"stages": []}, "no stages table"),
+        ({"history": 0}, "invalid history"),
+        ({"history": True}, "invalid history"),
+        ({"geometry": {"layout": "paper"}}, "beam_angle_deg"),
+    ],
+)
+def test_a_bad_manifest_is_one_model_error(change: dict[str, Any], reason: str) -> None:
+    assert FORMAT == 2
+    with pytest.raises(ModelError, match=reason):
+        Manifest.from_json(shipped() | change)
+
+
+def test_an_absent_stage_says_so() -> None:
+    with pytest.raises(ModelError, match="no entry for nosuchstage"):
+        read_manifest(models_dir()).stage("nosuchstage")
+
+
+def test_the_default_order_is_valid_and_bad_orders_say_why() -> None:
+    assert order_problems(DEFAULT_ORDER) == []
+    paper = [n for n in DEFAULT_ORDER if n in ("missbeamnet", "libeamsnet", "average")]
+    assert paper == ["missbeamnet", "libeamsnet", "average"]  # the paper's three, in its order
+    problems = order_problems(["average", "magic", "average"])
+    assert any("'magic'" in p for p in problems) and any("twice" in p for p in problems)
+    assert order_problems([]) == ["the repair order names no stage"]
