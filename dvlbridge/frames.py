@@ -136,7 +136,7 @@ class VariableLeader:
             raise ValueError("PD0 time resolution is 1/100 s")
         _check_range("speed_of_sound_m_s", self.speed_of_sound_m_s, 0, 0xFFFF)
         _check_range("depth_dm", self.depth_dm, 0, 0xFFFF)
-        _check_range("heading_cdeg", self.heading_cdeg, 0, 35999)
+        _check_range("heading_cdeg", self.heading_cdeg, 0, 0xFFFF)
         _check_range("pitch_cdeg", self.pitch_cdeg, -32768, 32767)
         _check_range("roll_cdeg", self.roll_cdeg, -32768, 32767)
         _check_range("salinity_ppt", self.salinity_ppt, 0, 0xFFFF)
@@ -163,14 +163,24 @@ class VariableLeader:
         return self.temperature_cdeg_c / 100.0
 
 
+#: Transformed-data percent good partitions one set of pings (3-beam solutions, rejected, more
+#: than one beam bad, 4-beam solutions), so its four fields sum to at most this; per-beam
+#: percent good of an ensemble with two or more good beams sums to more.
+TRANSFORMED_PERCENT_GOOD_SUM = 100
+
+
 @dataclass(frozen=True, slots=True)
 class BottomTrack:
-    """Bottom track (id 0x0600), per beam, in PD0 units.
+    """Bottom track (id 0x0600), in PD0 units, as recorded.
 
-    ``velocity_mm_s`` follows the PD0 sign convention of the ensemble's
-    coordinate system; in beam coordinates a value is positive when the bottom
-    moves toward the transducer, i.e. when the vehicle moves along the beam's
-    outward direction. :data:`BAD_VELOCITY` marks a bad beam.
+    In beam coordinates ``velocity_mm_s`` holds the four beams, positive when the
+    bottom moves toward the transducer (i.e. when the vehicle moves along the beam's
+    outward direction). In instrument, ship or earth coordinates it holds the DVL's
+    own solution as components X, Y, Z and error velocity, of the bottom relative to
+    the instrument. Range, correlation, amplitude and percent good are per beam in
+    every coordinate system, except that transformed data's percent good follows
+    the transformed-data pattern. :data:`BAD_VELOCITY` marks a bad value.
+    ``correlation_min`` is the instrument's correlation threshold (BC, byte 6).
     """
 
     velocity_mm_s: tuple[int, ...]
@@ -179,14 +189,16 @@ class BottomTrack:
     eval_amplitude: tuple[int, ...] = (200,) * N_BEAMS
     percent_good: tuple[int, ...] = (100,) * N_BEAMS
     pings_per_ensemble: int = 1
+    correlation_min: int = 0
 
     def __post_init__(self) -> None:
         _check_beams("velocity_mm_s", self.velocity_mm_s, -32768, 32767)
         _check_beams("range_cm", self.range_cm, 0, 0xFFFFFF)
         _check_beams("correlation", self.correlation, 0, 255)
         _check_beams("eval_amplitude", self.eval_amplitude, 0, 255)
-        _check_beams("percent_good", self.percent_good, 0, 100)
+        _check_beams("percent_good", self.percent_good, 0, 255)
         _check_range("pings_per_ensemble", self.pings_per_ensemble, 0, 0xFFFF)
+        _check_range("correlation_min", self.correlation_min, 0, 255)
 
     @classmethod
     def from_si(
@@ -215,22 +227,45 @@ class BottomTrack:
         kwargs.setdefault("percent_good", tuple(good))
         return cls(velocity_mm_s=tuple(vel), range_cm=ranges, **kwargs)  # type: ignore[arg-type]
 
-    @property
-    def missing(self) -> tuple[bool, ...]:
-        """Per beam: bad velocity, no range detection, or 0 % good (old firmware)."""
+    def recorded_m_s(self) -> np.ndarray:
+        """The four values in m/s as recorded, NaN only for :data:`BAD_VELOCITY`."""
+        out = np.array(self.velocity_mm_s, dtype=np.float64)
+        out[out == BAD_VELOCITY] = np.nan
+        out /= 1000.0
+        return out
+
+    def valid(self, coordinates: CoordinateSystem) -> tuple[bool, ...]:
+        """The bridge's judgement of each of the four values (see docs/coordinates.md).
+
+        Every coordinate system: the sentinel marks a bad value. Transformed data
+        (components X, Y, Z, error) has nothing else to judge by: range, correlation
+        and percent good belong to beams, not to components. Beam coordinates also
+        judge each beam by its correlation against the instrument's threshold (when
+        the block carries one, i.e. BC > 0), and by its percent good
+        when that is per beam (sum above :data:`TRANSFORMED_PERCENT_GOOD_SUM`).
+        """
+        recorded = tuple(v != BAD_VELOCITY for v in self.velocity_mm_s)
+        if coordinates is not CoordinateSystem.BEAM:
+            return recorded
+        return tuple(ok and beam for ok, beam in zip(recorded, self.beams_detected(), strict=True))
+
+    def beams_detected(self) -> tuple[bool, ...]:
+        """Per beam: correlation and percent good do not rule the beam out.
+
+        Meaningful in every coordinate system (these fields are per beam); in
+        transformed data it says how many beams the DVL's solution could have used.
+        """
+        judge_corr = self.correlation_min > 0
+        judge_pg = sum(self.percent_good) > TRANSFORMED_PERCENT_GOOD_SUM
         return tuple(
-            v == BAD_VELOCITY or r == 0 or pg == 0
-            for v, r, pg in zip(self.velocity_mm_s, self.range_cm, self.percent_good, strict=True)
+            not (judge_corr and c < self.correlation_min) and not (judge_pg and pg == 0)
+            for c, pg in zip(self.correlation, self.percent_good, strict=True)
         )
 
-    @property
-    def n_valid(self) -> int:
-        return self.missing.count(False)
-
-    def velocity_m_s(self) -> np.ndarray:
-        """Beam velocities in m/s, NaN where the beam is missing."""
-        out = np.array(self.velocity_mm_s, dtype=np.float64) / 1000.0
-        out[np.array(self.missing)] = np.nan
+    def velocity_m_s(self, coordinates: CoordinateSystem = CoordinateSystem.BEAM) -> np.ndarray:
+        """The four values in m/s, NaN where :meth:`valid` rejects them."""
+        out = self.recorded_m_s()
+        out[~np.array(self.valid(coordinates))] = np.nan
         return out
 
     def range_m(self) -> np.ndarray:
@@ -301,3 +336,10 @@ class Ensemble:
         v = self.velocity
         if v is not None and (v.n_beams, v.n_cells) != (self.fixed.n_beams, self.fixed.n_cells):
             raise ValueError("velocity profile shape differs from the fixed leader")
+
+    @property
+    def bt_valid(self) -> tuple[bool, ...]:
+        """The bridge's judgement of the four bottom-track values (all False without one)."""
+        if self.bottom_track is None:
+            return (False,) * N_BEAMS
+        return self.bottom_track.valid(self.fixed.coordinates)

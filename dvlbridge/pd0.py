@@ -17,6 +17,12 @@ Layout facts (little-endian; offsets 0-based inside each block):
 * blocks are found only through the offset table; each extends to the next
   offset (the last to the reserved bytes), so 81- and 85-byte bottom-track
   blocks and 59/60-byte fixed leaders decode alike.
+* the number of data types is bounded only by what fits in the declared
+  length (WinRiver II writes 35-68 blocks per ensemble): each needs a 2-byte
+  offset and a block of at least its 2-byte id.
+* a bottom-track or velocity block too short for its fields is kept as a
+  :class:`~dvlbridge.frames.RawBlock` (counted in ``DecoderStats.short_blocks``)
+  rather than costing the ensemble; only the two leaders are required.
 """
 
 from __future__ import annotations
@@ -51,8 +57,10 @@ ID_BOTTOM_TRACK = 0x0600
 #: Upper bound on the declared ensemble length. A WorkHorse with 255 cells and
 #: every profile type stays below 10 kB; a larger value is a corrupt header.
 DEFAULT_MAX_LENGTH = 16_384
-#: Data types in one ensemble; more is a corrupt header.
-MAX_DATA_TYPES = 32
+#: Bytes one data type takes at least: its offset in the table and its block id.
+_BYTES_PER_TYPE = 4
+#: Header bytes before the offset table: sync, length, spare, number of data types.
+_HEADER_BYTES = 6
 
 FIXED_LEADER_BYTES = 59
 VARIABLE_LEADER_BYTES = 65
@@ -114,6 +122,7 @@ class DecoderStats:
     length_errors: int = 0
     malformed: int = 0
     truncated: int = 0
+    short_blocks: int = 0  # bottom-track or velocity blocks kept raw, too short to decode
 
     def count(self, error: DecodeError) -> None:
         self.bytes_skipped += error.skipped
@@ -202,6 +211,7 @@ class Pd0Decoder:
             self.stats.count(event)
         elif isinstance(event, Ensemble):
             self.stats.ensembles += 1
+            self.stats.short_blocks += sum(b.block_id in _OPTIONAL for b in event.other_blocks)
         return event
 
     # -- internals -------------------------------------------------------
@@ -251,11 +261,11 @@ class Pd0Decoder:
         if end - pos < 6:
             return _Probe.INCOMPLETE, 0, ""
         length, n_types = struct.unpack_from("<H", buf, pos + 2)[0], buf[pos + 5]
-        header = 6 + 2 * n_types
-        if not 1 <= n_types <= MAX_DATA_TYPES:
-            return _Probe.INVALID, length, f"{n_types} data types"
-        if not header + 2 + RESERVED_BYTES <= length <= self.max_length:
+        header = _HEADER_BYTES + 2 * n_types
+        if not _HEADER_BYTES + _BYTES_PER_TYPE + RESERVED_BYTES <= length <= self.max_length:
             return _Probe.INVALID, length, f"declared length {length}"
+        if not 1 <= n_types <= (length - _HEADER_BYTES - RESERVED_BYTES) // _BYTES_PER_TYPE:
+            return _Probe.INVALID, length, f"{n_types} data types in {length} bytes"
         if end - pos < header:
             return _Probe.INCOMPLETE, 0, ""
         offsets = struct.unpack_from(f"<{n_types}H", buf, pos + 6)
@@ -307,39 +317,57 @@ def checksum(data: bytes) -> int:
 # -- parsing --------------------------------------------------------------
 
 
+def _blocks(data: bytes) -> list[tuple[int, int, int]]:
+    """(id, start, end) of each data block, in offset-table order.
+
+    Each block extends to the next offset (the last to the reserved bytes).
+    """
+    n_types = data[5]
+    offsets = struct.unpack_from(f"<{n_types}H", data, _HEADER_BYTES)
+    starts = sorted(offsets)
+    block_end = dict(zip(starts, [*starts[1:], len(data) - RESERVED_BYTES], strict=True))
+    out = []
+    for off in offsets:
+        end = block_end[off]
+        if end - off < 2:
+            raise _MalformedError(f"block at offset {off} too short for its id")
+        out.append((data[off] | (data[off + 1] << 8), off, end))
+    return out
+
+
 def _parse(data: bytes) -> Ensemble:
     """Parse one checksum-valid ensemble (``data`` = its N bytes).
 
     Blocks are read in place (offsets into ``data``), each parser unpacking
     its fields with one precompiled struct: this runs for every ensemble.
     """
-    n_types = data[5]
-    offsets = struct.unpack_from(f"<{n_types}H", data, 6)
-    starts = sorted(offsets)
-    block_end = dict(zip(starts, [*starts[1:], len(data) - RESERVED_BYTES], strict=True))
-    fixed = variable = None
+    blocks = _blocks(data)
+    fixed = next((_parse_fixed(data[o:e]) for i, o, e in blocks if i == ID_FIXED_LEADER), None)
+    if fixed is None:
+        raise _MalformedError("fixed leader missing")
+    profile_bytes = 2 * fixed.n_cells * fixed.n_beams
+    variable: VariableLeader | None = None
     bottom: BottomTrack | None = None
-    velocity_at: tuple[int, int] | None = None
+    velocity: VelocityProfile | None = None
     others: list[RawBlock] = []
-    for off in offsets:
-        end = block_end[off]
-        if end - off < 2:
-            raise _MalformedError(f"block at offset {off} too short for its id")
-        block_id = data[off] | (data[off + 1] << 8)
+    for block_id, off, end in blocks:
         if block_id == ID_FIXED_LEADER:
-            fixed = _parse_fixed(data[off:end])
-        elif block_id == ID_VARIABLE_LEADER:
+            continue
+        if block_id == ID_VARIABLE_LEADER:
             variable = _parse_variable(data, off, end)
-        elif block_id == ID_BOTTOM_TRACK:
+        elif block_id == ID_BOTTOM_TRACK and end - off >= _MIN_BOTTOM_TRACK:
             bottom = _parse_bottom_track(data, off, end)
-        elif block_id == ID_VELOCITY:
-            velocity_at = (off, end)
+        elif block_id == ID_VELOCITY and end - off >= 2 + profile_bytes:
+            velocity = VelocityProfile(data[off + 2 : off + 2 + profile_bytes], fixed.n_beams)
         else:
             others.append(RawBlock(block_id, data[off + 2 : end]))
-    if fixed is None or variable is None:
-        raise _MalformedError("fixed or variable leader missing")
-    velocity = None if velocity_at is None else _parse_velocity(data, *velocity_at, fixed)
+    if variable is None:
+        raise _MalformedError("variable leader missing")
     return Ensemble(fixed, variable, bottom, velocity, tuple(others))
+
+
+#: Blocks decoded when long enough for their fields, kept raw otherwise.
+_OPTIONAL = frozenset((ID_BOTTOM_TRACK, ID_VELOCITY))
 
 
 def _need(size: int, n: int, what: str) -> None:
@@ -415,38 +443,31 @@ def _parse_variable(data: bytes, off: int, end: int) -> VariableLeader:
     )
 
 
-# Bottom track bytes 0-43: id, pings, 12 skipped, per beam range, velocity, correlation,
-# amplitude, percent good; bytes 77-80 are the range high bytes (optional).
-_BOTTOM_TRACK = struct.Struct("<2xH12x4H4h4B4B4B")
+# Bottom track bytes 0-43: id, pings, 2 skipped, correlation threshold (BC), 9 skipped,
+# per beam range, velocity, correlation, amplitude, percent good; bytes 77-80 are the
+# range high bytes (optional).
+_BOTTOM_TRACK = struct.Struct("<2xH2xB9x4H4h4B4B4B")
+_BC_AT = 6
 _RANGE_HIGH_AT = 77
 _RANGE_HIGH_END = 81
 
 
 def _parse_bottom_track(data: bytes, off: int, end: int) -> BottomTrack:
-    _need(end - off, _MIN_BOTTOM_TRACK, "bottom track")
     f = _BOTTOM_TRACK.unpack_from(data, off)
-    pg = f[17:21]
-    if max(pg) > 100:
-        raise _MalformedError(f"bottom-track percent good {max(pg)} > 100")
     if end - off >= _RANGE_HIGH_END:
         h = data[off + _RANGE_HIGH_AT : off + _RANGE_HIGH_END]
-        ranges = (f[1] | h[0] << 16, f[2] | h[1] << 16, f[3] | h[2] << 16, f[4] | h[3] << 16)
+        ranges = (f[2] | h[0] << 16, f[3] | h[1] << 16, f[4] | h[2] << 16, f[5] | h[3] << 16)
     else:
-        ranges = f[1:5]
+        ranges = f[2:6]
     return BottomTrack(
-        velocity_mm_s=f[5:9],
+        velocity_mm_s=f[6:10],
         range_cm=ranges,
-        correlation=f[9:13],
-        eval_amplitude=f[13:17],
-        percent_good=pg,
+        correlation=f[10:14],
+        eval_amplitude=f[14:18],
+        percent_good=f[18:22],
         pings_per_ensemble=f[0],
+        correlation_min=f[1],
     )
-
-
-def _parse_velocity(data: bytes, off: int, end: int, fixed: FixedLeader) -> VelocityProfile:
-    n = fixed.n_cells * fixed.n_beams
-    _need(end - off, 2 + 2 * n, "velocity")
-    return VelocityProfile(data[off + 2 : off + 2 + 2 * n], fixed.n_beams)
 
 
 # -- encoding -------------------------------------------------------------
@@ -494,6 +515,7 @@ def _variable_bytes(v: VariableLeader) -> bytes:
 def _bottom_track_bytes(bt: BottomTrack) -> bytes:
     out = bytearray(BOTTOM_TRACK_BYTES)
     struct.pack_into("<HH", out, 0, ID_BOTTOM_TRACK, bt.pings_per_ensemble)
+    out[_BC_AT] = bt.correlation_min
     struct.pack_into("<4H", out, 16, *(r & 0xFFFF for r in bt.range_cm))
     struct.pack_into("<4h", out, 24, *bt.velocity_mm_s)
     out[32:36] = bytes(bt.correlation)

@@ -250,7 +250,7 @@ class VelocitySolver:
             covariance=rotate_covariance(self.mounting, covariance),
             beams=complete,
             stage=stage,
-            n_valid=bt.n_valid,
+            n_valid=sum(ensemble.bt_valid),
             beam_sigma=beam_sigma,
             altitude_m=float(ranges.mean()) if ranges.size else None,
             dvl_attitude=dvl_attitude(ensemble),

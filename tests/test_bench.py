@@ -119,7 +119,7 @@ def test_two_beam_stream_fills_the_history_then_drops_every_pair() -> None:
     events = [e for data in frames for e in decode_all(data)[0]]
     assert all(isinstance(e, Ensemble) for e in events)
     missing = [
-        tuple(i for i, m in enumerate(e.bottom_track.missing) if m)
+        tuple(i for i, ok in enumerate(e.bt_valid) if not ok)
         for e in events
         if isinstance(e, Ensemble) and e.bottom_track is not None
     ]

@@ -16,7 +16,10 @@ KEYS = {
     "ensemble",
     "time",
     "bt_velocity",
+    "bt_valid",
     "bt_range",
+    "bt_correlation",
+    "bt_percent_good",
     "heading",
     "pitch",
     "roll",
@@ -65,8 +68,10 @@ def test_real_file_ensemble_206_has_beams_3_and_4_null(real_objects: list[dict[s
     e = real_objects[205]
     assert e["ensemble"] == 206
     assert e["bt_velocity"] == [-0.078, 0.071, None, None]
+    assert e["bt_valid"] == [True, True, False, False]
     others = [o["ensemble"] for o in real_objects if None in o["bt_velocity"]]
     assert others == [206]
+    assert [o["ensemble"] for o in real_objects if not all(o["bt_valid"])] == [206]
 
 
 def test_json_fields(real_objects: list[dict[str, Any]]) -> None:

@@ -211,7 +211,7 @@ def test_drop_silences_the_named_beams_in_their_windows(tmp_path: Path) -> None:
         assert e.bottom_track is not None
         tt = t[k % 400]
         expected = (100 <= tt < 130, 100 <= tt < 130, 200 <= tt < 205, False)
-        assert e.bottom_track.missing == expected, (k, tt)
+        assert e.bt_valid == tuple(not x for x in expected), (k, tt)
         for i in np.flatnonzero(expected):
             assert e.bottom_track.velocity_mm_s[i] == BAD_VELOCITY
             assert e.bottom_track.percent_good[i] == 0 and e.bottom_track.range_cm[i] == 0

@@ -235,17 +235,13 @@ def test_real_ensemble_206_is_a_two_beam_dropout(real_ensembles: list[bytes]) ->
     bt = e.bottom_track
     assert bt.velocity_mm_s == (-78, 71, BAD_VELOCITY, BAD_VELOCITY)
     assert bt.percent_good[2:] == (0, 0)
-    assert bt.missing == (False, False, True, True)
+    assert e.bt_valid == (True, True, False, False)
     np.testing.assert_array_equal(bt.velocity_m_s(), [-0.078, 0.071, np.nan, np.nan])
 
 
 def test_only_ensemble_206_has_a_bad_bottom_track_beam(real_pd0: bytes) -> None:
     events, _ = decode_all(real_pd0)
-    bad = [
-        e.variable.ensemble_number
-        for e in only_ensembles(events)
-        if e.bottom_track is None or e.bottom_track.n_valid < 4
-    ]
+    bad = [e.variable.ensemble_number for e in only_ensembles(events) if not all(e.bt_valid)]
     assert bad == [206]
 
 
@@ -380,19 +376,59 @@ def test_a_short_fixed_leader_has_no_beam_angle_byte() -> None:
 
 
 @pytest.mark.parametrize(
-    ("velocity", "range_cm", "percent_good"),
-    [(BAD_VELOCITY, 1000, 100), (123, 0, 100), (123, 1000, 0)],
+    ("velocity", "correlation", "percent_good"),
+    [(BAD_VELOCITY, 250, 100), (123, 219, 100), (123, 250, 0)],
 )
-def test_a_beam_is_missing_by_any_of_three_marks(
-    velocity: int, range_cm: int, percent_good: int
+def test_a_beam_is_rejected_by_sentinel_correlation_or_per_beam_percent_good(
+    velocity: int, correlation: int, percent_good: int
 ) -> None:
     bt = BottomTrack(
         (velocity, 5, 6, 7),
-        (range_cm, 1000, 1000, 1000),
+        (1000, 1000, 1000, 1000),
+        correlation=(correlation, 250, 250, 250),
         percent_good=(percent_good, 100, 100, 100),
+        correlation_min=220,
     )
-    assert bt.missing == (True, False, False, False)
-    assert np.isnan(bt.velocity_m_s()[0]) and bt.n_valid == 3
+    assert bt.valid(CoordinateSystem.BEAM) == (False, True, True, True)
+    assert np.isnan(bt.velocity_m_s()[0]) and not np.isnan(bt.velocity_m_s()[1:]).any()
+    # what was recorded stays recorded: only the sentinel reads as NaN
+    assert np.isnan(bt.recorded_m_s()[0]) == (velocity == BAD_VELOCITY)
+
+
+def test_range_zero_alone_does_not_reject_a_beam() -> None:
+    """Range is reported per beam but is no validity flag: see docs/coordinates.md."""
+    bt = BottomTrack((123, 5, 6, 7), (0, 1000, 1000, 1000), correlation_min=220)
+    assert bt.valid(CoordinateSystem.BEAM) == (True,) * 4
+
+
+def test_beam_current_meter_percent_good_0_0_0_1_keeps_four_beams() -> None:
+    """A current instrument in beam coordinates: high correlation, non-sentinel velocities."""
+    bt = BottomTrack(
+        (-412, 388, -95, 120),
+        (112, 125, 118, 130),
+        correlation=(243, 253, 248, 250),
+        percent_good=(0, 0, 0, 1),
+        correlation_min=220,
+    )
+    assert bt.valid(CoordinateSystem.BEAM) == (True,) * 4
+
+
+@pytest.mark.parametrize(
+    "coords", [CoordinateSystem.INSTRUMENT, CoordinateSystem.SHIP, CoordinateSystem.EARTH]
+)
+def test_transformed_components_are_judged_by_the_sentinel_only(
+    coords: CoordinateSystem,
+) -> None:
+    """X, Y, Z and error: range, correlation and percent good belong to beams, not to these."""
+    bt = BottomTrack(
+        (-412, 388, -95, BAD_VELOCITY),
+        (0, 1000, 0, 1000),
+        correlation=(0, 250, 0, 250),
+        percent_good=(100, 0, 0, 0),
+        correlation_min=220,
+    )
+    assert bt.valid(coords) == (True, True, True, False)
+    assert bt.beams_detected() == (False, True, False, True)
 
 
 def test_missing_leader_is_malformed_not_a_crash() -> None:

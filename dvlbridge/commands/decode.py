@@ -23,13 +23,22 @@ def _nullable(values: Any) -> list[float | None]:
 
 
 def ensemble_json(e: Ensemble) -> dict[str, Any]:
-    """The JSON form of one ensemble (beam values as recorded, null where missing)."""
+    """The JSON form of one ensemble.
+
+    ``bt_velocity`` is what the instrument recorded (beams, or X, Y, Z and error
+    velocity outside beam coordinates), null only for the -32768 sentinel;
+    ``bt_valid`` is the bridge's own judgement of each value; ``bt_range`` is
+    null where the beam detected no bottom (range 0).
+    """
     bt = e.bottom_track
     return {
         "ensemble": e.variable.ensemble_number,
         "time": e.variable.time.isoformat(),
-        "bt_velocity": [None] * 4 if bt is None else _nullable(bt.velocity_m_s()),
+        "bt_velocity": [None] * 4 if bt is None else _nullable(bt.recorded_m_s()),
+        "bt_valid": list(e.bt_valid),
         "bt_range": [None] * 4 if bt is None else _nullable(bt.range_m()),
+        "bt_correlation": None if bt is None else list(bt.correlation),
+        "bt_percent_good": None if bt is None else list(bt.percent_good),
         "heading": e.variable.heading_deg,
         "pitch": e.variable.pitch_deg,
         "roll": e.variable.roll_deg,
@@ -64,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"ensembles={s.ensembles} checksum_errors={s.checksum_errors} "
         f"bytes_skipped={s.bytes_skipped} header_errors={s.header_errors} "
-        f"malformed={s.malformed} truncated={s.truncated}",
+        f"malformed={s.malformed} truncated={s.truncated} short_blocks={s.short_blocks}",
         file=sys.stderr,
     )
     return 0

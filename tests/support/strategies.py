@@ -58,7 +58,7 @@ variable_leaders = st.builds(
     time=pd0_times,
     speed_of_sound_m_s=u16,
     depth_dm=u16,
-    heading_cdeg=st.integers(0, 35999),
+    heading_cdeg=u16,
     pitch_cdeg=i16,
     roll_cdeg=i16,
     salinity_ppt=u16,
@@ -71,8 +71,9 @@ bottom_tracks = st.builds(
     range_cm=beams(st.integers(0, 0xFFFFFF)),
     correlation=beams(u8),
     eval_amplitude=beams(u8),
-    percent_good=beams(st.integers(0, 100)),
+    percent_good=beams(u8),
     pings_per_ensemble=u16,
+    correlation_min=u8,
 )
 
 raw_blocks = st.builds(
