@@ -181,6 +181,40 @@ def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> Array
     return rotation_rpy(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
 
 
+#: ENU -> NED. The same swap takes RDI ship axes (X starboard, Y bow, Z up) to the body's
+#: (x forward, y starboard, z down), and a down-looking RDI instrument with beam 3 forward
+#: to the body (see :func:`rotation_rpy_deg` (180, 0, 90)).
+ENU_TO_NED: Array = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def rdi_earth_rotation(heading_deg: float, pitch_deg: float, roll_deg: float) -> Array:
+    """TRDI's instrument -> earth rotation ``M``: ``(east, north, up) = M @ (X, Y, Z)``.
+
+    After TRDI's "ADCP Coordinate Transformation" (2008, section 5.6). Instrument
+    axes: X toward beam 2, Y toward beam 3, Z up for a down-looking head. Heading H
+    is clockwise from north; pitch is tilt 1 as the internal sensor records it,
+    corrected here to the gimbal pitch P = arctan(tan(tilt 1) cos(tilt 2)); roll R
+    is tilt 2. Positive pitch raises beam 3 (Y tilts up), positive roll lowers
+    beam 2 (X tilts down): the same senses as aerospace pitch and roll of a body
+    whose x is beam 3 and y beam 2, applied in the same order (H, then P, then R).
+    An up-looking instrument needs 180 degrees added to the roll; a TRDI instrument
+    without tilts (EX bit 2 clear) uses pitch = roll = 0.
+    """
+    h = math.radians(heading_deg)
+    r = math.radians(roll_deg)
+    p = math.atan(math.tan(math.radians(pitch_deg)) * math.cos(r))
+    ch, sh = math.cos(h), math.sin(h)
+    cp, sp = math.cos(p), math.sin(p)
+    cr, sr = math.cos(r), math.sin(r)
+    return np.array(
+        [
+            [ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr],
+            [-sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr],
+            [-cp * sr, sp, cp * cr],
+        ]
+    )
+
+
 def body_to_ned(velocity_body: Array, roll: float, pitch: float, yaw: float) -> Array:
     """Rotate a body-frame velocity to NED with the vehicle attitude (radians)."""
     out: Array = rotation_rpy(roll, pitch, yaw) @ velocity_body

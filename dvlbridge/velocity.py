@@ -1,12 +1,22 @@
 """From a bottom-track ensemble to a NED velocity estimate with its covariance (pure).
 
-Per ensemble, by the number of valid beams:
+In beam coordinates, per ensemble, by the number of valid beams:
 
 * 4 or 3: least squares over the valid beams (with 3, RDI's 3-beam
   solution; the completed fourth beam keeps the history whole);
 * 2: a :class:`~dvlbridge.repair.base.RepairRequest` for the repair chain,
   whose answer :meth:`VelocitySolver.finish` turns into a velocity;
 * fewer: no velocity at all. Nothing is ever held or zeroed.
+
+In instrument, ship or earth coordinates the DVL has solved the velocity
+itself (stage :data:`DVL`, its 3-beam solutions included): instrument data
+goes instrument -> mounting -> body; ship data is first taken back to the
+instrument frame through TRDI's own ship rotation (heading alignment, and the
+DVL's pitch and roll when it used tilts); earth data (ENU) is the NED
+velocity as it stands, and its body velocity comes back through the DVL's own
+heading, pitch and roll. The covariance follows from the beam noise the error
+velocity shows, never below the configured one. Beams lost there cannot be
+repaired: the DVL sends no beams.
 
 The history the repair stages see holds the last :data:`HISTORY` complete
 beam vectors (measured, 3-beam completed or repaired). An ensemble that
@@ -32,10 +42,21 @@ from datetime import datetime
 import numpy as np
 
 from dvlbridge.config import DvlConfig
-from dvlbridge.frames import CoordinateSystem, Ensemble
-from dvlbridge.geometry import Array, BeamGeometry, rotation_rpy, rotation_rpy_deg
+from dvlbridge.frames import BottomTrack, CoordinateSystem, Ensemble
+from dvlbridge.geometry import (
+    ENU_TO_NED,
+    Array,
+    BeamGeometry,
+    janus_beam_matrix,
+    rdi_earth_rotation,
+    rotation_rpy,
+    rotation_rpy_deg,
+)
 from dvlbridge.repair.base import HISTORY, RepairRequest
 
+#: Beam angle for the covariance of transformed data when neither the configuration nor the
+#: fixed leader gives one: the WorkHorse Navigator's (TRDI DVLs are 20 or 30 degrees).
+DEFAULT_TRANSFORMED_BEAM_ANGLE_DEG = 20.0
 #: RTC steps (s) that count as a clock discontinuity rather than a late ensemble.
 MAX_RTC_STEP_S = 10.0
 #: Arrival-minus-RTC samples whose minimum gives the clock offset.
@@ -43,6 +64,8 @@ CLOCK_WINDOW = 32
 
 MEASURED = "measured"
 THREE_BEAM = "three_beam"
+#: The DVL's own solution, from instrument, ship or earth coordinates.
+DVL = "dvl"
 
 
 class NoVelocity(enum.Enum):
@@ -51,8 +74,35 @@ class NoVelocity(enum.Enum):
     NO_BOTTOM_TRACK = "no_bottom_track"
     TOO_FEW_BEAMS = "too_few_beams"
     NO_BEAM_ANGLE = "no_beam_angle"
-    NOT_BEAM_COORDINATES = "not_beam_coordinates"
+    TWO_BEAMS_TRANSFORMED = "two_beams_transformed"
+    DVL_SOLUTION_BAD = "dvl_solution_bad"
     REPAIR_FAILED = "repair_failed"
+
+    @property
+    def message(self) -> str:
+        """What the reason means for the user, and what to do about it."""
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    NoVelocity.NO_BOTTOM_TRACK: "the ensemble has no bottom-track data",
+    NoVelocity.TOO_FEW_BEAMS: "fewer than two bottom-track beams are valid",
+    NoVelocity.NO_BEAM_ANGLE: (
+        "the beam angle is unknown: set [dvl] beam_angle_deg (the fixed leader does not say)"
+    ),
+    NoVelocity.TWO_BEAMS_TRANSFORMED: (
+        "two bottom-track beams are lost and the DVL sends instrument, ship or earth "
+        "coordinates, so it gives no velocity and there are no beams to repair: repair "
+        "needs beam coordinates. Set them on the DVL with EX00000 (then CK to keep the "
+        "setting and CS to start pinging), or let the bridge do it with "
+        "[dvl] configure = true (see docs/coordinates.md)"
+    ),
+    NoVelocity.DVL_SOLUTION_BAD: (
+        "the DVL marked its own bottom-track velocity bad although three or more beams "
+        "detected the bottom (e.g. its error-velocity limit)"
+    ),
+    NoVelocity.REPAIR_FAILED: "no repair stage answered within the budget",
+}
 
 
 @dataclass(frozen=True)
@@ -84,12 +134,14 @@ class BodyVelocity:
     time: datetime
     velocity: Array  # (3,) body frame, m/s
     covariance: Array  # (3, 3) body frame
-    beams: Array  # (4,) complete beam vector that produced it
-    stage: str  # MEASURED, THREE_BEAM or the repair stage's name
+    beams: Array  # (4,) complete beam vector that produced it (NaN for the DVL's solution)
+    stage: str  # MEASURED, THREE_BEAM, DVL or the repair stage's name
     n_valid: int
     beam_sigma: float  # 1-sigma of the estimated beams (the measured one when none)
     altitude_m: float | None  # mean valid bottom-track range
     dvl_attitude: Attitude
+    #: NED velocity and covariance the DVL resolved itself (earth coordinates), else None.
+    dvl_ned: tuple[Array, Array] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,7 +218,7 @@ class VelocitySolver:
         if bt is None:
             return self._fail(NoVelocity.NO_BOTTOM_TRACK)
         if ensemble.fixed.coordinates is not CoordinateSystem.BEAM:
-            return self._fail(NoVelocity.NOT_BEAM_COORDINATES)
+            return self._dvl_solution(ensemble, bt)
         geometry = self.geometry(ensemble)
         if geometry is None:
             return self._fail(NoVelocity.NO_BEAM_ANGLE)
@@ -241,8 +293,7 @@ class VelocitySolver:
         self._history.append(complete.copy())
         bt = ensemble.bottom_track
         assert bt is not None
-        ranges = bt.range_m()
-        ranges = ranges[np.isfinite(ranges) & np.isfinite(bt.velocity_m_s())]
+        judged = ensemble.bt_valid
         return BodyVelocity(
             ensemble_number=ensemble.variable.ensemble_number,
             time=ensemble.variable.time,
@@ -250,15 +301,100 @@ class VelocitySolver:
             covariance=rotate_covariance(self.mounting, covariance),
             beams=complete,
             stage=stage,
-            n_valid=sum(ensemble.bt_valid),
+            n_valid=sum(judged),
             beam_sigma=beam_sigma,
-            altitude_m=float(ranges.mean()) if ranges.size else None,
+            altitude_m=_altitude(bt, judged),
             dvl_attitude=dvl_attitude(ensemble),
         )
 
+    def _dvl_solution(self, ensemble: Ensemble, bt: BottomTrack) -> BodyVelocity | NoVelocity:
+        """The DVL's own velocity from instrument, ship or earth coordinates."""
+        self._history.clear()  # no beams: a later repair must not see stale ones
+        self._last_time = None
+        values = bt.recorded_m_s()
+        detected = bt.beams_detected()
+        if not np.isfinite(values[:3]).all():
+            n = sum(d and r > 0 for d, r in zip(detected, bt.range_cm, strict=True))
+            if n == 2:
+                return NoVelocity.TWO_BEAMS_TRANSFORMED
+            return NoVelocity.TOO_FEW_BEAMS if n < 2 else NoVelocity.DVL_SOLUTION_BAD
+        v = -values[:3]  # the bottom's velocity relative to the DVL -> the vehicle's
+        beam_sigma, cov = self._dvl_covariance(ensemble, float(values[3]))
+        to_instrument = self._to_instrument(ensemble)
+        velocity = self.mounting @ to_instrument.T @ v
+        covariance = rotate_covariance(self.mounting, cov)
+        dvl_ned = None
+        if ensemble.fixed.coordinates is CoordinateSystem.EARTH:
+            dvl_ned = (ENU_TO_NED @ v, rotate_covariance(ENU_TO_NED @ to_instrument, cov))
+        return BodyVelocity(
+            ensemble_number=ensemble.variable.ensemble_number,
+            time=ensemble.variable.time,
+            velocity=velocity,
+            covariance=covariance,
+            beams=np.full(4, np.nan),
+            stage=DVL,
+            n_valid=sum(detected),
+            beam_sigma=beam_sigma,
+            altitude_m=_altitude(bt, detected),
+            dvl_attitude=dvl_attitude(ensemble),
+            dvl_ned=dvl_ned,
+        )
+
+    def _to_instrument(self, ensemble: Ensemble) -> Array:
+        """TRDI's rotation from the instrument frame to the ensemble's coordinates.
+
+        Ship: the heading alignment (EA), and the DVL's pitch and roll when it used
+        tilts. Earth: the recorded heading plus EA, with the same tilts. An
+        up-looking head has its roll turned by 180 degrees, as TRDI does.
+        """
+        fixed, var = ensemble.fixed, ensemble.variable
+        coords = fixed.coordinates
+        if coords is CoordinateSystem.INSTRUMENT:
+            return np.eye(3)
+        pitch = roll = 0.0
+        if fixed.tilts_used:
+            pitch, roll = var.pitch_deg, var.roll_deg + (180.0 if fixed.up_looking else 0.0)
+        heading = fixed.heading_alignment_cdeg / 100.0
+        if coords is CoordinateSystem.EARTH:
+            heading += var.heading_deg
+        return rdi_earth_rotation(heading, pitch, roll)
+
+    def _dvl_covariance(self, ensemble: Ensemble, error_m_s: float) -> tuple[float, Array]:
+        """(beam sigma, instrument-frame covariance) of the DVL's 4-beam solution.
+
+        TRDI scales the error velocity to the variance of a horizontal component,
+        sigma_beam^2 / (2 sin^2 theta), so one ensemble's error velocity gives the
+        beam noise |e| sqrt(2) sin theta; it is never taken below the configured
+        sigma (one sample near zero proves nothing), and the configured sigma stands
+        alone when the error velocity is bad (a 3-beam solution).
+        """
+        sigma = self.config.beam_sigma_m_s
+        angle = self.config.beam_angle_deg or ensemble.fixed.beam_angle_deg
+        if angle is None:
+            angle = DEFAULT_TRANSFORMED_BEAM_ANGLE_DEG
+        if math.isfinite(error_m_s):
+            sigma = max(sigma, abs(error_m_s) * math.sqrt(2.0) * math.sin(math.radians(angle)))
+        convex = ensemble.fixed.convex if self.config.convex is None else self.config.convex
+        matrix = janus_beam_matrix(angle, convex)
+        return sigma, ls_covariance(matrix, np.ones(4, dtype=bool), np.full(4, sigma))
+
+
+def _altitude(bt: BottomTrack, use: tuple[bool, ...]) -> float | None:
+    """Mean bottom-track range over the ``use`` beams that detected the bottom."""
+    ranges = bt.range_m()[np.array(use)]
+    ranges = ranges[np.isfinite(ranges)]
+    return float(ranges.mean()) if ranges.size else None
+
 
 def to_ned(body: BodyVelocity, attitude: Attitude, usec: int) -> VelocityEstimate:
-    """Rotate a body velocity and its covariance to NED with the vehicle attitude."""
+    """Rotate a body velocity and its covariance to NED with the vehicle attitude.
+
+    A velocity the DVL resolved in earth coordinates is already NED: it goes out
+    as the DVL gave it, with the DVL's own attitude recorded as the one used.
+    """
+    if body.dvl_ned is not None:
+        velocity, covariance = body.dvl_ned
+        return VelocityEstimate(usec, body, velocity, covariance, body.dvl_attitude)
     rotation = attitude.matrix()
     return VelocityEstimate(
         usec=usec,

@@ -139,10 +139,6 @@ def test_clock_gap_empties_history() -> None:
     [
         (lambda: ensemble(1, beams_of(V), bottom=False), NoVelocity.NO_BOTTOM_TRACK),
         (
-            lambda: ensemble(1, beams_of(V), fixed=FixedLeader(coord_transform=0x18)),
-            NoVelocity.NOT_BEAM_COORDINATES,
-        ),
-        (
             # beam-angle bits "other" and byte 58 zero: nothing says the angle
             lambda: ensemble(1, beams_of(V), fixed=FixedLeader(system_config=0x430B)),
             NoVelocity.NO_BEAM_ANGLE,
