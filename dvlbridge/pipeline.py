@@ -244,7 +244,9 @@ class Pipeline:
         messages: tuple[bytes, ...] = ()
         if self.velocity_ok is not False:
             self.velocity_ok = False
-            log.warning("velocity.lost", reason=reason.value, ensemble=number)
+            log.warning(
+                "velocity.lost", reason=reason.value, message=reason.message, ensemble=number
+            )
             text = f"DVL: no velocity ({reason.value})"
             messages = (self.encoder.statustext(SEVERITY_WARNING, text),)
         self.mark_discontinuity()
