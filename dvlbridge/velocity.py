@@ -312,14 +312,15 @@ class VelocitySolver:
         self._history.clear()  # no beams: a later repair must not see stale ones
         self._last_time = None
         values = bt.recorded_m_s()
-        detected = bt.beams_detected()
+        # beams that saw the bottom: range, correlation and percent good are per beam
+        seen = tuple(d and r > 0 for d, r in zip(bt.beams_detected(), bt.range_cm, strict=True))
         if not np.isfinite(values[:3]).all():
-            n = sum(d and r > 0 for d, r in zip(detected, bt.range_cm, strict=True))
+            n = sum(seen)
             if n == 2:
                 return NoVelocity.TWO_BEAMS_TRANSFORMED
             return NoVelocity.TOO_FEW_BEAMS if n < 2 else NoVelocity.DVL_SOLUTION_BAD
         v = -values[:3]  # the bottom's velocity relative to the DVL -> the vehicle's
-        beam_sigma, cov = self._dvl_covariance(ensemble, float(values[3]))
+        beam_sigma, cov = self._dvl_covariance(ensemble, float(values[3]), seen)
         to_instrument = self._to_instrument(ensemble)
         velocity = self.mounting @ to_instrument.T @ v
         covariance = rotate_covariance(self.mounting, cov)
@@ -333,9 +334,9 @@ class VelocitySolver:
             covariance=covariance,
             beams=np.full(4, np.nan),
             stage=DVL,
-            n_valid=sum(detected),
+            n_valid=sum(seen),
             beam_sigma=beam_sigma,
-            altitude_m=_altitude(bt, detected),
+            altitude_m=_altitude(bt, seen),
             dvl_attitude=dvl_attitude(ensemble),
             dvl_ned=dvl_ned,
         )
@@ -359,14 +360,17 @@ class VelocitySolver:
             heading += var.heading_deg
         return rdi_earth_rotation(heading, pitch, roll)
 
-    def _dvl_covariance(self, ensemble: Ensemble, error_m_s: float) -> tuple[float, Array]:
-        """(beam sigma, instrument-frame covariance) of the DVL's 4-beam solution.
+    def _dvl_covariance(
+        self, ensemble: Ensemble, error_m_s: float, seen: tuple[bool, ...]
+    ) -> tuple[float, Array]:
+        """(beam sigma, instrument-frame covariance) of the DVL's solution.
 
         TRDI scales the error velocity to the variance of a horizontal component,
         sigma_beam^2 / (2 sin^2 theta), so one ensemble's error velocity gives the
         beam noise |e| sqrt(2) sin theta; it is never taken below the configured
         sigma (one sample near zero proves nothing), and the configured sigma stands
-        alone when the error velocity is bad (a 3-beam solution).
+        alone when the error velocity is bad (a 3-beam solution). With exactly three
+        beams ``seen``, the covariance is that of the 3-beam solution over them.
         """
         sigma = self.config.beam_sigma_m_s
         angle = self.config.beam_angle_deg or ensemble.fixed.beam_angle_deg
@@ -376,7 +380,8 @@ class VelocitySolver:
             sigma = max(sigma, abs(error_m_s) * math.sqrt(2.0) * math.sin(math.radians(angle)))
         convex = ensemble.fixed.convex if self.config.convex is None else self.config.convex
         matrix = janus_beam_matrix(angle, convex)
-        return sigma, ls_covariance(matrix, np.ones(4, dtype=bool), np.full(4, sigma))
+        used = np.array(seen) if sum(seen) == 3 else np.ones(4, dtype=bool)
+        return sigma, ls_covariance(matrix, used, np.full(4, sigma))
 
 
 def _altitude(bt: BottomTrack, use: tuple[bool, ...]) -> float | None:

@@ -197,6 +197,12 @@ def test_a_three_beam_solution_is_the_dvls() -> None:
     assert out.stage == DVL and out.n_valid == 3
     assert out.dvl_ned is not None
     np.testing.assert_allclose(out.dvl_ned[0], [0.2, -0.5, 0.01], atol=1e-12)
+    # the covariance is the 3-beam solution's over the beams that saw the bottom
+    three = janus_beam_matrix(20.0, convex=True)[1:]
+    expected = np.linalg.inv(three) @ np.linalg.inv(three).T * JANUS.beam_sigma_m_s**2
+    np.testing.assert_allclose(out.covariance, MOUNTING @ expected @ MOUNTING.T, atol=1e-15)
+    four = solved(VelocitySolver(JANUS).begin(transformed(CoordinateSystem.EARTH, (0.5, 0, 0, 0))))
+    assert np.trace(out.covariance) > np.trace(four.covariance)
 
 
 # -- covariance -----------------------------------------------------------------
