@@ -414,21 +414,30 @@ _Y2K_AT = 57
 _Y2K_END = 65
 
 
+def _clock_time(clock: tuple[int, ...]) -> datetime | None:
+    """(century, year, month, day, hour, minute, second, hundredths) as UTC, None if invalid."""
+    century, yy, month, day, hour, minute, second, hundredths = clock
+    if hundredths > 99:
+        return None
+    try:
+        return datetime(
+            century * 100 + yy, month, day, hour, minute, second, hundredths * 10_000, tzinfo=UTC
+        )
+    except ValueError:
+        return None
+
+
 def _parse_variable(data: bytes, off: int, end: int) -> VariableLeader:
     _need(end - off, _MIN_VARIABLE, "variable leader")
-    (low, yy, month, day, hour, minute, second, hundredths, high, *state) = _VARIABLE.unpack_from(
-        data, off
-    )
+    fields = _VARIABLE.unpack_from(data, off)
+    low, rtc, high, state = fields[0], fields[1:8], fields[8], fields[9:]
+    time = None
     if end - off >= _Y2K_END:  # Y2K clock: the century is explicit
-        century, yy, month, day, hour, minute, second, hundredths = _Y2K_CLOCK.unpack_from(
-            data, off + _Y2K_AT
-        )
-        year = century * 100 + yy
-    else:
-        year = 2000 + yy
-    if hundredths > 99:
-        raise _MalformedError(f"RTC hundredths {hundredths}")
-    time = datetime(year, month, day, hour, minute, second, hundredths * 10_000, tzinfo=UTC)
+        time = _clock_time(_Y2K_CLOCK.unpack_from(data, off + _Y2K_AT))
+    if time is None:  # no Y2K clock, or not a valid one: the RTC, in the 2000s
+        time = _clock_time((20, *rtc))
+    if time is None:
+        raise _MalformedError(f"RTC {rtc} is not a time")
     sos, depth, heading, pitch, roll, salinity, temperature = state
     return VariableLeader(
         ensemble_number=low | (high << 16),

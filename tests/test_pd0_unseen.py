@@ -201,6 +201,22 @@ def test_recorded_values_outside_the_usual_ranges_are_reported_as_recorded() -> 
     assert e.variable.heading_cdeg == 36050
 
 
+def test_an_unset_y2k_clock_falls_back_to_the_rtc() -> None:
+    variable = bytearray(variable_block(10))
+    variable[57:65] = bytes(8)  # written as zeros: not a date
+    (e,) = only_ensembles(frame([fixed_block(), bytes(variable), bottom_block()]))
+    assert e.variable.time.isoformat() == "2024-03-15T10:20:30.450000+00:00"
+
+
+def test_an_rtc_that_is_no_time_at_all_is_malformed() -> None:
+    variable = bytearray(variable_block(11))
+    variable[57:65] = bytes(8)
+    variable[5] = 13  # month 13
+    events, stats = decode_all(frame([fixed_block(), bytes(variable)]) + winriver_like(12, 0))
+    assert stats.malformed == 1
+    assert [e.variable.ensemble_number for e in events if isinstance(e, Ensemble)] == [12]
+
+
 def test_transformed_ensemble_from_unseen_firmware() -> None:
     """Earth coordinates, 3-beam solution: the error velocity is bad, the rest is valid."""
     blocks = [
