@@ -11,9 +11,9 @@ import random
 import struct
 from pathlib import Path
 
-import plain_pd0
 import pytest
 from conftest import REPO
+from support import plain_pd0
 from test_real_files import assert_same
 
 from dvlbridge.commands.decode import ensemble_json

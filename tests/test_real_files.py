@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import plain_pd0
 import pytest
 from conftest import REPO, TEST_DATA
+from support import plain_pd0
 
 from dvlbridge.commands.decode import ensemble_json
 from dvlbridge.frames import Ensemble
