@@ -66,16 +66,17 @@ from dvlbridge.config import Config
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
+from dvlbridge.pipeline import Pipeline, configured_chain
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
-from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
+from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
-from dvlbridge.repair.manifest import read_manifest, stage_entry
+from dvlbridge.repair.manifest import Manifest, read_manifest
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
-from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
+from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.snapir import load_trajectory
-from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
 from dvlbridge_lab.commands.soak import QUIET_S, account
 from dvlbridge_lab.harness import BridgeLog, BridgeProcess, MavlinkListener, SimProcess, SimReport
 from firmware_sim.cli import DEFAULT_TRAJECTORY
@@ -196,13 +197,16 @@ class ChainRun:
 
 
 def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRun:
-    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain."""
+    """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline."""
     runner = ThreadedStageRunner()
     try:
-        chain = make_chain(config, runner)
-        solver = VelocitySolver(config.dvl)
-        clock = MeasurementClock()
-        encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
+        mav = config.mavlink
+        pipeline = Pipeline(
+            config,
+            configured_chain(config, runner),
+            MavlinkEncoder(mav.system_id, mav.component_id),
+            boot_s=time.monotonic(),
+        )
         parser = mavlink2.MAVLink(None)
         decoder = Pd0Decoder()
         run = ChainRun([], [], Counter(), [])
@@ -212,31 +216,32 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
             event = decoder.next_event()
             if not isinstance(event, Ensemble):
                 raise BenchError(f"frame {i} did not decode: {event!r}")
-            step = solver.begin(event)
+            outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
+            elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
             if i < HISTORY:  # complete ensembles that fill the history
                 continue
-            if not isinstance(step, PendingRepair):
-                raise BenchError(f"frame {i}: expected a two-beam repair, got {step!r}")
-            result = chain.repair(step.request)
-            if not isinstance(result, RepairResult):
-                raise BenchError(f"frame {i}: the chain failed: {result.attempts}")
-            body = solver.finish(step, result.beams, result.stage, result.beam_sigma)
-            usec, _ = clock.map(event.variable.time, time.time_ns() // 1000)
-            message = encoder.vision_speed_estimate(to_ned(body, body.dvl_attitude, usec), 0)
-            elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
-            decoded = parser.parse_char(message)
-            if decoded is None or decoded.get_type() != "VISION_SPEED_ESTIMATE":
-                raise BenchError(f"frame {i}: the chain produced no VISION_SPEED_ESTIMATE")
-            if not np.all(np.isfinite([decoded.x, decoded.y, decoded.z])):
-                raise BenchError(f"frame {i}: non-finite velocity sent")
+            result, request = outputs.repair, outputs.request
+            if not isinstance(result, RepairResult) or request is None:
+                raise BenchError(f"frame {i}: expected a repaired two-beam ensemble, got {outputs}")
+            _check_sent(i, parser, outputs.messages)
             if i >= HISTORY + warmup:
                 run.latency_s.append(elapsed)
                 run.cpu_s.append(cpu)
                 run.stages[result.stage] += 1
-                run.requests.append(step.request)
+                run.requests.append(request)
         return run
     finally:
         runner.close()
+
+
+def _check_sent(i: int, parser: Any, messages: Sequence[bytes]) -> None:
+    """The frames of one ensemble hold one finite VISION_SPEED_ESTIMATE."""
+    decoded = [parser.parse_char(m) for m in messages]
+    vse = [m for m in decoded if m is not None and m.get_type() == "VISION_SPEED_ESTIMATE"]
+    if len(vse) != 1:
+        raise BenchError(f"frame {i}: the pipeline produced {len(vse)} VISION_SPEED_ESTIMATE")
+    if not np.all(np.isfinite([vse[0].x, vse[0].y, vse[0].z])):
+        raise BenchError(f"frame {i}: non-finite velocity sent")
 
 
 def load_stages(models: Path) -> tuple[dict[str, Estimator], dict[str, str]]:
@@ -320,28 +325,20 @@ def _lstm_weights(model: Any, prefix: str) -> dict[str, Array]:
     }
 
 
-def torch_stage(name: str, models: Path, manifest: dict[str, Any]) -> TorchStage:
+def torch_stage(name: str, models: Path, manifest: Manifest) -> TorchStage:
     """Build network ``name`` from the training code with the weights of its shipped ONNX file."""
     import onnx  # noqa: PLC0415  (the train extra)
     import torch  # noqa: PLC0415
     from onnx import numpy_helper  # noqa: PLC0415
 
-    from dvlbridge_lab.training.networks import (  # noqa: PLC0415
-        Normalisation,
-        libeamsnet,
-        missbeamnet,
-    )
+    from dvlbridge_lab.training.networks import libeamsnet, missbeamnet  # noqa: PLC0415
 
-    entry = stage_entry(manifest, name)
-    history = int(manifest["history"])
-    norm_fields = entry["normalisation"]
-    norm = Normalisation(
-        beam_mean=tuple(norm_fields["beam_mean"]),
-        beam_std=float(norm_fields["beam_std"]),
-        step_std=float(norm_fields["step_std"]),
-    )
-    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(norm, history)
-    model = onnx.load(str(models / entry["file"]))
+    entry = manifest.stage(name)
+    history = manifest.history
+    if entry.normalisation is None or entry.file is None:
+        raise BenchError(f"{name}: the manifest records no normalisation or file")
+    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(entry.normalisation, history)
+    model = onnx.load(str(models / entry.file))
     weights = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
     lstm = [k.rsplit(".", 1)[0] for k in net.state_dict() if k.endswith("weight_ih_l0")]
     for prefix in lstm:
@@ -444,12 +441,8 @@ class E2eRun:
 
 def _wait_for_event(bridge: BridgeProcess, event: str, timeout: float) -> None:
     """Until the daemon logged ``event``; BenchError if it exits or the time runs out."""
-    deadline = time.monotonic() + timeout
-    marker = f'"event": "{event}"'
-    while marker not in bridge.log_path.read_text(errors="replace"):
-        if not bridge.running() or time.monotonic() > deadline:
-            raise BenchError(f"the daemon did not log {event}: see {bridge.log_path}")
-        time.sleep(0.02)
+    if not bridge.wait_for_event(event, timeout):
+        raise BenchError(f"the daemon did not log {event}: see {bridge.log_path}")
 
 
 def _bridge(
@@ -573,15 +566,6 @@ def highest_lossless(runs: Sequence[E2eRun]) -> E2eRun | None:
     return max(lossless, key=lambda r: float(r.speed)) if lossless else None
 
 
-def _vm_hwm_kb(pid: int) -> int | None:
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return None
-    match = re.search(r"^VmHWM:\s+(\d+) kB", status, re.MULTILINE)
-    return int(match.group(1)) if match else None
-
-
 @dataclass(frozen=True)
 class StartupRun:
     first_message_s: float
@@ -612,7 +596,7 @@ def startup_run(messages: int, workdir: Path, config_file: Path) -> StartupRun:
         first = listener.last_speed_at - started
         if not listener.wait(lambda: listener.speeds >= messages, timeout=120.0):
             raise BenchError(f"fewer than {messages} messages: see {workdir}")
-        hwm = _vm_hwm_kb(bridge.pid)
+        hwm = bridge.peak_rss_kb()
         if hwm is None:
             raise BenchError("the daemon's /proc status is unreadable")
     finally:
@@ -656,6 +640,123 @@ def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _bench_decoder(sizes: Sizes, details: dict[str, Any]) -> dict[str, float]:
+    """Decoder rates on the real recording and on simulator ensembles (best of the repeats)."""
+    real = (data_dir() / "pd0" / f"{VMDAS}.ENR").read_bytes()
+    real_count = sum(isinstance(e, Ensemble) for e in decode_all(real)[0])
+    sim = sim_ensembles(sizes.sim_ensembles)
+    sim_rates = decode_rate(b"".join(encode(e) for e in sim), sim, sizes.decode_repeats)
+    real_rates = decode_rate(real, real_count, sizes.decode_repeats)
+    details["decode"] = {
+        VMDAS: {"ensembles": real_count, "bytes": len(real), **real_rates},
+        "sim": {"ensembles": len(sim), "bytes_each": len(encode(sim[0])), **sim_rates},
+        "repeats": sizes.decode_repeats,
+    }
+    return {VMDAS: real_rates["best"], "sim": sim_rates["best"]}
+
+
+def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> ChainRun:
+    """The product's pipeline on two-beam ensembles; it must answer with the first stage."""
+    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
+    details["chain"] = {
+        "ensembles": len(chain.latency_s),
+        "warmup": sizes.warmup,
+        "runner": "ThreadedStageRunner",
+        "cpu_us": percentiles(chain.cpu_s),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "answered_by": dict(chain.stages),
+    }
+    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
+        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
+    return chain
+
+
+def _torch_calls(
+    models: Path, stages: dict[str, Estimator]
+) -> tuple[dict[str, Callable[[RepairRequest], Array]], str]:
+    """The PyTorch-eager twins of the networks that loaded, and a note on what was used."""
+    if not torch_available():
+        return {}, "torch or onnx not importable (install the train extra)"
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    manifest = read_manifest(models)
+    calls: dict[str, Callable[[RepairRequest], Array]] = {
+        f"torch:{name}": torch_stage(name, models, manifest).estimate
+        for name in TORCH_NETWORKS
+        if name in stages
+    }
+    return calls, f"torch {torch.__version__}, 1 thread, weights from the ONNX initializers"
+
+
+def _bench_stages(
+    models: Path, requests: Sequence[RepairRequest], sizes: Sizes, details: dict[str, Any]
+) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]] | None]:
+    """Each stage alone, interleaved with its PyTorch twin; (stage latency, torch latency)."""
+    stages, unavailable = load_stages(models)
+    torch_calls, torch_note = _torch_calls(models, stages)
+    calls: dict[str, Callable[[RepairRequest], Array]] = {n: s.estimate for n, s in stages.items()}
+    calls |= torch_calls
+    for call in calls.values():  # warm-up
+        for request in requests[: sizes.warmup]:
+            call(request)
+    timings = time_interleaved(calls, requests)
+    stage_latency = {n: _p50_p99(timings[n]) for n in stages}
+    torch_latency: dict[str, dict[str, float]] = {}
+    diff: dict[str, float] = {}
+    speedup: dict[str, float] = {}
+    for key in torch_calls:
+        name = key.removeprefix("torch:")
+        torch_latency[name] = _p50_p99(timings[key])
+        diff[name] = max(
+            float(np.max(np.abs(calls[key](r) - calls[name](r)))) for r in requests[:200]
+        )
+        if diff[name] > TORCH_TOLERANCE:
+            raise BenchError(f"{name}: PyTorch and onnxruntime differ by {diff[name]:.2e} m/s")
+        speedup[name] = round(torch_latency[name]["p50"] / stage_latency[name]["p50"], 2)
+    details["stages"] = {
+        "requests": len(requests),
+        "unavailable": unavailable,
+        "torch": torch_note,
+        "torch_vs_onnx_max_abs_diff_m_s": diff,
+    }
+    details["onnx_speedup_p50"] = speedup or None
+    return stage_latency, torch_latency or None
+
+
+def _bench_processes(
+    models: Path, sizes: Sizes, details: dict[str, Any], progress: Callable[[str], None]
+) -> tuple[E2eRun, StartupRun]:
+    """The daemon as a process: the end-to-end sweep, then start-up and memory."""
+    with contextlib.ExitStack() as stack:
+        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
+        config_file = _models_config(models, workdir)
+        saturated, steps = e2e_sweep(sizes, workdir, config_file)
+        progress("start-up and memory")
+        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
+    best = highest_lossless(steps)
+    details["e2e"] = {
+        "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
+        "the highest lossless rate is e2e_ensembles_per_s",
+        "seconds_per_run": sizes.e2e_seconds,
+        "daemon_log_level": "debug (per-ensemble accounting)",
+        "max_speed": saturated.as_json(),
+        "sweep": [s.as_json() for s in steps],
+        "lossless_found": best is not None,
+    }
+    details["startup"] = {"messages": sizes.rss_messages, "stages": startup.stages}
+    return (best if best is not None else steps[0]), startup
+
+
+def _bench_latency(models: Path, quick: bool) -> dict[str, Any]:
+    """End-to-end latency, quiet and loaded (:mod:`dvlbridge_lab.latency`)."""
+    from dvlbridge_lab.latency import latency_runs  # noqa: PLC0415  (it imports this module)
+
+    with tempfile.TemporaryDirectory(prefix="dvllatency-") as tmp:
+        workdir = Path(tmp)
+        return latency_runs(quick, workdir, _models_config(models, workdir))
+
+
 def run_bench(
     quick: bool = False,
     models: Path | None = None,
@@ -671,107 +772,24 @@ def run_bench(
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "models": str(models),
     }
-
     progress("decoder")
-    real = (data_dir() / "pd0" / f"{VMDAS}.ENR").read_bytes()
-    real_count = sum(isinstance(e, Ensemble) for e in decode_all(real)[0])
-    sim = sim_ensembles(sizes.sim_ensembles)
-    sim_rates = decode_rate(b"".join(encode(e) for e in sim), sim, sizes.decode_repeats)
-    real_rates = decode_rate(real, real_count, sizes.decode_repeats)
-    details["decode"] = {
-        VMDAS: {"ensembles": real_count, "bytes": len(real), **real_rates},
-        "sim": {"ensembles": len(sim), "bytes_each": len(encode(sim[0])), **sim_rates},
-        "repeats": sizes.decode_repeats,
-    }
-
+    decode = _bench_decoder(sizes, details)
     progress("repair chain")
-    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
-    details["chain"] = {
-        "ensembles": len(chain.latency_s),
-        "warmup": sizes.warmup,
-        "runner": "ThreadedStageRunner",
-        "cpu_us": percentiles(chain.cpu_s),
-        "load_average": [round(x, 2) for x in os.getloadavg()],
-        "answered_by": dict(chain.stages),
-    }
-    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
-        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
-
+    chain = _bench_pipeline(config, sizes, details)
     progress("stages")
-    stages, unavailable = load_stages(models)
-    calls: dict[str, Callable[[RepairRequest], Array]] = {n: s.estimate for n, s in stages.items()}
-    torch_note = "torch or onnx not importable (install the train extra)"
-    if torch_available():
-        import torch  # noqa: PLC0415
-
-        torch.set_num_threads(1)
-        manifest = read_manifest(models)
-        for name in TORCH_NETWORKS:
-            if name in stages:
-                calls[f"torch:{name}"] = torch_stage(name, models, manifest).estimate
-        torch_note = f"torch {torch.__version__}, 1 thread, weights from the ONNX initializers"
-    requests = chain.requests
-    for call in calls.values():  # warm-up
-        for request in requests[: sizes.warmup]:
-            call(request)
-    timings = time_interleaved(calls, requests)
-    stage_latency = {n: _p50_p99(timings[n]) for n in stages}
-    torch_latency: dict[str, dict[str, float]] | None = None
-    diff: dict[str, float] = {}
-    speedup: dict[str, float] = {}
-    if any(k.startswith("torch:") for k in calls):
-        torch_latency = {}
-        for name in TORCH_NETWORKS:
-            key = f"torch:{name}"
-            if key not in calls:
-                continue
-            torch_latency[name] = _p50_p99(timings[key])
-            diff[name] = max(
-                float(np.max(np.abs(calls[key](r) - calls[name](r)))) for r in requests[:200]
-            )
-            if diff[name] > TORCH_TOLERANCE:
-                raise BenchError(f"{name}: PyTorch and onnxruntime differ by {diff[name]:.2e} m/s")
-            speedup[name] = round(torch_latency[name]["p50"] / stage_latency[name]["p50"], 2)
-    details["stages"] = {
-        "requests": len(requests),
-        "unavailable": unavailable,
-        "torch": torch_note,
-        "torch_vs_onnx_max_abs_diff_m_s": diff,
-    }
-    details["onnx_speedup_p50"] = speedup or None
-
+    stage_latency, torch_latency = _bench_stages(models, chain.requests, sizes, details)
     progress("end to end")
-    with contextlib.ExitStack() as stack:
-        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
-        config_file = _models_config(models, workdir)
-        saturated, steps = e2e_sweep(sizes, workdir, config_file)
-        progress("start-up and memory")
-        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
-        progress("end-to-end latency, quiet and loaded")
-        from dvlbridge_lab.latency import latency_runs  # noqa: PLC0415  (it imports this module)
-
-        latency = latency_runs(quick, workdir / "latency", config_file)
-    best = highest_lossless(steps)
-    chosen = best if best is not None else steps[0]
-    details["e2e"] = {
-        "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
-        "the highest lossless rate is e2e_ensembles_per_s",
-        "seconds_per_run": sizes.e2e_seconds,
-        "daemon_log_level": "debug (per-ensemble accounting)",
-        "max_speed": saturated.as_json(),
-        "sweep": [s.as_json() for s in steps],
-        "lossless_found": best is not None,
-    }
-    details["startup"] = {"messages": sizes.rss_messages, "stages": startup.stages}
+    e2e, startup = _bench_processes(models, sizes, details, progress)
+    progress("end-to-end latency, quiet and loaded")
+    latency = _bench_latency(models, quick)
     details["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
-
     result: dict[str, Any] = {
         "chain_latency_us": percentiles(chain.latency_s),
         "stage_latency_us": stage_latency,
         "torch_eager_us": torch_latency,
-        "decode_ensembles_per_s": {VMDAS: real_rates["best"], "sim": sim_rates["best"]},
-        "e2e_ensembles_per_s": float(chosen.speed),
-        "e2e_lost": chosen.lost,
+        "decode_ensembles_per_s": decode,
+        "e2e_ensembles_per_s": float(e2e.speed),
+        "e2e_lost": e2e.lost,
         "rss_mb": startup.rss_mb,
         "first_message_s": startup.first_message_s,
         "e2e_latency_ms": latency["e2e_latency_ms"],

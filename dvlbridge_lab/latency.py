@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge_lab import scheduled
 from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles, replay
 from dvlbridge_lab.harness import (
