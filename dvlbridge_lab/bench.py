@@ -12,6 +12,14 @@ What is measured:
   (default order, two beams missing, stages on the daemon's
   :class:`~dvlbridge.runtime.bridge.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
+  Shadow scoring runs as in the daemon: after each message is encoded, the
+  chain's :class:`~dvlbridge.repair.shadow.ShadowScorer` observes the
+  simulator's complete beams of that ensemble and its round runs to the end,
+  on the same thread, before the next ensemble; the chain's repairs consult
+  its trust rule and shadow sigma (ensembles 0.1 s apart).
+* ``shadow_core_share_at_10hz``: the CPU time (every thread) of those shadow
+  rounds, mean per ensemble, times 10 ensembles/s: the share of one core
+  shadow scoring takes at 10 ensembles/s.
 * ``stage_latency_us``: each estimator's ``estimate`` alone, on the requests
   of the chain run; the stages are timed in turn on each request, so a burst
   of load on the machine hits all of them alike and their ratios hold.
@@ -64,6 +72,7 @@ from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairReques
 from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
 from dvlbridge.repair.manifest import read_manifest, stage_entry
+from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
@@ -93,6 +102,7 @@ E2E_MIN_ENSEMBLES = 200
 
 TARGETS: dict[str, tuple[str, float]] = {
     "chain_p99_us": ("<=", 1000.0),
+    "shadow_core_share_at_10hz": ("<=", 0.10),
     "onnx_speedup_missbeamnet": (">=", 2.0),
     "onnx_speedup_libeamsnet": (">=", 2.0),
     "decode_vmdas02_os_per_s": (">=", 25_000.0),
@@ -167,16 +177,28 @@ def drop_pair(ensemble: Ensemble, pair: tuple[int, int]) -> Ensemble:
     return dataclasses.replace(ensemble, bottom_track=BottomTrack.from_si(velocity, ranges))
 
 
-def two_beam_stream(n: int) -> list[bytes]:
-    """PD0: ``HISTORY`` complete ensembles, then ``n`` with a pair missing (all six in turn)."""
+def two_beam_stream(n: int) -> tuple[list[bytes], list[Array]]:
+    """PD0: ``HISTORY`` complete ensembles, then ``n`` with a pair missing (all six in turn);
+    and every ensemble's complete beams."""
     ensembles = sim_ensembles(n + HISTORY)
-    return [
+    frames = [
         encode(e if i < HISTORY else drop_pair(e, PAIRS[i % len(PAIRS)]))
         for i, e in enumerate(ensembles)
     ]
+    return frames, [_beams(e) for e in ensembles]
+
+
+def _beams(ensemble: Ensemble) -> Array:
+    if ensemble.bottom_track is None:
+        raise BenchError("simulator ensemble without bottom track")
+    return ensemble.bottom_track.velocity_m_s()
 
 
 # -- chain and stages ----------------------------------------------------------------------------
+
+
+#: Time between the benchmark's ensembles for the shadow scorer's clock (10 ensembles/s).
+SHADOW_INTERVAL_S = 0.1
 
 
 @dataclass
@@ -185,20 +207,28 @@ class ChainRun:
     cpu_s: list[float]  # CPU time of the process (every thread) for the same ensembles
     stages: Counter[str]
     requests: list[RepairRequest]
+    shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its message
+    outcomes: Counter[str]
 
 
-def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRun:
-    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain."""
+def bench_chain(
+    config: Config, frames: Sequence[bytes], complete: Sequence[Array], warmup: int
+) -> ChainRun:
+    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain, with
+    shadow scoring on each ensemble's ``complete`` beams after its message."""
     runner = ThreadedStageRunner()
     try:
-        chain = make_chain(config, runner)
+        chain = make_chain(config, runner).with_shadow(ShadowSettings())
+        shadow = chain.shadow
+        assert shadow is not None
         solver = VelocitySolver(config.dvl)
         clock = MeasurementClock()
         encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
         parser = mavlink2.MAVLink(None)
         decoder = Pd0Decoder()
-        run = ChainRun([], [], Counter(), [])
+        run = ChainRun([], [], Counter(), [], [], Counter())
         for i, data in enumerate(frames):
+            now = i * SHADOW_INTERVAL_S
             began, began_cpu = time.perf_counter(), time.process_time()
             decoder.feed(data)
             event = decoder.next_event()
@@ -206,10 +236,11 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
                 raise BenchError(f"frame {i} did not decode: {event!r}")
             step = solver.begin(event)
             if i < HISTORY:  # complete ensembles that fill the history
+                shadow.observe(now, complete[i]).run()
                 continue
             if not isinstance(step, PendingRepair):
                 raise BenchError(f"frame {i}: expected a two-beam repair, got {step!r}")
-            result = chain.repair(step.request)
+            result = chain.repair(step.request, now)
             if not isinstance(result, RepairResult):
                 raise BenchError(f"frame {i}: the chain failed: {result.attempts}")
             body = solver.finish(step, result.beams, result.stage, result.beam_sigma)
@@ -221,7 +252,12 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
                 raise BenchError(f"frame {i}: the chain produced no VISION_SPEED_ESTIMATE")
             if not np.all(np.isfinite([decoded.x, decoded.y, decoded.z])):
                 raise BenchError(f"frame {i}: non-finite velocity sent")
+            shadow_began = time.process_time()
+            shadow.observe(now, complete[i]).run()
+            shadow_cpu = time.process_time() - shadow_began
             if i >= HISTORY + warmup:
+                run.shadow_cpu_s.append(shadow_cpu)
+                run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
                 run.latency_s.append(elapsed)
                 run.cpu_s.append(cpu)
                 run.stages[result.stage] += 1
@@ -613,6 +649,7 @@ def _models_config(models: Path, workdir: Path) -> Path:
 def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     values: dict[str, float | None] = {
         "chain_p99_us": result["chain_latency_us"]["p99"],
+        "shadow_core_share_at_10hz": result["shadow_core_share_at_10hz"],
         "decode_vmdas02_os_per_s": result["decode_ensembles_per_s"][VMDAS],
         "decode_sim_per_s": result["decode_ensembles_per_s"]["sim"],
         "rss_mb": result["rss_mb"],
@@ -658,7 +695,8 @@ def run_bench(
     }
 
     progress("repair chain")
-    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
+    frames, complete = two_beam_stream(sizes.warmup + sizes.chain)
+    chain = bench_chain(config, frames, complete, sizes.warmup)
     details["chain"] = {
         "ensembles": len(chain.latency_s),
         "warmup": sizes.warmup,
@@ -666,7 +704,11 @@ def run_bench(
         "cpu_us": percentiles(chain.cpu_s),
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "answered_by": dict(chain.stages),
+        "attempts": dict(chain.outcomes),
+        "shadow_cpu_us": percentiles(chain.shadow_cpu_s),
     }
+    if not chain.shadow_cpu_s or min(chain.shadow_cpu_s) <= 0.0:
+        raise BenchError("the shadow rounds did no measurable work")
     if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
         raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
 
@@ -736,6 +778,7 @@ def run_bench(
 
     result: dict[str, Any] = {
         "chain_latency_us": percentiles(chain.latency_s),
+        "shadow_core_share_at_10hz": float(np.mean(chain.shadow_cpu_s)) / SHADOW_INTERVAL_S,
         "stage_latency_us": stage_latency,
         "torch_eager_us": torch_latency,
         "decode_ensembles_per_s": {VMDAS: real_rates["best"], "sim": sim_rates["best"]},

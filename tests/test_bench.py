@@ -67,8 +67,11 @@ def test_quick_run_has_the_documented_shape(quick_result: dict[str, Any]) -> Non
         "e2e_lost",
         "rss_mb",
         "first_message_s",
+        "shadow_core_share_at_10hz",
     } <= set(r)
     _check_percentiles(r["chain_latency_us"], ("p50", "p99", "max"))
+    _check_percentiles(r["details"]["chain"]["shadow_cpu_us"], ("p50", "p99", "max"))
+    assert 0.0 < r["shadow_core_share_at_10hz"] < 1.0
     assert {"missbeamnet", "libeamsnet", "average", "constrained"} <= set(r["stage_latency_us"])
     for entry in r["stage_latency_us"].values():
         _check_percentiles(entry, ("p50", "p99"))
@@ -115,7 +118,8 @@ def test_percentiles_are_in_microseconds() -> None:
 
 
 def test_two_beam_stream_fills_the_history_then_drops_every_pair() -> None:
-    frames = bench.two_beam_stream(12)
+    frames, complete = bench.two_beam_stream(12)
+    assert len(complete) == len(frames) and all(np.all(np.isfinite(b)) for b in complete)
     events = [e for data in frames for e in decode_all(data)[0]]
     assert all(isinstance(e, Ensemble) for e in events)
     missing = [
@@ -147,9 +151,9 @@ def test_torch_networks_reproduce_the_onnx_ones_and_a_wrong_weight_shows() -> No
     models = MODELS
     manifest = read_manifest(models)
     stages, _ = bench.load_stages(models)
-    frames = bench.two_beam_stream(20)
+    frames, complete = bench.two_beam_stream(20)
     config = Config(repair=RepairConfig(models_dir=str(models)))
-    requests = bench.bench_chain(config, frames, 0).requests
+    requests = bench.bench_chain(config, frames, complete, 0).requests
     for name in bench.TORCH_NETWORKS:
         eager = bench.torch_stage(name, models, manifest)
         diff = max(

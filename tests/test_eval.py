@@ -15,17 +15,21 @@ PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
 
 
-@pytest.fixture
-def recording_csv(tmp_path: Path) -> Path:
-    t = np.arange(80.0)
+def write_recording(tmp_path: Path, samples: int, interval_s: float) -> Path:
+    t = np.arange(samples) * interval_s
     velocity = np.column_stack(
         [2.0 + 0.1 * np.sin(t / 9.0), 0.3 * np.sin(t / 13.0), 0.02 * np.cos(t / 5.0)]
     )
-    path = tmp_path / "DVL_trajectory99.csv"
+    path = tmp_path / f"DVL_trajectory_{samples}_{interval_s}.csv"
     lines = ["Time [s],DVL X [m/s],DVL Y [m/s],DVL Z [m/s]"]
     lines += [f"{ti},{v[0]},{v[1]},{v[2]}" for ti, v in zip(t, velocity, strict=True)]
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+@pytest.fixture
+def recording_csv(tmp_path: Path) -> Path:
+    return write_recording(tmp_path, 100, 1.0)
 
 
 def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -33,9 +37,15 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     names = set(out["estimators"])
-    assert names == set(STAGE_NAMES)  # every stage by default
+    assert names == {*STAGE_NAMES, "chain"}  # every stage and the chain by default
     for report in out["estimators"].values():
-        assert set(report) == {"mean", "pairs", "outage"}
+        assert set(report) == {"mean", "pairs", "outage", "calibration"}
+        assert set(report["calibration"]) == {"paper", "outage"}
+        assert set(report["calibration"]["outage"]) == {"1", "5", "10", "30"}
+        assert all(
+            c > 0
+            for c in (report["calibration"]["paper"], *report["calibration"]["outage"].values())
+        )
         assert set(report["mean"]) == METRICS
         assert set(report["pairs"]) == PAIRS
         assert all(set(m) == METRICS for m in report["pairs"].values())
@@ -89,3 +99,39 @@ def test_plot_writes_pngs(recording_csv: Path, tmp_path: Path) -> None:
     )
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == ["errors.png", "speed_0.png"]
+
+
+@pytest.mark.parametrize(("interval_s", "fits_30s"), [(0.5, True), (0.2, False), (2.0, True)])
+def test_any_sampling_interval(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], interval_s: float, fits_30s: bool
+) -> None:
+    """Outage lengths are seconds: a 30 s outage that does not fit in 100 samples is null."""
+    path = write_recording(tmp_path, 100, interval_s)
+    code = main(
+        [
+            "eval",
+            "--json",
+            "--estimators",
+            "constrained,chain",
+            "--chain-order",
+            "constrained,average",
+            "--velocity-csv",
+            str(path),
+        ]
+    )
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)["estimators"]
+    for report in out.values():
+        assert (report["outage"]["30"] is not None) is fits_30s
+        assert (report["calibration"]["outage"]["30"] is not None) is fits_30s
+        assert report["outage"]["1"]["vector_rmse"] > 0
+    # the chain of constrained then average answers with constrained while it is trusted
+    assert out["chain"]["mean"]["vector_rmse"] <= 1.05 * out["constrained"]["mean"]["vector_rmse"]
+
+
+def test_time_column_must_increase(tmp_path: Path) -> None:
+    path = write_recording(tmp_path, 100, 1.0)
+    lines = path.read_text().splitlines()
+    lines[5], lines[6] = lines[6], lines[5]
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 1

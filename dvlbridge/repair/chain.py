@@ -17,6 +17,7 @@ fallback must not depend on the scheduler.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -45,6 +46,7 @@ from dvlbridge.repair.manifest import (
     read_manifest,
     stage_entry,
 )
+from dvlbridge.repair.shadow import ShadowScorer, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.stages.onnx import OnnxEstimator
@@ -86,6 +88,7 @@ OUTCOMES = (
     "implausible",
     "no_history",
     "unavailable",
+    "untrusted",
 )
 
 
@@ -138,6 +141,7 @@ class RepairChain:
         clock: Callable[[], float] = time.perf_counter,
         max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
         reserve_s: float = DEFAULT_RESERVE_S,
+        shadow: ShadowSettings | None = None,
     ) -> None:
         if not stages:
             raise ConfigError(["the repair chain needs at least one stage"])
@@ -156,6 +160,35 @@ class RepairChain:
         self._reserve_s = reserve_s
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, str]] = Counter()
+        #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
+        #: trusted and its covariance comes from the manifest).
+        self.shadow = (
+            None
+            if shadow is None
+            else ShadowScorer(
+                [s for s in self._stages if not isinstance(s, UnavailableStage)],
+                shadow,
+                call=self._shadow_call,
+            )
+        )
+
+    def with_shadow(self, settings: ShadowSettings) -> RepairChain:
+        """The same stages and settings, with shadow scoring (fresh scores)."""
+        return RepairChain(
+            self._stages,
+            self._budget_s,
+            self._runner,
+            clock=self._clock,
+            max_beam_speed=self._max_beam_speed,
+            reserve_s=self._reserve_s,
+            shadow=settings,
+        )
+
+    def _shadow_call(self, stage: Estimator, request: RepairRequest) -> Array:
+        """A shadow request, given the whole budget (it is never on a real repair's path)."""
+        if isinstance(stage, _INLINE_TYPES):
+            return stage.estimate(request)
+        return self._runner(stage, request, self._budget_s)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -205,8 +238,34 @@ class RepairChain:
             "repair.stage_failed", stage=stage, outcome=outcome, **details
         )
 
-    def repair(self, request: RepairRequest) -> RepairResult | RepairFailure:
+    def _trust(self, request: RepairRequest, time_s: float | None) -> tuple[frozenset[str], float]:
+        """(stages untrusted for this request, its outage age in s; NaN without shadow)."""
+        if self.shadow is None or time_s is None:
+            return frozenset(), math.nan
+        age = self.shadow.age(time_s)
+        return self.shadow.untrusted(request.missing, age), age
+
+    def _sigma(self, stage: Estimator, request: RepairRequest, age_s: float) -> float:
+        if self.shadow is None or math.isnan(age_s):
+            return stage.beam_sigma
+        return self.shadow.rmse(stage.name, request.missing, age_s)
+
+    def _note_untrusted(self, stage: str, request: RepairRequest, age_s: float) -> None:
+        """Log the first skip of each stage at info, later ones at debug."""
+        first = self.counts[(stage, "untrusted")] == 0
+        (log.info if first else log.debug)(
+            "repair.stage_untrusted", stage=stage, missing=request.missing, age_s=round(age_s, 2)
+        )
+
+    def repair(
+        self, request: RepairRequest, time_s: float | None = None
+    ) -> RepairResult | RepairFailure:
+        """The first acceptable answer. With shadow scoring and the ensemble's ``time_s``
+        (the clock of :meth:`ShadowScorer.observe`), stages the shadow scores show to be
+        worse than the one after them are skipped (``untrusted``), and the answer's
+        ``beam_sigma`` is its shadow RMSE for this pair and outage age."""
         start = self._clock()
+        untrusted, age_s = self._trust(request, time_s)
         attempts: list[Attempt] = []
         available_after = [
             sum(not isinstance(s, UnavailableStage) for s in self._stages[i + 1 :])
@@ -215,6 +274,9 @@ class RepairChain:
         for stage, later in zip(self._stages, available_after, strict=True):
             if isinstance(stage, UnavailableStage):
                 outcome, latency = "unavailable", 0.0
+            elif stage.name in untrusted:
+                outcome, latency = "untrusted", 0.0
+                self._note_untrusted(stage.name, request, age_s)
             else:
                 began = self._clock()
                 timeout = self._budget_s - (began - start) - self._reserve_s * later
@@ -223,7 +285,7 @@ class RepairChain:
                 else:
                     outcome, beams = self._run(stage, request, timeout)
                     latency = self._clock() - began
-            if outcome not in ("ok", "unavailable", "error"):
+            if outcome not in ("ok", "unavailable", "error", "untrusted"):
                 self._note(stage.name, outcome)
             self.counts[(stage.name, outcome)] += 1
             attempts.append(Attempt(stage.name, outcome, latency))
@@ -232,7 +294,7 @@ class RepairChain:
                     beams=beams,
                     stage=stage.name,
                     latency_s=self._clock() - start,
-                    beam_sigma=stage.beam_sigma,
+                    beam_sigma=self._sigma(stage, request, age_s),
                     attempts=tuple(attempts),
                 )
         return RepairFailure(attempts=tuple(attempts), latency_s=self._clock() - start)
@@ -363,6 +425,7 @@ def build_chain(
     clock: Callable[[], float] = time.perf_counter,
     max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
     reserve_s: float = DEFAULT_RESERVE_S,
+    shadow: ShadowSettings | None = None,
 ) -> RepairChain:
     """The chain of the stages named in ``order`` (see :func:`load_stages`)."""
     return RepairChain(
@@ -372,4 +435,5 @@ def build_chain(
         clock=clock,
         max_beam_speed=max_beam_speed,
         reserve_s=reserve_s,
+        shadow=shadow,
     )

@@ -4,7 +4,10 @@ By default the Snapir test trajectories 12 and 13, beams synthesised with the
 paper's model; ``--velocity-csv`` evaluates on any ``DVL_trajectoryN.csv``
 style recording instead. Reports the paper's four metrics on the velocity
 norm plus the velocity-vector RMSE, for each missing pair and their mean
-(paper protocol), and the RMSEs under sustained outages.
+(paper protocol), the RMSEs under sustained outages, and the calibration of
+the covariance the bridge would send. The ``chain`` estimator is the
+configured repair chain with its shadow scoring (see
+:mod:`dvlbridge_lab.evaluation.chain`).
 """
 
 from __future__ import annotations
@@ -12,17 +15,28 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dvlbridge.config import RepairConfig
 from dvlbridge.errors import ConfigError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
-from dvlbridge.repair.base import PAIRS, Estimator, pair_label
-from dvlbridge.repair.chain import STAGE_NAMES, UnavailableStage, load_stages
+from dvlbridge.repair.base import HISTORY, PAIRS, Estimator, pair_label
+from dvlbridge.repair.chain import (
+    DEFAULT_BUDGET_S,
+    STAGE_NAMES,
+    InlineStageRunner,
+    RepairChain,
+    UnavailableStage,
+    load_stages,
+)
+from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
+from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
+from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
 
@@ -32,6 +46,7 @@ DEFAULT_ESTIMATORS = (
     "libeamsnet",
     "average",
     *(n for n in STAGE_NAMES if n not in ("missbeamnet", "libeamsnet", "average")),
+    CHAIN,
 )
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
@@ -53,25 +68,60 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", type=Path, help="write PNG figures into this folder")
     parser.add_argument("--models", type=Path, help="models folder (default: the shipped one)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the beam noise")
+    parser.add_argument(
+        "--chain-order",
+        default=",".join(RepairConfig().order),
+        help="stages of the `chain` estimator, in order (default: the configured default, "
+        f"{','.join(RepairConfig().order)})",
+    )
 
 
-def _recordings(args: argparse.Namespace, geometry: BeamGeometry) -> list[Recording]:
+def sampling_interval(time: np.ndarray[Any, Any], path: Path) -> float:
+    """The recording's sampling interval: the median step of its time column."""
+    steps = np.diff(time)
+    if len(time) <= HISTORY or not np.all(np.isfinite(steps)) or not np.all(steps > 0):
+        raise ValueError(f"{path}: the time column must increase, over more than {HISTORY} rows")
+    return float(np.median(steps))
+
+
+def _recordings(
+    args: argparse.Namespace, geometry: BeamGeometry
+) -> tuple[list[Recording], list[float]]:
+    """The recordings and their sampling intervals (s)."""
     model = BeamModel()
     if not args.velocity_csv:
-        return snapir_recordings(TEST_TRAJECTORIES, geometry, model, args.seed)
-    out = []
+        recs = snapir_recordings(TEST_TRAJECTORIES, geometry, model, args.seed)
+        return recs, [1.0] * len(recs)
+    out, intervals = [], []
     for number, path in enumerate(args.velocity_csv):
-        _, velocity = velocity_csv(path)
+        time, velocity = velocity_csv(path)
         if not np.all(np.isfinite(velocity)):
             raise ValueError(f"{path}: non-finite velocity values")
+        intervals.append(sampling_interval(time, path))
         out.append(recording(number, velocity, geometry, model, args.seed))
-    return out
+    return out, intervals
+
+
+def _chain_factory(order: Sequence[str], models: Path | None) -> Callable[[], RepairChain]:
+    """Fresh chains of the ``order`` stages (loaded once), each with its own shadow state."""
+    stages = load_stages(order, models)
+
+    def make() -> RepairChain:
+        return RepairChain(
+            stages,
+            DEFAULT_BUDGET_S,
+            InlineStageRunner(),
+            clock=lambda: 0.0,
+            shadow=ShadowSettings(),
+        )
+
+    return make
 
 
 def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
     base = reports.get("average")
     head = f"{'estimator':<23}{'RMSE':>9}{'MAE':>9}{'R2':>8}{'VAF%':>8}{'vecRMSE':>9}{'vs avg':>8}"
-    head += "".join(f"{'out' + d + 's':>9}" for d in durations)
+    head += "".join(f"{'out' + d + 's':>9}" for d in durations) + f"{'calib':>7}"
     lines = [
         "paper protocol, mean over the six pairs (m/s); outage columns: RMSE during outages",
         head,
@@ -83,8 +133,21 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
             "-" if base is None or r is base else f"{(m.rmse / base.mean.rmse - 1) * 100:+.1f}%"
         )
         row = f"{name:<23}{m.rmse:>9.5f}{m.mae:>9.5f}{m.r2:>8.4f}{m.vaf:>8.2f}{m.vector_rmse:>9.5f}"
-        row += f"{change:>8}" + "".join(f"{r.outage[d].rmse:>9.5f}" for d in durations)
-        lines.append(row)
+        row += f"{change:>8}" + "".join(_cell(r.outage[d], 9) for d in durations)
+        lines.append(row + f"{r.calibration:>7.2f}")
+    lines.append("")
+    lines.append(
+        "calibration, sqrt(mean(e^T Sigma^-1 e) / 3): 1 when the covariance tells the truth"
+    )
+    lines.append(
+        f"{'estimator':<23}{'paper':>7}" + "".join(f"{'out' + d + 's':>9}" for d in durations)
+    )
+    for name, r in reports.items():
+        cal = [r.outage_calibration[d] for d in durations]
+        lines.append(
+            f"{name:<23}{r.calibration:>7.2f}"
+            + "".join("        -" if c is None else f"{c:>9.2f}" for c in cal)
+        )
     lines.append("")
     lines.append("RMSE per missing pair (beams numbered from 1)")
     labels = [pair_label(p) for p in PAIRS]
@@ -92,6 +155,11 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
     for name, r in reports.items():
         lines.append(f"{name:<23}" + "".join(f"{r.pairs[k].rmse:>9.5f}" for k in labels))
     return "\n".join(lines)
+
+
+def _cell(metrics: Metrics | None, width: int) -> str:
+    """An outage RMSE, or ``-`` when no outage that long fits in the recordings."""
+    return f"{'-':>{width}}" if metrics is None else f"{metrics.rmse:>{width}.5f}"
 
 
 def _plot(
@@ -154,13 +222,20 @@ def _plot(
 def run(args: argparse.Namespace) -> int:
     names = [n for n in args.estimators.split(",") if n]
     try:
-        loaded = load_stages(names, args.models)
+        loaded = (
+            load_stages([n for n in names if n != CHAIN], args.models) if names != [CHAIN] else []
+        )
+        make_chain = (
+            _chain_factory([n for n in args.chain_order.split(",") if n], args.models)
+            if CHAIN in names
+            else None
+        )
     except ConfigError as err:
         sys.stderr.write(f"{err}\n")
         return 2
     geometry = paper_geometry()
     try:
-        recordings = _recordings(args, geometry)
+        recordings, intervals = _recordings(args, geometry)
     except (OSError, ValueError) as err:
         sys.stderr.write(f"cannot read the recording: {err}\n")
         return 1
@@ -170,10 +245,12 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.write(f"skipping {stage.name}: {stage.reason}\n")
         else:
             stages.append(stage)
-    if not stages:
+    if not stages and make_chain is None:
         sys.stderr.write("no estimator could be loaded\n")
         return 1
-    reports = {s.name: evaluate_stage(s, recordings, geometry) for s in stages}
+    reports = {s.name: evaluate_stage(s, recordings, geometry, intervals=intervals) for s in stages}
+    if make_chain is not None:
+        reports[CHAIN] = evaluate_chain(make_chain, recordings, geometry, intervals=intervals)
     if args.json:
         out = {"estimators": {name: r.as_json() for name, r in reports.items()}}
         sys.stdout.write(json.dumps(out, indent=2) + "\n")

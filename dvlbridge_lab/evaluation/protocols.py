@@ -17,24 +17,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvlbridge.config import DvlConfig
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest, pair_label
+from dvlbridge.velocity import ls_covariance
 from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
 from dvlbridge_lab.training.dataset import Recording
 
+#: Outage lengths, in seconds (the recording's sampling interval turns them into samples).
 OUTAGE_DURATIONS = (1, 5, 10, 30)
+#: 1-sigma noise of a measured beam in the covariance (the daemon's default).
+MEASURED_SIGMA = DvlConfig().beam_sigma_m_s
 
 
 @dataclass(frozen=True, eq=False)
 class Repairs:
-    """Repaired and true velocities (K, 3) and the errors of the estimated beams (K, 2)."""
+    """Repaired and true velocities (K, 3), the errors of the estimated beams (K, 2) and the
+    squared normalised velocity errors ``e^T Sigma^-1 e`` (K,), Sigma the velocity
+    covariance the bridge would send with the repair."""
 
     velocity: Array
     truth: Array
     beam_error: Array
+    nees: Array
 
     def metrics(self) -> Metrics:
         return velocity_metrics(self.velocity, self.truth)
+
+    def calibration(self) -> float:
+        """sqrt(mean(e^T Sigma^-1 e) / 3): 1 when the covariance tells the truth."""
+        return float(np.sqrt(np.mean(self.nees) / 3.0))
 
     @classmethod
     def concatenate(cls, parts: Sequence[Repairs]) -> Repairs:
@@ -42,22 +54,53 @@ class Repairs:
             np.concatenate([p.velocity for p in parts]),
             np.concatenate([p.truth for p in parts]),
             np.concatenate([p.beam_error for p in parts]),
+            np.concatenate([p.nees for p in parts]),
         )
 
 
-def _repair(
-    stage: Estimator, geometry: BeamGeometry, history: Array, beams: Array, pair: tuple[int, int]
-) -> Array:
+#: One evaluated repair: velocity, truth, estimated-beam errors, e^T Sigma^-1 e.
+Row = tuple[Array, Array, Array, float]
+
+
+def repair_row(
+    geometry: BeamGeometry,
+    out: Array,
+    truth: Array,
+    pair: tuple[int, int],
+    beam_sigma: float,
+    *,
+    measured_sigma: float = MEASURED_SIGMA,
+) -> Row:
+    """Score one repaired beam vector ``out`` (measured beams as measured) against the true
+    velocity, with the covariance of its estimated beams' ``beam_sigma``."""
+    missing = list(pair)
+    velocity = geometry.least_squares(out)
+    sigma = np.full(4, measured_sigma)
+    sigma[missing] = beam_sigma
+    covariance = ls_covariance(geometry.matrix, np.ones(4, dtype=bool), sigma)
+    error = velocity - truth
+    clean = geometry.matrix[missing] @ truth
+    return velocity, truth, out[missing] - clean, float(error @ np.linalg.solve(covariance, error))
+
+
+def collect(rows: Sequence[Row]) -> Repairs:
+    if not rows:
+        return Repairs(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0))
+    v, t, e, q = zip(*rows, strict=True)
+    return Repairs(np.array(v), np.array(t), np.array(e), np.array(q))
+
+
+def masked(beams: Array, pair: tuple[int, int]) -> Array:
     partial = beams.copy()
     partial[list(pair)] = np.nan
-    out = stage.estimate(RepairRequest(history=history, beams=partial, missing=pair))
-    out[[i for i in range(4) if i not in pair]] = beams[[i for i in range(4) if i not in pair]]
+    return partial
+
+
+def _repair(stage: Estimator, history: Array, beams: Array, pair: tuple[int, int]) -> Array:
+    out = stage.estimate(RepairRequest(history=history, beams=masked(beams, pair), missing=pair))
+    measured = [i for i in range(4) if i not in pair]
+    out[measured] = beams[measured]
     return out
-
-
-def _collect(rows: list[tuple[Array, Array, Array]]) -> Repairs:
-    v, t, e = zip(*rows, strict=True)
-    return Repairs(np.array(v), np.array(t), np.array(e))
 
 
 def paper_protocol(
@@ -69,17 +112,20 @@ def paper_protocol(
 ) -> Repairs:
     rows = []
     for rec in recordings:
-        clean = rec.velocity @ geometry.matrix.T
         for k in range(n, len(rec.beams)):
-            out = _repair(stage, geometry, rec.beams[k - n : k], rec.beams[k], pair)
-            rows.append(
-                (
-                    geometry.least_squares(out),
-                    rec.velocity[k],
-                    out[list(pair)] - clean[k, list(pair)],
-                )
-            )
-    return _collect(rows)
+            out = _repair(stage, rec.beams[k - n : k], rec.beams[k], pair)
+            rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
+    return collect(rows)
+
+
+def outage_samples(duration_s: float, interval_s: float) -> int:
+    """Samples in an outage of ``duration_s`` at ``interval_s`` sampling (at least one)."""
+    return max(1, round(duration_s / interval_s))
+
+
+def outage_starts(length: int, duration: int, n: int = HISTORY, first: int = 0) -> range:
+    """First samples of the outages of ``duration`` samples, N complete samples apart."""
+    return range(max(n, first), length - duration + 1, duration + n)
 
 
 def outage_protocol(
@@ -91,43 +137,65 @@ def outage_protocol(
     *,
     n: int = HISTORY,
 ) -> Repairs:
+    """Outages of ``duration`` samples."""
     rows = []
     for rec in recordings:
-        clean = rec.velocity @ geometry.matrix.T
-        start = n
-        while start + duration <= len(rec.beams):
+        for start in outage_starts(len(rec.beams), duration, n):
             history = rec.beams[start - n : start].copy()
             for k in range(start, start + duration):
-                out = _repair(stage, geometry, history, rec.beams[k], pair)
+                out = _repair(stage, history, rec.beams[k], pair)
                 history = np.vstack([history[1:], out])
-                rows.append(
-                    (
-                        geometry.least_squares(out),
-                        rec.velocity[k],
-                        out[list(pair)] - clean[k, list(pair)],
-                    )
-                )
-            start += duration + n
-    return _collect(rows)
+                rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
+    return collect(rows)
 
 
 @dataclass(frozen=True)
 class StageReport:
-    """One stage's metrics: mean and per pair (paper protocol), mean per outage duration."""
+    """One stage's metrics: mean and per pair (paper protocol), mean per outage duration
+    (``None``: no outage that long fits in the recordings), and calibration."""
 
     mean: Metrics
     pairs: dict[str, Metrics]
     beam_rmse: float  # RMS error of an estimated beam, m/s (paper protocol, all pairs)
-    outage: dict[str, Metrics]
+    outage: dict[str, Metrics | None]
+    calibration: float  # paper protocol, all pairs
+    outage_calibration: dict[str, float | None]
 
     def as_json(self) -> dict[str, object]:
         return {
             "mean": self.mean.as_dict(),
             "pairs": {k: m.as_dict() for k, m in self.pairs.items()},
             "outage": {
-                k: {"rmse": m.rmse, "vector_rmse": m.vector_rmse} for k, m in self.outage.items()
+                k: None if m is None else {"rmse": m.rmse, "vector_rmse": m.vector_rmse}
+                for k, m in self.outage.items()
             },
+            "calibration": {"paper": self.calibration, "outage": self.outage_calibration},
         }
+
+
+def stage_report(
+    paper: dict[tuple[int, int], Repairs], outage: dict[str, dict[tuple[int, int], Repairs]]
+) -> StageReport:
+    """The report of per-pair paper repairs and per-duration, per-pair outage repairs."""
+    pairs = {pair_label(p): r.metrics() for p, r in paper.items()}
+    errors = np.concatenate([r.beam_error.ravel() for r in paper.values()])
+    fitted = {
+        d: by_pair for d, by_pair in outage.items() if all(len(r.nees) for r in by_pair.values())
+    }
+    return StageReport(
+        mean=mean_metrics(pairs.values()),
+        pairs=pairs,
+        beam_rmse=float(np.sqrt(np.mean(np.square(errors)))),
+        outage={
+            d: mean_metrics(r.metrics() for r in by_pair.values()) if d in fitted else None
+            for d, by_pair in outage.items()
+        },
+        calibration=Repairs.concatenate(list(paper.values())).calibration(),
+        outage_calibration={
+            d: Repairs.concatenate(list(by_pair.values())).calibration() if d in fitted else None
+            for d, by_pair in outage.items()
+        },
+    )
 
 
 def evaluate_stage(
@@ -135,19 +203,22 @@ def evaluate_stage(
     recordings: Sequence[Recording],
     geometry: BeamGeometry,
     durations: Sequence[int] = OUTAGE_DURATIONS,
+    *,
+    intervals: Sequence[float] | None = None,
 ) -> StageReport:
+    """Both protocols; ``intervals`` are the recordings' sampling intervals (default 1 s)."""
+    steps = intervals or [1.0] * len(recordings)
     paper = {pair: paper_protocol(stage, recordings, geometry, pair) for pair in PAIRS}
-    pairs = {pair_label(p): r.metrics() for p, r in paper.items()}
-    errors = np.concatenate([r.beam_error.ravel() for r in paper.values()])
     outage = {
-        str(d): mean_metrics(
-            outage_protocol(stage, recordings, geometry, p, d).metrics() for p in PAIRS
-        )
+        str(d): {
+            p: Repairs.concatenate(
+                [
+                    outage_protocol(stage, [rec], geometry, p, outage_samples(d, dt))
+                    for rec, dt in zip(recordings, steps, strict=True)
+                ]
+            )
+            for p in PAIRS
+        }
         for d in durations
     }
-    return StageReport(
-        mean=mean_metrics(pairs.values()),
-        pairs=pairs,
-        beam_rmse=float(np.sqrt(np.mean(np.square(errors)))),
-        outage=outage,
-    )
+    return stage_report(paper, outage)

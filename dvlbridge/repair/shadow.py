@@ -1,0 +1,405 @@
+"""Shadow scoring: every stage's error measured on the vehicle's own data (pure, sans-IO).
+
+While all four beams are measured, the scorer asks each stage to repair a
+pair whose values are known, and keeps the error:
+
+* **one step**: round-robin over the six pairs, the pair is masked in the
+  current ensemble, the history being the measured one;
+* **shadow outages**: one pair at a time (rotating) stays masked for
+  :attr:`ShadowSettings.outage_s` seconds. Each stage keeps its own shadow
+  history, in which the masked pair holds that stage's own repairs, as the
+  real history does in a dropout.
+
+Errors are kept per (pair, outage age bucket, stage), the age being the time
+since the pair was last measured (:data:`BUCKET_LABELS`), as exponentially
+weighted moments with time constant :attr:`ShadowSettings.forget_s`, so the
+scores follow the vehicle, the bottom and the sea state. Until the
+evidence outweighs it, each stage's prior is its validation beam error
+(the manifest's ``beam_sigma``), counted as :attr:`ShadowSettings.prior_weight`
+samples.
+
+**The trust rule** (:meth:`ShadowScorer.untrusted`). Walking the chain
+backwards, each stage is compared with every later stage that is itself
+trusted (any of them would answer in its place). It is untrusted when,
+against one of them, on the samples both answered in this (pair, age) cell:
+
+* the weighted effective sample count is at least ``min_samples``;
+* the mean of the paired difference of squared errors ``d = e_i^2 - e_j^2``
+  is above ``z`` standard errors, the count being deflated for the lag-one
+  autocorrelation of ``d`` (``n (1 - rho) / (1 + rho)``: errors within a
+  shadow outage are strongly correlated);
+* and its RMSE exceeds the other's by the factor ``margin``.
+
+The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
+returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step`, which
+the caller runs when no real repair is waiting, and may abandon.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
+
+#: Outage-age buckets (seconds since the pair was last measured) and their upper edges;
+#: the last bucket also takes every longer outage.
+BUCKET_LABELS = ("1", "2-5", "6-10", "11-30")
+BUCKET_EDGES_S = (1.5, 5.5, 10.5)
+
+
+def age_bucket(age_s: float) -> int:
+    """Index into :data:`BUCKET_LABELS` of an outage age (s)."""
+    return bisect.bisect_left(BUCKET_EDGES_S, age_s)
+
+
+@dataclass(frozen=True)
+class ShadowSettings:
+    outage_s: float = 30.0  # length of one shadow outage
+    forget_s: float = 600.0  # time constant of the exponential forgetting
+    prior_samples: float = 5.0  # shadow samples before they replace the manifest's error
+    min_samples: float = 20.0  # effective samples before a stage can be untrusted
+    z: float = 3.0  # one-sided standard errors of the paired difference
+    margin: float = 1.1  # RMSE ratio a stage must exceed to be untrusted
+    max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
+
+
+@dataclass(eq=False)
+class _Moments:
+    """Exponentially weighted moments of one value per stage (or per stage pair)."""
+
+    shape: tuple[int, ...]
+    w: Array = field(init=False)  # sum of weights
+    w2: Array = field(init=False)  # sum of squared weights
+    s1: Array = field(init=False)  # weighted sum of x
+    s2: Array = field(init=False)  # weighted sum of x^2
+    lag_w: Array = field(init=False)  # weights of the lag-one products
+    lag: Array = field(init=False)  # weighted sum of x_k x_{k-1}
+    last: Array = field(init=False)  # the previous x (NaN: none)
+
+    def __post_init__(self) -> None:
+        for name in ("w", "w2", "s1", "s2", "lag_w", "lag"):
+            setattr(self, name, np.zeros(self.shape))
+        self.last = np.full(self.shape, np.nan)
+
+    def decay(self, f: float) -> None:
+        for name in ("w", "s1", "s2", "lag_w", "lag"):
+            getattr(self, name)[...] *= f
+        self.w2 *= f * f
+
+    def add(self, x: Array) -> None:
+        """Add one sample wherever ``x`` is finite."""
+        ok = np.isfinite(x)
+        v = np.where(ok, x, 0.0)
+        self.w += ok
+        self.w2 += ok
+        self.s1 += v
+        self.s2 += v * v
+        chained = ok & np.isfinite(self.last)
+        self.lag_w += chained
+        self.lag += np.where(chained, v * np.nan_to_num(self.last), 0.0)
+        self.last = np.where(ok, x, self.last)
+
+    def mean(self) -> Array:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out: Array = self.s1 / self.w
+        return out
+
+    def evidence(self) -> tuple[Array, Array, Array]:
+        """(mean, standard error, effective count) of each entry."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1 / self.w
+            var = np.maximum(self.s2 / self.w - mean * mean, 0.0)
+            n = self.w * self.w / self.w2
+            rho = (self.lag / self.lag_w - mean * mean) / var
+            rho = np.clip(np.nan_to_num(rho), 0.0, 0.99)
+            se = np.sqrt(var / (n * (1.0 - rho) / (1.0 + rho)))
+        return mean, se, np.nan_to_num(n)
+
+
+@dataclass(eq=False)
+class _Cell:
+    """The errors of every stage for one (pair, age bucket)."""
+
+    stages: int
+    time_s: float | None = None
+    squared: _Moments = field(init=False)  # mean squared error of the two estimated beams
+    paired: _Moments = field(init=False)  # d[i, j] = e_i^2 - e_j^2
+
+    def __post_init__(self) -> None:
+        self.squared = _Moments((self.stages,))
+        self.paired = _Moments((self.stages, self.stages))
+
+    def add(self, time_s: float, squared: Array, forget_s: float) -> None:
+        if self.time_s is not None:
+            f = math.exp(-max(0.0, time_s - self.time_s) / forget_s)
+            self.squared.decay(f)
+            self.paired.decay(f)
+        self.time_s = time_s
+        self.squared.add(squared)
+        self.paired.add(squared[:, None] - squared[None, :])
+
+
+#: Runs one stage on one request (the chain's runner with its timeout, or a direct call).
+StageCall = Callable[[Estimator, RepairRequest], Array]
+
+
+def direct_call(stage: Estimator, request: RepairRequest) -> Array:
+    return stage.estimate(request)
+
+
+@dataclass(frozen=True)
+class _Target:
+    """One masked request of a round, asked of every stage: where its errors go."""
+
+    pair: int  # index into PAIRS
+    age_s: float  # outage age of the request
+    outage: int | None  # the shadow outage it steps (its pair index), None for a one-step
+
+
+@dataclass(eq=False)
+class _ShadowOutage:
+    """One pair kept masked: since when, and each stage's history of its own repairs."""
+
+    start_s: float  # when the pair was last measured
+    histories: list[deque[Array]]
+
+
+class ShadowRound:
+    """The shadow work of one measured ensemble: one stage call per :meth:`step`."""
+
+    def __init__(
+        self,
+        scorer: ShadowScorer,
+        time_s: float,
+        beams: Array,
+        targets: Sequence[tuple[_Target, Sequence[RepairRequest]]],
+    ) -> None:
+        self._scorer = scorer
+        self.time_s = time_s
+        self.beams = beams
+        self.targets = tuple(t for t, _ in targets)
+        self._jobs = deque(
+            (t, stage, request)
+            for t, (_, requests) in enumerate(targets)
+            for stage, request in enumerate(requests)
+        )
+        #: Mean squared error of the two estimated beams, per target and stage (NaN: none).
+        self.errors = np.full((len(self.targets), len(scorer.names)), np.nan)
+        #: (target, stage) -> the stage's shadow-history row (its repair of the masked pair).
+        self.rows: dict[tuple[int, int], Array] = {}
+
+    @property
+    def pending(self) -> int:
+        return len(self._jobs)
+
+    def step(self) -> bool:
+        """Run the next stage call; ``False`` once the round is complete (and recorded)."""
+        if not self._jobs:
+            return False
+        target, stage, request = self._jobs.popleft()
+        out = self._scorer.call(stage, request)
+        if out is not None:
+            missing = list(request.missing)
+            self.errors[target, stage] = np.mean(np.square(out[missing] - self.beams[missing]))
+            row = self.beams.copy()
+            row[missing] = out[missing]
+            self.rows[(target, stage)] = row
+        if not self._jobs:
+            self._scorer.record(self)
+        return bool(self._jobs)
+
+    def run(self) -> None:
+        while self.step():
+            pass
+
+    def abandon(self) -> None:
+        """Drop the rest of the round (a real repair is waiting): the shadow outages restart."""
+        if self._jobs:
+            self._jobs.clear()
+            self._scorer.restart()
+
+
+class ShadowScorer:
+    """Per-stage shadow errors by (pair, outage age) on the measured ensembles; trust and sigma."""
+
+    def __init__(
+        self,
+        stages: Sequence[Estimator],
+        settings: ShadowSettings | None = None,
+        *,
+        priors: Mapping[str, float] | None = None,
+        call: StageCall = direct_call,
+    ) -> None:
+        self.settings = settings or ShadowSettings()
+        self._stages = tuple(stages)
+        self.names = tuple(s.name for s in self._stages)
+        given = priors or {}
+        self._prior = np.array([given.get(s.name, s.beam_sigma) ** 2 for s in self._stages])
+        self._call = call
+        # [pair][bucket]
+        self._cells = [[_Cell(len(self._stages)) for _ in BUCKET_LABELS] for _ in PAIRS]
+        self._measured: deque[Array] = deque(maxlen=HISTORY)
+        self._last_time: float | None = None
+        #: When the last measured ensemble came (kept across interruptions: outage ages).
+        self.last_measured_s: float | None = None
+        self._turn = 0  # round-robin position of the one-step pair
+        self._outages: list[_ShadowOutage | None] = [None] * len(PAIRS)
+        self._open: ShadowRound | None = None
+        #: Stage calls that raised or returned unusable values, per stage.
+        self.failures = dict.fromkeys(self.names, 0)
+        self.rounds = 0
+        self.abandoned = 0
+
+    # -- observing -------------------------------------------------------------------------
+
+    def observe(self, time_s: float, beams: Array) -> ShadowRound:
+        """A measured ensemble (four finite beams) at ``time_s``: the shadow work it brings.
+
+        An unfinished earlier round is abandoned first."""
+        if beams.shape != (4,) or not np.all(np.isfinite(beams)):
+            raise ValueError("observe takes the four measured beams")
+        if self._open is not None:
+            self._open.abandon()
+        previous = self._last_time
+        if previous is not None and not 0.0 < time_s - previous <= self.settings.max_gap_s:
+            self.interrupt()
+            previous = None
+        self._last_time = self.last_measured_s = time_s
+        targets: list[tuple[_Target, list[RepairRequest]]] = []
+        if len(self._measured) == HISTORY and previous is not None:
+            pair = self._turn % len(PAIRS)
+            self._turn += 1
+            request = _masked(np.array(self._measured), beams, PAIRS[pair])
+            targets.append((_Target(pair, time_s - previous, None), [request] * len(self._stages)))
+            targets += self._outage_targets(time_s, previous, beams)
+        self._measured.append(beams.copy())
+        self._open = ShadowRound(self, time_s, beams.copy(), targets)
+        return self._open
+
+    def _outage_targets(
+        self, time_s: float, previous: float, beams: Array
+    ) -> list[tuple[_Target, list[RepairRequest]]]:
+        """One step of each pair's shadow outage (restarting those that have run their length)."""
+        out = []
+        for p, running in enumerate(self._outages):
+            outage = running
+            if outage is None or time_s - outage.start_s > self.settings.outage_s:
+                outage = _ShadowOutage(
+                    previous, [deque(self._measured, maxlen=HISTORY) for _ in self._stages]
+                )
+                self._outages[p] = outage
+            requests = [_masked(np.array(h), beams, PAIRS[p]) for h in outage.histories]
+            out.append((_Target(p, time_s - outage.start_s, p), requests))
+        return out
+
+    def call(self, index: int, request: RepairRequest) -> Array | None:
+        """One stage's answer, or ``None`` (counted) when it fails."""
+        try:
+            out = np.asarray(self._call(self._stages[index], request), dtype=np.float64)
+        except Exception:  # a failing stage is scored as absent, never a crash
+            out = np.full(1, np.nan)
+        if out.shape != (4,) or not np.all(np.isfinite(out[list(request.missing)])):
+            self.failures[self.names[index]] += 1
+            return None
+        return out
+
+    def record(self, finished: ShadowRound) -> None:
+        """Keep a completed round's errors and advance the shadow histories."""
+        self._open = None
+        if not finished.targets:
+            return
+        self.rounds += 1
+        for t, target in enumerate(finished.targets):
+            cell = self._cells[target.pair][age_bucket(target.age_s)]
+            cell.add(finished.time_s, finished.errors[t], self.settings.forget_s)
+            outage = None if target.outage is None else self._outages[target.outage]
+            if outage is not None:
+                for i, history in enumerate(outage.histories):
+                    history.append(finished.rows.get((t, i), finished.beams))
+
+    def restart(self) -> None:
+        """Start new shadow outages at the next measured ensemble."""
+        self.abandoned += 1
+        self._open = None
+        self._outages = [None] * len(PAIRS)
+
+    def interrupt(self) -> None:
+        """The measured sequence broke (a real dropout, a gap, a reset): the shadows restart."""
+        self._measured.clear()
+        self._outages = [None] * len(PAIRS)
+        self._last_time = None
+
+    # -- using the scores ------------------------------------------------------------------
+
+    def age(self, time_s: float) -> float:
+        """Outage age at ``time_s``: the time since the last measured ensemble (infinite when
+        none was seen, which takes the longest-outage bucket)."""
+        if self.last_measured_s is None:
+            return math.inf
+        return max(0.0, time_s - self.last_measured_s)
+
+    def _mse(self, moments: _Moments) -> Array:
+        """Mean squared error per stage: the prior until ``prior_samples`` shadow samples."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            shadow = moments.s1 / moments.w
+        out: Array = np.where(moments.w >= self.settings.prior_samples, shadow, self._prior)
+        return out
+
+    def rmse(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
+        """The stage's estimated-beam RMSE for this pair and outage age (or its prior)."""
+        cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
+        return math.sqrt(float(self._mse(cell.squared)[self.names.index(stage)]))
+
+    def samples(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
+        """The (forgetting-weighted) shadow samples behind :meth:`rmse`."""
+        cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
+        return float(cell.squared.w[self.names.index(stage)])
+
+    def untrusted(self, pair: tuple[int, int], age_s: float) -> frozenset[str]:
+        """Stages demonstrably worse than a later stage that would answer in their place.
+
+        The evidence is this pair's; where it holds fewer than ``min_samples`` effective
+        samples, that of every pair at this outage age."""
+        bucket = age_bucket(age_s)
+        cell = self._cells[PAIRS.index(pair)][bucket]
+        pooled = _pooled([row[bucket] for row in self._cells])
+        own, every = cell.paired.evidence(), pooled.paired.evidence()
+        thin = own[2] < self.settings.min_samples
+        mean, se, n = (np.where(thin, b, a) for a, b in zip(own, every, strict=True))
+        mse = np.where(thin.diagonal(), self._mse(pooled.squared), self._mse(cell.squared))
+        s = self.settings
+        out: set[str] = set()
+        answering: list[int] = [len(self._stages) - 1]  # later stages that stay trusted
+        for i in range(len(self._stages) - 2, -1, -1):
+            if any(
+                n[i, j] >= s.min_samples
+                and mean[i, j] > s.z * se[i, j]
+                and mse[i] > s.margin**2 * mse[j]
+                for j in answering
+            ):
+                out.add(self.names[i])
+            else:
+                answering.append(i)
+        return frozenset(out)
+
+
+def _pooled(cells: Sequence[_Cell]) -> _Cell:
+    """The cells' moments summed (the evidence of several pairs together)."""
+    out = _Cell(cells[0].stages)
+    for moments in ("squared", "paired"):
+        target = getattr(out, moments)
+        for name in ("w", "w2", "s1", "s2", "lag_w", "lag"):
+            setattr(target, name, sum(getattr(getattr(c, moments), name) for c in cells))
+    return out
+
+
+def _masked(history: Array, beams: Array, pair: tuple[int, int]) -> RepairRequest:
+    partial = beams.copy()
+    partial[list(pair)] = np.nan
+    return RepairRequest(history=history, beams=partial, missing=pair)

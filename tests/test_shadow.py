@@ -1,0 +1,189 @@
+"""Shadow scoring: per-stage errors by pair and outage age, the trust rule, the sigma."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from dvlbridge.repair.base import PAIRS, Array, Estimator, RepairRequest
+from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
+from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowScorer, ShadowSettings, age_bucket
+
+
+@dataclass(frozen=True)
+class Offset:
+    """The last history value of each missing beam, plus a fixed error."""
+
+    name: str
+    offset: float
+    beam_sigma: float = 0.05
+
+    def estimate(self, request: RepairRequest) -> Array:
+        out = request.beams.copy()
+        missing = list(request.missing)
+        out[missing] = request.history[-1, missing] + self.offset
+        return out
+
+
+@dataclass(frozen=True)
+class Failing:
+    name: str = "failing"
+    beam_sigma: float = 0.05
+
+    def estimate(self, request: RepairRequest) -> Array:
+        raise RuntimeError("broken model")
+
+
+BEAMS = np.array([1.0, 0.5, -0.5, -1.0])
+
+
+def feed(scorer: ShadowScorer, n: int, start: float = 0.0) -> None:
+    for k in range(n):
+        scorer.observe(start + k, BEAMS.copy()).run()
+
+
+def test_age_buckets() -> None:
+    assert [age_bucket(a) for a in (0.5, 1.0, 1.5, 2.0, 5.0, 6.0, 10.0, 11.0, 30.0, 300.0)] == [
+        0,
+        0,
+        0,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+        3,
+    ]
+    assert len(BUCKET_LABELS) == 4
+
+
+def test_prior_until_enough_samples_then_the_measured_error() -> None:
+    scorer = ShadowScorer([Offset("a", 0.03, beam_sigma=0.2)])
+    assert scorer.rmse("a", PAIRS[0], 1.0) == pytest.approx(0.2)  # no sample yet: the prior
+    feed(scorer, 200)
+    for pair in PAIRS:
+        assert scorer.rmse("a", pair, 1.0) == pytest.approx(0.03)
+        for age in (1.0, 3.0, 8.0, 20.0):
+            assert scorer.samples("a", pair, age) >= ShadowSettings().prior_samples
+
+
+def test_a_worse_stage_is_untrusted_only_once_shown() -> None:
+    bad, good = Offset("bad", 0.05), Offset("good", 0.01)
+    scorer = ShadowScorer([bad, good])
+    feed(scorer, 4)
+    assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()  # start-up: no evidence yet
+    feed(scorer, 200, start=4.0)
+    assert all(scorer.untrusted(p, a) == {"bad"} for p in PAIRS for a in (1.0, 8.0, 20.0))
+    # the order decides who may be skipped: a better first stage never is, nor the last one
+    reverse = ShadowScorer([good, bad])
+    feed(reverse, 200)
+    assert reverse.untrusted(PAIRS[0], 1.0) == frozenset()
+
+
+def test_close_errors_stay_trusted() -> None:
+    scorer = ShadowScorer([Offset("a", 0.0102), Offset("b", 0.01)])
+    feed(scorer, 300)
+    assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()  # within the margin
+
+
+def test_compared_with_any_later_trusted_stage() -> None:
+    first, middle, last = Offset("first", 0.03), Offset("middle", 0.06), Offset("last", 0.01)
+    scorer = ShadowScorer([first, middle, last])
+    feed(scorer, 200)
+    assert scorer.untrusted(PAIRS[2], 1.0) == {"first", "middle"}
+
+
+@dataclass
+class Switching:
+    """An error of ``before`` until ``switch_s``, then ``after`` (a vehicle that changed)."""
+
+    name: str
+    before: float
+    after: float
+    switch_s: float
+    now: list[float]
+    beam_sigma: float = 0.05
+
+    def estimate(self, request: RepairRequest) -> Array:
+        offset = self.before if self.now[0] < self.switch_s else self.after
+        return Offset(self.name, offset).estimate(request)
+
+
+def test_forgetting_follows_a_change() -> None:
+    now = [0.0]
+    changing = Switching("changing", 0.05, 0.001, 300.0, now)
+    scorer = ShadowScorer([changing, Offset("steady", 0.01)], ShadowSettings(forget_s=60.0))
+    for k in range(900):
+        now[0] = float(k)
+        scorer.observe(float(k), BEAMS.copy()).run()
+        if k == 299:
+            assert scorer.untrusted(PAIRS[0], 1.0) == {"changing"}
+    assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()
+    assert scorer.rmse("changing", PAIRS[0], 1.0) == pytest.approx(0.001, rel=0.1)
+
+
+def test_shadow_outages_feed_the_stage_its_own_repairs() -> None:
+    # the offset accumulates in the shadow history: the error grows with the outage age
+    scorer = ShadowScorer([Offset("drift", 0.01)])
+    feed(scorer, 400)
+    by_age = [scorer.rmse("drift", PAIRS[0], a) for a in (1.0, 3.0, 8.0, 20.0)]
+    assert by_age == sorted(by_age)
+    assert by_age[0] == pytest.approx(0.01)
+    assert by_age[3] > 0.1  # 11-30 steps of 0.01
+
+
+def test_round_steps_one_call_each_and_can_be_abandoned() -> None:
+    calls: list[str] = []
+
+    def call(stage: Estimator, request: RepairRequest) -> Array:
+        calls.append(stage.name)
+        return Offset("x", 0.01).estimate(request)
+
+    scorer = ShadowScorer([Offset("a", 0.01), Offset("b", 0.02)], call=call)
+    for k in range(4):
+        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 14)
+    round_ = scorer.observe(4.0, BEAMS.copy())  # the unfinished round before it is abandoned
+    assert scorer.abandoned == 1 and calls == []
+    assert round_.step() and len(calls) == 1
+    round_.abandon()
+    assert scorer.abandoned == 2 and scorer.rounds == 0
+    scorer.observe(5.0, BEAMS.copy()).run()
+    assert scorer.rounds == 1
+
+
+def test_failing_stage_is_counted_not_fatal_and_gaps_restart() -> None:
+    scorer = ShadowScorer([Failing(), Offset("ok", 0.01)])
+    feed(scorer, 10)
+    assert scorer.failures["failing"] > 0
+    assert scorer.rmse("failing", PAIRS[0], 1.0) == pytest.approx(0.05)  # still its prior
+    assert scorer.observe(100.0, BEAMS.copy()).pending == 0  # a gap: the history restarts
+    assert scorer.age(103.5) == pytest.approx(3.5)
+    with pytest.raises(ValueError, match="four measured beams"):
+        scorer.observe(101.0, np.array([1.0, np.nan, 0.0, 0.0]))
+
+
+def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() -> None:
+    chain = RepairChain(
+        [Offset("bad", 0.05), Offset("good", 0.01)],
+        0.01,
+        InlineStageRunner(),
+        clock=lambda: 0.0,
+        shadow=ShadowSettings(),
+    )
+    assert chain.shadow is not None
+    request = RepairRequest(np.tile(BEAMS, (3, 1)), np.array([np.nan, np.nan, -0.5, -1.0]), (0, 1))
+    first = chain.repair(request, 1.0)
+    assert isinstance(first, RepairResult) and first.stage == "bad"
+    assert first.beam_sigma == pytest.approx(0.05)  # the prior
+    feed(chain.shadow, 200)
+    result = chain.repair(request, 200.0)
+    assert isinstance(result, RepairResult)
+    assert [(a.stage, a.outcome) for a in result.attempts] == [("bad", "untrusted"), ("good", "ok")]
+    assert result.beam_sigma == pytest.approx(0.01)
+    assert chain.counts[("bad", "untrusted")] == 1
+    # without a time the chain does not consult the shadow: every stage trusted
+    plain = chain.repair(request)
+    assert isinstance(plain, RepairResult) and plain.stage == "bad"
