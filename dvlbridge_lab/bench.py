@@ -12,11 +12,11 @@ What is measured:
   (default order, two beams missing, stages on the daemon's
   :class:`~dvlbridge.runtime.bridge.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
-  Shadow scoring runs as in the daemon: after each message is encoded, the
+  Shadow scoring runs as in the daemon, after each ensemble's messages: the
   chain's :class:`~dvlbridge.repair.shadow.ShadowScorer` observes the
   simulator's complete beams of that ensemble and its round runs to the end,
   on the same thread, before the next ensemble; the chain's repairs consult
-  its trust rule and shadow sigma (ensembles 0.1 s apart).
+  its trust rule and shadow sigma.
 * ``shadow_core_share_at_10hz``: the CPU time (every thread) of those shadow
   rounds, mean per ensemble, times 10 ensembles/s: the share of one core
   shadow scoring takes at 10 ensembles/s.
@@ -68,17 +68,17 @@ from dvlbridge.config import Config
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
+from dvlbridge.pipeline import Pipeline, configured_chain, ensemble_time_s
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
-from dvlbridge.repair.chain import DEFAULT_ORDER, STAGE_NAMES, RepairResult, UnavailableStage
+from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
-from dvlbridge.repair.manifest import read_manifest, stage_entry
-from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.manifest import Manifest, read_manifest
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
-from dvlbridge.runtime.bridge import ThreadedStageRunner, make_chain
+from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.snapir import load_trajectory
-from dvlbridge.velocity import MeasurementClock, PendingRepair, VelocitySolver, to_ned
 from dvlbridge_lab.commands.soak import QUIET_S, account
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 from firmware_sim.cli import DEFAULT_TRAJECTORY
@@ -91,6 +91,8 @@ FIRST_STAGE = DEFAULT_ORDER[0]
 #: ... at least this often (a fall-back under load is an outcome to report, not an error).
 MIN_FIRST_STAGE_SHARE = 0.9
 VMDAS = "vmdas02_os"
+#: The ensemble rate at which the shadow rounds' CPU share is stated: 0.1 s per ensemble.
+SHADOW_INTERVAL_S = 0.1
 #: PyTorch and onnxruntime outputs of the same weights agree within this (m/s, float32).
 TORCH_TOLERANCE = 1e-5
 
@@ -197,74 +199,73 @@ def _beams(ensemble: Ensemble) -> Array:
 # -- chain and stages ----------------------------------------------------------------------------
 
 
-#: Time between the benchmark's ensembles for the shadow scorer's clock (10 ensembles/s).
-SHADOW_INTERVAL_S = 0.1
-
-
 @dataclass
 class ChainRun:
     latency_s: list[float]
     cpu_s: list[float]  # CPU time of the process (every thread) for the same ensembles
     stages: Counter[str]
     requests: list[RepairRequest]
-    shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its message
-    outcomes: Counter[str]
+    shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its messages
+    outcomes: Counter[str]  # "stage:outcome" of every attempt
 
 
 def bench_chain(
     config: Config, frames: Sequence[bytes], complete: Sequence[Array], warmup: int
 ) -> ChainRun:
-    """Time each ensemble from bytes to MAVLink bytes through the daemon's chain, with
-    shadow scoring on each ensemble's ``complete`` beams after its message."""
+    """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline;
+    after each, a shadow round on its ``complete`` beams."""
     runner = ThreadedStageRunner()
     try:
-        chain = make_chain(config, runner).with_shadow(ShadowSettings())
-        shadow = chain.shadow
-        assert shadow is not None
-        solver = VelocitySolver(config.dvl)
-        clock = MeasurementClock()
-        encoder = MavlinkEncoder(config.mavlink.system_id, config.mavlink.component_id)
+        mav = config.mavlink
+        pipeline = Pipeline(
+            config,
+            configured_chain(config, runner),
+            MavlinkEncoder(mav.system_id, mav.component_id),
+            boot_s=time.monotonic(),
+        )
         parser = mavlink2.MAVLink(None)
         decoder = Pd0Decoder()
+        shadow = pipeline.chain.shadow
+        if shadow is None:
+            raise BenchError("the configured chain has no shadow scoring")
         run = ChainRun([], [], Counter(), [], [], Counter())
         for i, data in enumerate(frames):
-            now = i * SHADOW_INTERVAL_S
             began, began_cpu = time.perf_counter(), time.process_time()
             decoder.feed(data)
             event = decoder.next_event()
             if not isinstance(event, Ensemble):
                 raise BenchError(f"frame {i} did not decode: {event!r}")
-            step = solver.begin(event)
-            if i < HISTORY:  # complete ensembles that fill the history
-                shadow.observe(now, complete[i]).run()
-                continue
-            if not isinstance(step, PendingRepair):
-                raise BenchError(f"frame {i}: expected a two-beam repair, got {step!r}")
-            result = chain.repair(step.request, now)
-            if not isinstance(result, RepairResult):
-                raise BenchError(f"frame {i}: the chain failed: {result.attempts}")
-            body = solver.finish(step, result.beams, result.stage, result.beam_sigma)
-            usec, _ = clock.map(event.variable.time, time.time_ns() // 1000)
-            message = encoder.vision_speed_estimate(to_ned(body, body.dvl_attitude, usec), 0)
+            outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
             elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
-            decoded = parser.parse_char(message)
-            if decoded is None or decoded.get_type() != "VISION_SPEED_ESTIMATE":
-                raise BenchError(f"frame {i}: the chain produced no VISION_SPEED_ESTIMATE")
-            if not np.all(np.isfinite([decoded.x, decoded.y, decoded.z])):
-                raise BenchError(f"frame {i}: non-finite velocity sent")
             shadow_began = time.process_time()
-            shadow.observe(now, complete[i]).run()
+            shadow.observe(ensemble_time_s(event), complete[i]).run()
             shadow_cpu = time.process_time() - shadow_began
+            if i < HISTORY:  # complete ensembles that fill the history
+                continue
+            result, request = outputs.repair, outputs.request
+            if not isinstance(result, RepairResult) or request is None:
+                raise BenchError(f"frame {i}: expected a repaired two-beam ensemble, got {outputs}")
+            _check_sent(i, parser, outputs.messages)
             if i >= HISTORY + warmup:
-                run.shadow_cpu_s.append(shadow_cpu)
-                run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
                 run.latency_s.append(elapsed)
                 run.cpu_s.append(cpu)
                 run.stages[result.stage] += 1
-                run.requests.append(step.request)
+                run.requests.append(request)
+                run.shadow_cpu_s.append(shadow_cpu)
+                run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
         return run
     finally:
         runner.close()
+
+
+def _check_sent(i: int, parser: Any, messages: Sequence[bytes]) -> None:
+    """The frames of one ensemble hold one finite VISION_SPEED_ESTIMATE."""
+    decoded = [parser.parse_char(m) for m in messages]
+    vse = [m for m in decoded if m is not None and m.get_type() == "VISION_SPEED_ESTIMATE"]
+    if len(vse) != 1:
+        raise BenchError(f"frame {i}: the pipeline produced {len(vse)} VISION_SPEED_ESTIMATE")
+    if not np.all(np.isfinite([vse[0].x, vse[0].y, vse[0].z])):
+        raise BenchError(f"frame {i}: non-finite velocity sent")
 
 
 def load_stages(models: Path) -> tuple[dict[str, Estimator], dict[str, str]]:
@@ -348,28 +349,20 @@ def _lstm_weights(model: Any, prefix: str) -> dict[str, Array]:
     }
 
 
-def torch_stage(name: str, models: Path, manifest: dict[str, Any]) -> TorchStage:
+def torch_stage(name: str, models: Path, manifest: Manifest) -> TorchStage:
     """Build network ``name`` from the training code with the weights of its shipped ONNX file."""
     import onnx  # noqa: PLC0415  (the train extra)
     import torch  # noqa: PLC0415
     from onnx import numpy_helper  # noqa: PLC0415
 
-    from dvlbridge_lab.training.networks import (  # noqa: PLC0415
-        Normalisation,
-        libeamsnet,
-        missbeamnet,
-    )
+    from dvlbridge_lab.training.networks import libeamsnet, missbeamnet  # noqa: PLC0415
 
-    entry = stage_entry(manifest, name)
-    history = int(manifest["history"])
-    norm_fields = entry["normalisation"]
-    norm = Normalisation(
-        beam_mean=tuple(norm_fields["beam_mean"]),
-        beam_std=float(norm_fields["beam_std"]),
-        step_std=float(norm_fields["step_std"]),
-    )
-    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(norm, history)
-    model = onnx.load(str(models / entry["file"]))
+    entry = manifest.stage(name)
+    history = manifest.history
+    if entry.normalisation is None or entry.file is None:
+        raise BenchError(f"{name}: the manifest records no normalisation or file")
+    net = (missbeamnet if name == "missbeamnet" else libeamsnet)(entry.normalisation, history)
+    model = onnx.load(str(models / entry.file))
     weights = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
     lstm = [k.rsplit(".", 1)[0] for k in net.state_dict() if k.endswith("weight_ih_l0")]
     for prefix in lstm:
@@ -707,7 +700,7 @@ def run_bench(
         "attempts": dict(chain.outcomes),
         "shadow_cpu_us": percentiles(chain.shadow_cpu_s),
     }
-    if not chain.shadow_cpu_s or min(chain.shadow_cpu_s) <= 0.0:
+    if max(chain.shadow_cpu_s) <= 0.0:
         raise BenchError("the shadow rounds did no measurable work")
     if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
         raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from dvlbridge.repair.base import PAIRS, Array, Estimator, RepairRequest
+from dvlbridge.repair.base import PAIRS, Array, Estimator, Outcome, RepairRequest
 from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
 from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowScorer, ShadowSettings, age_bucket
 
@@ -19,6 +19,7 @@ class Offset:
     name: str
     offset: float
     beam_sigma: float = 0.05
+    inline: bool = True
 
     def estimate(self, request: RepairRequest) -> Array:
         out = request.beams.copy()
@@ -31,6 +32,7 @@ class Offset:
 class Failing:
     name: str = "failing"
     beam_sigma: float = 0.05
+    inline: bool = True
 
     def estimate(self, request: RepairRequest) -> Array:
         raise RuntimeError("broken model")
@@ -106,6 +108,7 @@ class Switching:
     switch_s: float
     now: list[float]
     beam_sigma: float = 0.05
+    inline: bool = True
 
     def estimate(self, request: RepairRequest) -> Array:
         offset = self.before if self.now[0] < self.switch_s else self.after
@@ -181,9 +184,12 @@ def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() ->
     feed(chain.shadow, 200)
     result = chain.repair(request, 200.0)
     assert isinstance(result, RepairResult)
-    assert [(a.stage, a.outcome) for a in result.attempts] == [("bad", "untrusted"), ("good", "ok")]
+    assert [(a.stage, a.outcome) for a in result.attempts] == [
+        ("bad", Outcome.UNTRUSTED),
+        ("good", Outcome.OK),
+    ]
     assert result.beam_sigma == pytest.approx(0.01)
-    assert chain.counts[("bad", "untrusted")] == 1
+    assert chain.counts[("bad", Outcome.UNTRUSTED)] == 1
     # without a time the chain does not consult the shadow: every stage trusted
     plain = chain.repair(request)
     assert isinstance(plain, RepairResult) and plain.stage == "bad"

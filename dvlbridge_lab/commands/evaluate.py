@@ -27,12 +27,12 @@ from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator, pair_label
 from dvlbridge.repair.chain import (
     DEFAULT_BUDGET_S,
-    STAGE_NAMES,
     InlineStageRunner,
     RepairChain,
     UnavailableStage,
     load_stages,
 )
+from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
@@ -41,13 +41,7 @@ from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, pape
 from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
 
 #: The paper's three first, then every other stage.
-DEFAULT_ESTIMATORS = (
-    "missbeamnet",
-    "libeamsnet",
-    "average",
-    *(n for n in STAGE_NAMES if n not in ("missbeamnet", "libeamsnet", "average")),
-    CHAIN,
-)
+DEFAULT_ESTIMATORS = (*DEFAULT_ORDER, *(n for n in STAGE_NAMES if n not in DEFAULT_ORDER), CHAIN)
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
 
