@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
 
-from dvlbridge.repair.base import PAIRS, Array, Estimator, Outcome, RepairRequest
+from dvlbridge import config as config_module
+from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.pipeline import Pipeline
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, Outcome, RepairRequest
 from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
 from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowScorer, ShadowSettings, age_bucket
 
@@ -39,6 +45,7 @@ class Failing:
 
 
 BEAMS = np.array([1.0, 0.5, -0.5, -1.0])
+T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 
 
 def feed(scorer: ShadowScorer, n: int, start: float = 0.0) -> None:
@@ -193,3 +200,38 @@ def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() ->
     # without a time the chain does not consult the shadow: every stage trusted
     plain = chain.repair(request)
     assert isinstance(plain, RepairResult) and plain.stage == "bad"
+
+
+def _ensemble(n: int, drop: tuple[int, ...] = ()) -> Ensemble:
+    beams = BeamGeometry.create("paper", 20.0).beams(np.array([1.5, 0.2, 0.05]))
+    beams[list(drop)] = np.nan
+    return Ensemble(
+        FixedLeader(beam_angle_byte=20),
+        VariableLeader(ensemble_number=n, time=T0 + timedelta(seconds=n)),
+        BottomTrack.from_si(beams, (10.0,) * 4),
+    )
+
+
+def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None:
+    config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
+    chain = RepairChain(
+        [Offset("bad", 0.05), Offset("good", 0.01)],
+        0.01,
+        InlineStageRunner(),
+        clock=lambda: 0.0,
+        shadow=ShadowSettings(),
+    )
+    pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
+    for n in range(1, 201):
+        outputs = pipeline.handle(_ensemble(n), n * 1_000_000, float(n))
+        assert outputs.shadow is not None and outputs.estimate is not None
+        outputs.shadow.run()
+    assert chain.shadow is not None and chain.shadow.rounds == 200 - HISTORY
+    repaired = pipeline.handle(_ensemble(201, drop=(0, 3)), 201_000_000, 201.0)
+    assert repaired.shadow is None and isinstance(repaired.repair, RepairResult)
+    assert [a.outcome for a in repaired.repair.attempts] == [Outcome.UNTRUSTED, Outcome.OK]
+    assert repaired.estimate is not None
+    assert repaired.estimate.body.beam_sigma == pytest.approx(0.01)  # good's shadow RMSE
+    pipeline.mark_discontinuity()  # the shadows restart with the history
+    after = pipeline.handle(_ensemble(202), 202_000_000, 202.0)
+    assert after.shadow is not None and after.shadow.pending == 0
