@@ -175,14 +175,19 @@ def test_failing_stage_is_counted_not_fatal_and_gaps_restart() -> None:
         scorer.observe(101.0, np.array([1.0, np.nan, 0.0, 0.0]))
 
 
-def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() -> None:
-    chain = RepairChain(
+def bad_then_good() -> RepairChain:
+    """A chain with shadow scoring whose first stage is five times worse than its second."""
+    return RepairChain(
         [Offset("bad", 0.05), Offset("good", 0.01)],
         0.01,
         InlineStageRunner(),
         clock=lambda: 0.0,
         shadow=ShadowSettings(),
     )
+
+
+def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() -> None:
+    chain = bad_then_good()
     assert chain.shadow is not None
     request = RepairRequest(np.tile(BEAMS, (3, 1)), np.array([np.nan, np.nan, -0.5, -1.0]), (0, 1))
     first = chain.repair(request, 1.0)
@@ -214,13 +219,7 @@ def _ensemble(n: int, drop: tuple[int, ...] = ()) -> Ensemble:
 
 def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None:
     config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
-    chain = RepairChain(
-        [Offset("bad", 0.05), Offset("good", 0.01)],
-        0.01,
-        InlineStageRunner(),
-        clock=lambda: 0.0,
-        shadow=ShadowSettings(),
-    )
+    chain = bad_then_good()
     pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
     for n in range(1, 201):
         outputs = pipeline.handle(_ensemble(n), n * 1_000_000, float(n))
