@@ -77,6 +77,10 @@ class Sources:
     endpoint: Callable[[Config], Endpoint] = lambda c: open_endpoint(c.mavlink.url)
 
 
+#: How long a stopping bridge waits for the stage call in progress on its inference thread.
+INFERENCE_DRAIN_S = 0.5
+
+
 class Bridge:
     """Tasks, queues, threads and signals around one :class:`Pipeline`."""
 
@@ -157,6 +161,9 @@ class Bridge:
                 loop.remove_signal_handler(sig)
             self._io.shutdown(wait=False)
             self._inference.shutdown(wait=False)
+            # a shadow stage call may be in progress: a process exiting under a running
+            # onnxruntime session aborts
+            self._inference.join(INFERENCE_DRAIN_S)
             self._runner.close()
             self.source.close()
             self.link.close()

@@ -122,3 +122,7 @@ class DaemonExecutor(Executor):
         self._jobs.put(None)
         if wait:
             self._thread.join()
+
+    def join(self, timeout_s: float) -> None:
+        """Wait at most ``timeout_s`` for the job in progress (after :meth:`shutdown`)."""
+        self._thread.join(timeout_s)
