@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from dvlbridge import logs
 from dvlbridge.config import RepairConfig
 from dvlbridge.errors import ConfigError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
@@ -214,6 +215,7 @@ def _plot(
 
 
 def run(args: argparse.Namespace) -> int:
+    logs.configure("auto", "warning")  # stderr: stdout carries the result
     names = [n for n in args.estimators.split(",") if n]
     try:
         loaded = (
