@@ -23,6 +23,7 @@ from typing import Any, Literal, get_type_hints
 
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.signing import key_file_problem
 from dvlbridge.transport.mavlink_endpoints import parse_url
 
 ENV_PREFIX = "DVLBRIDGE_"
@@ -71,6 +72,9 @@ class MavlinkConfig:
     heartbeat_hz: float = _opt(1.0, _between(0.1, 10.0))
     target_system: int = _opt(1, _between(1, 255), "the autopilot (ATTITUDE requests)")
     target_component: int = _opt(1, _between(0, 255))
+    autopilot_sysid: int = _opt(0, _between(0, 255), "0: the target_system's HEARTBEAT")
+    autopilot_compid: int = _opt(0, _between(0, 255), "0: learned from its HEARTBEAT")
+    signing_key_file: str = _opt("", doc="empty: no MAVLink 2 signing")
     vision_position_delta: bool = _opt(False)
     odometry: bool = _opt(False)
     distance_sensor: bool = _opt(False)
@@ -301,4 +305,8 @@ def _cross_checks(config: Config) -> list[str]:
         parse_url(config.mavlink.url)
     except ValueError as err:
         problems.append(f"mavlink.url {err}")
+    if config.mavlink.signing_key_file:
+        problem = key_file_problem(Path(config.mavlink.signing_key_file))
+        if problem is not None:
+            problems.append(problem)
     return problems

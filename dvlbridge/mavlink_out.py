@@ -1,23 +1,32 @@
-"""Velocity estimates -> MAVLink 2 bytes, and autopilot bytes -> attitude (pure).
+"""Velocity estimates -> MAVLink 2 bytes, and autopilot bytes -> trusted messages (pure).
 
 pymavlink is used sans-IO: a ``MAVLink(None, ...)`` object from the
 explicitly chosen v2.0 dialect packs messages into bytes (so the
 VISION_SPEED_ESTIMATE extensions, covariance and reset_counter, are always
-on the wire) and parses what the autopilot sends. Nothing here opens a
-socket or reads a clock: times are arguments.
+on the wire) and parses what the autopilot sends. With a
+:class:`~dvlbridge.signing.Signing` every outgoing message is signed and
+every incoming one must be. Nothing here opens a socket or reads a clock:
+times are arguments, and the signing clock is injected.
 """
 
 from __future__ import annotations
 
+import enum
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from dvlbridge.signing import Signing, Verdict, load_key
 from dvlbridge.velocity import Attitude, VelocityEstimate
+
+if TYPE_CHECKING:
+    from dvlbridge.config import MavlinkConfig
 
 #: A velocity sigma (m/s, RMS per axis) at which VISION_POSITION_DELTA confidence reaches 0 %.
 CONFIDENCE_ZERO_SIGMA = 0.1
@@ -55,15 +64,22 @@ def odometry_velocity_covariance(covariance: np.ndarray) -> list[float]:
 
 
 class MavlinkEncoder:
-    """Packs the bridge's messages as one MAVLink 2 system/component."""
+    """Packs the bridge's messages as one MAVLink 2 system/component, signed with ``signing``."""
 
-    def __init__(self, system_id: int, component_id: int) -> None:
+    def __init__(self, system_id: int, component_id: int, signing: Signing | None = None) -> None:
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.system_id = system_id
         self.component_id = component_id
+        self._signing = signing
+        if signing is not None:
+            self._mav.signing.secret_key = signing.key
+            self._mav.signing.link_id = signing.link_id
+            self._mav.signing.sign_outgoing = True
         self._previous: VelocityEstimate | None = None
 
     def _pack(self, msg: Any) -> bytes:
+        if self._signing is not None:
+            self._mav.signing.timestamp = self._signing.next_timestamp()
         data: bytes = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         return data
@@ -208,26 +224,157 @@ class AutopilotAttitude:
     attitude: Attitude
 
 
-class MavlinkParser:
-    """Bytes from the MAVLink peer -> the messages the bridge uses; bad bytes are counted."""
+#: The messages the bridge acts on: accepted from the identified autopilot only.
+ACTED_ON = frozenset({"ATTITUDE", "PARAM_VALUE", "GPS_GLOBAL_ORIGIN", "TIMESYNC", "COMMAND_ACK"})
 
-    def __init__(self, target_system: int) -> None:
+
+class Rejection(enum.Enum):
+    """Why an incoming message was not accepted (the ``mavlink_rejected`` counters)."""
+
+    BAD_FRAME = "bad_frame"
+    UNKNOWN_MESSAGE = "unknown_message"
+    UNSIGNED = "unsigned"
+    BAD_SIGNATURE = "bad_signature"
+    REPLAYED = "replayed"
+    STALE_STREAM = "stale_stream"
+    NO_AUTOPILOT = "no_autopilot"
+    OTHER_SYSTEM = "other_system"
+    OTHER_COMPONENT = "other_component"
+    NOT_FINITE = "not_finite"
+
+
+_SIGNING_REJECTIONS = {
+    Verdict.UNSIGNED: Rejection.UNSIGNED,
+    Verdict.BAD_SIGNATURE: Rejection.BAD_SIGNATURE,
+    Verdict.REPLAYED: Rejection.REPLAYED,
+    Verdict.STALE_STREAM: Rejection.STALE_STREAM,
+}
+
+
+@dataclass
+class InputStats:
+    """Counts of what the parser made of the autopilot's bytes."""
+
+    accepted: int = 0
+    ignored: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+
+
+def autopilot_attitude(msg: Any) -> AutopilotAttitude | None:
+    """The attitude an accepted ATTITUDE message carries; None for any other message."""
+    if msg.get_type() != "ATTITUDE":
+        return None
+    return AutopilotAttitude(
+        msg.get_srcSystem(), Attitude(msg.roll, msg.pitch, msg.yaw, "autopilot")
+    )
+
+
+class MavlinkParser:
+    """Bytes from the MAVLink peer -> the messages of the autopilot the bridge acts on.
+
+    The autopilot is one (system, component). With ``autopilot_system`` and
+    ``autopilot_component`` both given it is that pair; otherwise it is the
+    sender of the first HEARTBEAT from ``autopilot_system`` (or, when that is 0,
+    from ``target_system``) whose autopilot type is not MAV_AUTOPILOT_INVALID,
+    and it stays that sender. Messages of the :data:`ACTED_ON` types are
+    accepted from it alone; with ``signing``, only when correctly signed and
+    not replayed. Everything rejected is counted by :class:`Rejection`; valid
+    messages the bridge has no use for are counted as ignored.
+    """
+
+    def __init__(
+        self,
+        target_system: int,
+        *,
+        autopilot_system: int = 0,
+        autopilot_component: int = 0,
+        signing: Signing | None = None,
+    ) -> None:
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
         self.target_system = target_system
+        self.autopilot_system = autopilot_system or target_system
+        self.autopilot_component = autopilot_component
+        self.signing = signing
+        self.autopilot: tuple[int, int] | None = None
+        if autopilot_system and autopilot_component:
+            self.autopilot = (autopilot_system, autopilot_component)
+        self.stats = InputStats()
 
     @property
     def bad_frames(self) -> int:
-        return int(self._mav.total_receive_errors)
+        return self.stats.rejected[Rejection.BAD_FRAME.value]
+
+    def receive(self, data: bytes) -> list[Any]:
+        """The messages in ``data`` the bridge may act on, in order (pymavlink messages)."""
+        messages: Sequence[Any] = self._mav.parse_buffer(data) or ()
+        accepted = []
+        for msg in messages:
+            reason = self._check(msg)
+            if reason is None:
+                if msg.get_type() in ACTED_ON:
+                    self.stats.accepted += 1
+                    accepted.append(msg)
+                else:
+                    self.stats.ignored += 1
+            else:
+                self.stats.rejected[reason.value] += 1
+        return accepted
 
     def feed(self, data: bytes) -> list[AutopilotAttitude]:
-        """Attitudes from the target system found in ``data``; everything else is ignored."""
-        messages: Sequence[Any] = self._mav.parse_buffer(data) or ()
-        out = []
-        for msg in messages:
-            if msg.get_type() != "ATTITUDE" or msg.get_srcSystem() != self.target_system:
-                continue
-            values = (msg.roll, msg.pitch, msg.yaw)
-            if all(math.isfinite(x) for x in values):
-                out.append(AutopilotAttitude(msg.get_srcSystem(), Attitude(*values, "autopilot")))
-        return out
+        """The autopilot's attitudes in ``data``; everything else is counted and dropped."""
+        return [a for msg in self.receive(data) if (a := autopilot_attitude(msg)) is not None]
+
+    def _check(self, msg: Any) -> Rejection | None:
+        """Why ``msg`` is rejected, or None when it is trusted (or harmlessly ignored)."""
+        if isinstance(msg, mavlink2.MAVLink_bad_data):
+            return Rejection.BAD_FRAME
+        if isinstance(msg, mavlink2.MAVLink_unknown):
+            return Rejection.UNKNOWN_MESSAGE
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self.signing is not None:
+            verdict = self.signing.verify(bytes(msg.get_msgbuf()), *source)
+            if verdict is not Verdict.ACCEPTED:
+                return _SIGNING_REJECTIONS[verdict]
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+            self._identify(source)
+        elif kind not in ACTED_ON:
+            return None
+        if self.autopilot is None:
+            return Rejection.NO_AUTOPILOT
+        if source[0] != self.autopilot[0]:
+            return Rejection.OTHER_SYSTEM
+        if source[1] != self.autopilot[1]:
+            return Rejection.OTHER_COMPONENT
+        if kind == "ATTITUDE" and not all(math.isfinite(x) for x in (msg.roll, msg.pitch, msg.yaw)):
+            return Rejection.NOT_FINITE
+        return None
+
+    def _identify(self, source: tuple[int, int]) -> None:
+        """Take the first autopilot HEARTBEAT from the expected system as the autopilot."""
+        if self.autopilot is not None or source[0] != self.autopilot_system:
+            return
+        if self.autopilot_component in (0, source[1]):
+            self.autopilot = source
+
+
+def build_link(
+    config: MavlinkConfig, clock: Callable[[], float]
+) -> tuple[MavlinkEncoder, MavlinkParser]:
+    """The encoder and parser of one configured link, sharing its signing state.
+
+    ``clock`` gives Unix time in seconds (the signing timestamps start from it).
+    Raises :class:`~dvlbridge.errors.ConfigError` for an unfit key file.
+    """
+    signing = None
+    if config.signing_key_file:
+        signing = Signing(load_key(Path(config.signing_key_file)), clock)
+    encoder = MavlinkEncoder(config.system_id, config.component_id, signing)
+    parser = MavlinkParser(
+        config.target_system,
+        autopilot_system=config.autopilot_sysid,
+        autopilot_component=config.autopilot_compid,
+        signing=signing,
+    )
+    return encoder, parser

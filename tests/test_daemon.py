@@ -95,9 +95,16 @@ class Harness:
     def of_type(self, name: str) -> list[Any]:
         return [m for m in self.collect() if m.get_type() == name]
 
-    def send_attitude(self, roll: float, pitch: float, yaw: float) -> None:
+    def send_heartbeat(self, sender: Any = None) -> None:
+        """An ArduSub HEARTBEAT, from the autopilot unless another ``sender`` is given."""
+        msg = mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+        )
+        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
+
+    def send_attitude(self, roll: float, pitch: float, yaw: float, sender: Any = None) -> None:
         msg = mavlink2.MAVLink_attitude_message(0, roll, pitch, yaw, 0, 0, 0)
-        self.endpoint.peer.send(msg.pack(self.autopilot))
+        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
 
     async def feed(self, *chunks: bytes, gap: float = 0.03) -> None:
         for chunk in chunks:
@@ -261,6 +268,7 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
 
     async def script(h: Harness) -> None:
         await h.feed(pd0(1))  # no ATTITUDE yet: the DVL's heading (45)
+        h.send_heartbeat()
         h.send_attitude(0.0, 0.0, yaw)
         await asyncio.sleep(0.05)
         await h.feed(pd0(2))  # fresh autopilot attitude (120)
@@ -277,6 +285,35 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
     requests = h.of_type("COMMAND_LONG")
     assert requests and requests[0].command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
     assert requests[0].param1 == mavlink2.MAVLINK_MSG_ID_ATTITUDE
+
+
+def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Path) -> None:
+    config = config_module.load({"port": "loop", "attitude": "autopilot"}, env=_env(tmp_path))
+    h = Harness(config)
+    stranger = mavlink2.MAVLink(None, srcSystem=1, srcComponent=50)  # the vehicle's id, spoofed
+    other_system = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    spoofed = np.radians(-60.0)
+
+    async def script(h: Harness) -> None:
+        h.send_heartbeat()
+        h.send_heartbeat(stranger)
+        h.send_attitude(0.0, 0.0, spoofed, stranger)
+        h.send_attitude(0.0, 0.0, spoofed, other_system)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(1))  # only strangers' attitudes: the DVL's heading (45)
+        h.send_attitude(0.0, 0.0, np.radians(120.0))
+        h.send_attitude(0.0, 0.0, spoofed, stranger)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(2))  # the autopilot's (120), not the later spoofed one
+
+    run_with(h, script)
+    got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
+    np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
+    np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, np.radians(120.0)), atol=0.01)
+    stats = h.bridge.parser.stats
+    assert h.bridge.parser.autopilot == (1, 1)
+    assert stats.rejected == {"other_component": 3, "other_system": 1}
+    assert stats.accepted == 1
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
