@@ -1,4 +1,5 @@
-"""Property-based fuzzing of the PD0 decoder, with modest examples (`dvlbridge fuzz` runs more)."""
+"""Property-based fuzzing of the PD0 decoder and the MAVLink input, with modest examples
+(`dvlbridge fuzz [--target mavlink]` runs more)."""
 
 from __future__ import annotations
 
@@ -10,21 +11,33 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from dvlbridge import pd0
+from dvlbridge.mavlink_out import MavlinkParser
 from dvlbridge.pd0 import ErrorKind, Pd0Decoder, checksum
+from dvlbridge.signing import Signing, Verdict
+from dvlbridge_lab import mavlink_fuzz
 from dvlbridge_lab.commands import fuzz
 from dvlbridge_lab.commands.fuzz import FuzzCase, check_case, mutate, repair
+from dvlbridge_lab.mavlink_fuzz import LinkCase, check_link_case
 
 CI_EXAMPLES = 300
-
-
-@settings(
+ci = settings(
     max_examples=CI_EXAMPLES,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
+
+
+@ci
 @given(fuzz.cases())
 def test_decoder_invariants(case: FuzzCase) -> None:
     _, problems = check_case(case)
+    assert problems == []
+
+
+@ci
+@given(mavlink_fuzz.link_cases())
+def test_no_stranger_changes_what_the_bridge_accepts(case: LinkCase) -> None:
+    _, problems = check_link_case(case)
     assert problems == []
 
 
@@ -81,7 +94,7 @@ def test_round_trip_failure_is_reported(monkeypatch: pytest.MonkeyPatch) -> None
 
 
 def test_command_reports_counts(capsys: pytest.CaptureFixture[str]) -> None:
-    args = argparse.Namespace(examples=60, seconds=None, seed=3, save=None)
+    args = argparse.Namespace(examples=60, seconds=None, seed=3, save=None, target="pd0")
     assert fuzz.run(args) == 0
     out = capsys.readouterr().out
     assert "inputs=60 " in out
@@ -100,9 +113,52 @@ def test_command_finds_an_injected_crash(
         return real_parse(data)
 
     monkeypatch.setattr(pd0, "_parse", fragile)
-    args = argparse.Namespace(examples=80, seconds=None, seed=3, save=tmp_path)
+    args = argparse.Namespace(examples=80, seconds=None, seed=3, save=tmp_path, target="pd0")
     assert fuzz.run(args) == 1
     out = capsys.readouterr().out
     assert "unexpected_exceptions=1" in out
     assert "IndexError: injected" in out
     assert [p.name for p in tmp_path.iterdir()] == ["exception-0.pd0"]
+
+
+# -- the MAVLink input ---------------------------------------------------------------
+
+
+def test_command_fuzzes_the_mavlink_target(capsys: pytest.CaptureFixture[str]) -> None:
+    args = argparse.Namespace(examples=60, seconds=None, seed=3, save=None, target="mavlink")
+    assert fuzz.run(args) == 0
+    out = capsys.readouterr().out
+    assert "inputs=60 (" in out and " accepted=" in out and " bad_signature=" in out
+    assert "unexpected_exceptions=0" in out and "invariant_violations=0" in out
+
+
+def test_a_parser_that_trusts_any_signature_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = Signing.verify
+
+    def gullible(self: Signing, frame: bytes, system: int, component: int) -> Verdict:
+        verdict = real(self, frame, system, component)
+        return Verdict.ACCEPTED if verdict is Verdict.BAD_SIGNATURE else verdict
+
+    monkeypatch.setattr(Signing, "verify", gullible)
+    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    assert "strangers changed the output" in findings.violations
+    assert findings.violations["strangers changed the output"].mode == "signed"
+
+
+def test_a_parser_that_follows_every_heartbeat_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
+    def fickle(self: MavlinkParser, source: tuple[int, int]) -> None:
+        if source[0] == self.autopilot_system:
+            self.autopilot = source
+
+    monkeypatch.setattr(MavlinkParser, "_identify", fickle)
+    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    assert findings.violations and not findings.exceptions
+
+
+def test_a_crash_in_the_parser_is_an_exception(monkeypatch: pytest.MonkeyPatch) -> None:
+    def fragile(self: MavlinkParser, data: bytes) -> list[object]:
+        raise IndexError("injected")
+
+    monkeypatch.setattr(MavlinkParser, "receive", fragile)
+    findings = fuzz.fuzz(20, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    assert [key.split(" at ")[0] for key in findings.exceptions] == ["IndexError: injected"]

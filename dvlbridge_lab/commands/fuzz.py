@@ -1,4 +1,5 @@
-"""``dvlbridge fuzz``: property-based fuzzing of the PD0 decoder.
+"""``dvlbridge fuzz``: property-based fuzzing of the PD0 decoder (``--target mavlink``: of
+the MAVLink input, see :mod:`dvlbridge_lab.mavlink_fuzz`).
 
 The decoder's contract: any bytes, cut into chunks anywhere, yield
 :class:`~dvlbridge.frames.Ensemble` and :class:`~dvlbridge.pd0.DecodeError`
@@ -34,11 +35,12 @@ import struct
 import sys
 import time
 import traceback
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -56,6 +58,8 @@ from dvlbridge.pd0 import (
 )
 from dvlbridge.resources import data_dir
 from dvlbridge.snapir import load_trajectory
+from dvlbridge_lab import mavlink_fuzz
+from dvlbridge_lab.mavlink_fuzz import LinkCase
 from firmware_sim.faults import Dropouts
 from firmware_sim.synth import stream
 
@@ -309,45 +313,74 @@ def cases() -> SearchStrategy[FuzzCase]:
 # -- the command ----------------------------------------------------------------
 
 
+CaseCheck = Callable[[Any], tuple[dict[str, int], list[str]]]
+
+
+def check_pd0(case: FuzzCase) -> tuple[dict[str, int], list[str]]:
+    """:func:`check_case` as counts (ensembles, decode errors) and problems."""
+    outcome, problems = check_case(case)
+    return {"ensembles": len(outcome.ensembles), "decode_errors": len(outcome.errors)}, problems
+
+
+@dataclass(frozen=True)
+class Target:
+    """What ``--target`` fuzzes: its cases, the check of one, and the saved inputs' suffix."""
+
+    cases: Callable[[], SearchStrategy[Any]]
+    check: CaseCheck
+    suffix: str
+
+
+TARGETS = {
+    "pd0": Target(cases, check_pd0, ".pd0"),
+    "mavlink": Target(mavlink_fuzz.link_cases, mavlink_fuzz.check_link_case, ".mavlink"),
+}
+
+
 @dataclass
 class Findings:
     """Counts over a fuzz run, and the shortest input per distinct failure."""
 
+    check: CaseCheck = check_pd0
     tried: int = 0
     by_source: dict[str, int] = field(default_factory=dict)
-    ensembles: int = 0
-    errors: int = 0
-    exceptions: dict[str, FuzzCase] = field(default_factory=dict)
-    violations: dict[str, FuzzCase] = field(default_factory=dict)
+    counts: Counter[str] = field(default_factory=Counter)
+    exceptions: dict[str, Any] = field(default_factory=dict)
+    violations: dict[str, Any] = field(default_factory=dict)
 
-    def record(self, case: FuzzCase) -> None:
+    def record(self, case: FuzzCase | LinkCase) -> None:
         self.tried += 1
         self.by_source[case.source] = self.by_source.get(case.source, 0) + 1
         try:
-            outcome, problems = check_case(case)
+            counts, problems = self.check(case)
         except Exception as err:  # the finding this command exists for
             frame = traceback.extract_tb(err.__traceback__)[-1]
             key = f"{type(err).__name__}: {err} at {Path(frame.filename).name}:{frame.lineno}"
             self._keep(self.exceptions, key, case)
             return
-        self.ensembles += len(outcome.ensembles)
-        self.errors += len(outcome.errors)
+        self.counts.update(counts)
         for problem in problems:
             self._keep(self.violations, problem.split(":")[0], case)
 
     @staticmethod
-    def _keep(table: dict[str, FuzzCase], key: str, case: FuzzCase) -> None:
+    def _keep(table: dict[str, Any], key: str, case: FuzzCase | LinkCase) -> None:
         if key not in table or len(case.data) < len(table[key].data):
             table[key] = case
 
 
-def fuzz(examples: int, seconds: float | None, seed: int | None, batch: int = 500) -> Findings:
+def fuzz(
+    examples: int,
+    seconds: float | None,
+    seed: int | None,
+    batch: int = 500,
+    target: Target = TARGETS["pd0"],
+) -> Findings:
     """Run hypothesis-generated cases until ``examples`` are tried or ``seconds`` pass."""
     from hypothesis import HealthCheck, Phase, given, settings  # noqa: PLC0415 (a test extra)
     from hypothesis import seed as hypothesis_seed  # noqa: PLC0415
 
-    strategy = cases()
-    findings = Findings()
+    strategy = target.cases()
+    findings = Findings(target.check)
     deadline = None if seconds is None else time.monotonic() + seconds
     round_number = 0
     while findings.tried < examples and (deadline is None or time.monotonic() < deadline):
@@ -361,7 +394,7 @@ def fuzz(examples: int, seconds: float | None, seed: int | None, batch: int = 50
             suppress_health_check=list(HealthCheck),
         )
         @given(strategy)
-        def one(case: FuzzCase) -> None:
+        def one(case: FuzzCase | LinkCase) -> None:
             if deadline is None or time.monotonic() < deadline:
                 findings.record(case)
 
@@ -381,14 +414,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--save", type=Path, default=None, help="directory to write failing inputs to"
     )
-
-
-def _report(findings: Findings, elapsed: float, save: Path | None) -> None:
-    sources = " ".join(f"{k}={v}" for k, v in sorted(findings.by_source.items()))
-    print(
-        f"inputs={findings.tried} ({sources}) ensembles={findings.ensembles} "
-        f"decode_errors={findings.errors} seconds={elapsed:.1f}"
+    parser.add_argument(
+        "--target",
+        choices=sorted(TARGETS),
+        default="pd0",
+        help="pd0: the PD0 decoder (default); mavlink: the MAVLink input (trust and signing)",
     )
+
+
+def _report(findings: Findings, elapsed: float, save: Path | None, suffix: str) -> None:
+    sources = " ".join(f"{k}={v}" for k, v in sorted(findings.by_source.items()))
+    counts = " ".join(f"{k}={v}" for k, v in sorted(findings.counts.items()))
+    print(f"inputs={findings.tried} ({sources}) {counts} seconds={elapsed:.1f}")
     print(f"unexpected_exceptions={len(findings.exceptions)}")
     print(f"invariant_violations={len(findings.violations)}")
     failures = [("exception", findings.exceptions), ("violation", findings.violations)]
@@ -400,7 +437,7 @@ def _report(findings: Findings, elapsed: float, save: Path | None) -> None:
             print(f"    input: {case.data.hex()}")
         if save is not None:
             save.mkdir(parents=True, exist_ok=True)
-            (save / f"{kind}-{n}.pd0").write_bytes(case.data)
+            (save / f"{kind}-{n}{suffix}").write_bytes(case.data)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -408,6 +445,7 @@ def run(args: argparse.Namespace) -> int:
         print("dvlbridge fuzz needs hypothesis: pip install 'dvlbridge[test]'", file=sys.stderr)
         return 2
     start = time.monotonic()
-    findings = fuzz(args.examples, args.seconds, args.seed)
-    _report(findings, time.monotonic() - start, args.save)
+    target = TARGETS[args.target]
+    findings = fuzz(args.examples, args.seconds, args.seed, target=target)
+    _report(findings, time.monotonic() - start, args.save, target.suffix)
     return 1 if findings.exceptions or findings.violations else 0
