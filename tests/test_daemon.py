@@ -31,6 +31,7 @@ from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.runtime.bridge import Bridge, Sources
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
+from dvlbridge.signing import ticks
 from dvlbridge.transport.mavlink_endpoints import (
     TcpClient,
     UdpIn,
@@ -311,10 +312,61 @@ def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Pa
     got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
     np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
     np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, np.radians(120.0)), atol=0.01)
-    stats = h.bridge.parser.stats
-    assert h.bridge.parser.autopilot == (1, 1)
+    stats = h.bridge.link.parser.stats
+    assert h.bridge.link.parser.autopilot == (1, 1)
     assert stats.rejected == {"other_component": 3, "other_system": 1}
     assert stats.accepted == 1
+
+
+def test_signed_link_rejects_unsigned_wrongly_signed_and_replayed_attitude(
+    tmp_path: Path,
+) -> None:
+    key = bytes(range(100, 132))
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(key)
+    key_file.chmod(0o600)
+    env = {
+        **_env(tmp_path),
+        "DVLBRIDGE_MAVLINK_SIGNING_KEY_FILE": str(key_file),
+        "DVLBRIDGE_ATTITUDE_STALE_S": "10",
+    }
+    h = Harness(config_module.load({"port": "loop", "attitude": "autopilot"}, env=env))
+    h.autopilot.signing.secret_key = key
+    h.autopilot.signing.timestamp = ticks(time.time())
+    h.autopilot.signing.sign_outgoing = True
+    h.parser.signing.secret_key = key  # the test's parser checks the bridge's signatures
+    unsigned = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)  # the autopilot's ids
+    wrong_key = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    wrong_key.signing.secret_key = bytes(32)
+    wrong_key.signing.timestamp = ticks(time.time()) + 10**6
+    wrong_key.signing.sign_outgoing = True
+    spoofed = np.radians(-60.0)
+
+    async def script(h: Harness) -> None:
+        h.send_heartbeat(unsigned)  # cannot identify the autopilot
+        h.send_attitude(0.0, 0.0, spoofed, unsigned)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(1))  # no trusted attitude: the DVL's heading (45)
+        h.send_heartbeat()
+        genuine = mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, np.radians(120.0), 0, 0, 0)
+        recorded = genuine.pack(h.autopilot)
+        h.endpoint.peer.send(recorded)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(2))  # the autopilot's (120)
+        h.send_attitude(0.0, 0.0, spoofed, wrong_key)
+        h.send_attitude(0.0, 0.0, spoofed, unsigned)
+        h.send_attitude(0.0, 0.0, np.radians(30.0))  # genuine, newer
+        h.endpoint.peer.send(recorded)  # an old genuine one, replayed
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(3))  # the newest genuine one (30), not the replayed 120
+
+    run_with(h, script)
+    got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
+    for vse, yaw in zip(got, (45.0, 120.0, 30.0), strict=True):
+        np.testing.assert_allclose(vse, body_to_ned(V, 0, 0, np.radians(yaw)), atol=0.01)
+    assert h.messages and all(m.get_signed() for m in h.messages)
+    assert h.parser.signing.goodsig_count == len(h.messages)
+    assert h.bridge.link.parser.stats.rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
 
 
 def _env(tmp_path: Path) -> dict[str, str]:

@@ -35,7 +35,7 @@ from dvlbridge import logs
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, MavlinkEncoder, MavlinkParser
+from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, build_link
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.runtime.link import MavlinkLink
@@ -99,16 +99,11 @@ class Bridge:
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.source = self.sources.source(config)
-        mav = config.mavlink
+        encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
-            config,
-            configured_chain(config, self._runner),
-            MavlinkEncoder(mav.system_id, mav.component_id),
-            boot_s=time.monotonic(),
+            config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
-        self.link = MavlinkLink(
-            self.sources.endpoint(config), MavlinkParser(mav.target_system), self._on_attitude
-        )
+        self.link = MavlinkLink(self.sources.endpoint(config), parser, self._on_attitude)
 
     def stop(self) -> None:
         self._stop.set()
@@ -177,18 +172,21 @@ class Bridge:
             chain = await loop.run_in_executor(
                 self._inference, configured_chain, config, self._runner
             )
+            # new ids, trust rules or key: a new signing state and a new identification
+            link = (
+                build_link(config.mavlink, time.time)
+                if config.mavlink != self.config.mavlink
+                else None
+            )
         except ConfigError as err:
             log.error("config.reload_failed", problems=err.problems)
             return
         old, self.config = self.config, config
         logs.configure(config.log.format, config.log.level)
         mav = config.mavlink
-        encoder = self.pipeline.encoder
-        if (mav.system_id, mav.component_id) != (encoder.system_id, encoder.component_id):
-            encoder = MavlinkEncoder(mav.system_id, mav.component_id)
-        self.pipeline.encoder = encoder
+        if link is not None:
+            self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
-        self.link.parser = MavlinkParser(mav.target_system)
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
         if mav.url != old.mavlink.url:
@@ -336,6 +334,10 @@ class Bridge:
             mavlink_dropped=e.dropped,
             mavlink_errors=e.errors,
             mavlink_bad_frames=self.link.parser.bad_frames,
+            mavlink_accepted=self.link.parser.stats.accepted,
+            mavlink_ignored=self.link.parser.stats.ignored,
+            mavlink_rejected=dict(self.link.parser.stats.rejected),
+            autopilot=self.link.parser.autopilot,
         )
 
     async def _watchdog_loop(self) -> None:

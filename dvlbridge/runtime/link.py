@@ -6,8 +6,12 @@ import asyncio
 import contextlib
 from collections.abc import Callable
 
+import structlog
+
 from dvlbridge.mavlink_out import AutopilotAttitude, MavlinkParser
 from dvlbridge.transport import Endpoint
+
+log = structlog.get_logger("dvlbridge")
 
 
 class MavlinkLink:
@@ -64,6 +68,9 @@ class MavlinkLink:
     def _on_readable(self) -> None:
         data = self.endpoint.receive()
         if data:
+            known = self.parser.autopilot
             for message in self.parser.feed(data):
                 self._on_attitude(message)
+            if self.parser.autopilot != known:
+                log.info("mavlink.autopilot_identified", autopilot=self.parser.autopilot)
         self._watch()
