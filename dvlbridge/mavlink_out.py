@@ -70,7 +70,7 @@ class MavlinkEncoder:
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.system_id = system_id
         self.component_id = component_id
-        self._signing = signing
+        self.signing = signing
         if signing is not None:
             self._mav.signing.secret_key = signing.key
             self._mav.signing.link_id = signing.link_id
@@ -78,8 +78,8 @@ class MavlinkEncoder:
         self._previous: VelocityEstimate | None = None
 
     def _pack(self, msg: Any) -> bytes:
-        if self._signing is not None:
-            self._mav.signing.timestamp = self._signing.next_timestamp()
+        if self.signing is not None:
+            self._mav.signing.timestamp = self.signing.next_timestamp()
         data: bytes = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         return data

@@ -429,6 +429,39 @@ def test_sighup_reloads_and_bad_reload_keeps_running(tmp_path: Path) -> None:
     assert [m.reset_counter for m in vse] == [0, 1]
 
 
+def test_reload_keeps_the_link_state_unless_the_mavlink_section_changes(tmp_path: Path) -> None:
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(bytes(32))
+    key_file.chmod(0o600)
+    base = {**_env(tmp_path), "DVLBRIDGE_MAVLINK_SIGNING_KEY_FILE": str(key_file)}
+    changes = iter(
+        [
+            {"DVLBRIDGE_REPAIR_ORDER": "average,constrained"},
+            {"DVLBRIDGE_MAVLINK_AUTOPILOT_SYSID": "1"},
+            {"DVLBRIDGE_MAVLINK_AUTOPILOT_SYSID": "1"},
+        ]
+    )
+
+    def reload() -> Config:
+        return config_module.load({"port": "loop"}, env={**base, **next(changes)})
+
+    h = Harness(config_module.load({"port": "loop"}, env=base), reload=reload)
+
+    async def script(h: Harness) -> None:
+        first = h.bridge.link.parser
+        await h.bridge._reload_config()  # the repair order only: same identification, streams
+        assert h.bridge.link.parser is first
+        key_file.chmod(0o644)
+        await h.bridge._reload_config()  # an unfit key file: the running configuration stays
+        assert h.bridge.link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
+        key_file.chmod(0o600)
+        await h.bridge._reload_config()
+        assert h.bridge.link.parser is not first
+        assert h.bridge.link.parser.signing is h.bridge.pipeline.encoder.signing is not None
+
+    run_with(h, script)
+
+
 def test_sigterm_stops_quickly(tmp_path: Path) -> None:
     h = Harness(make_config(tmp_path))
 
