@@ -233,22 +233,14 @@ class Rejection(enum.Enum):
 
     BAD_FRAME = "bad_frame"
     UNKNOWN_MESSAGE = "unknown_message"
-    UNSIGNED = "unsigned"
-    BAD_SIGNATURE = "bad_signature"
-    REPLAYED = "replayed"
-    STALE_STREAM = "stale_stream"
+    UNSIGNED = Verdict.UNSIGNED.value
+    BAD_SIGNATURE = Verdict.BAD_SIGNATURE.value
+    REPLAYED = Verdict.REPLAYED.value
+    STALE_STREAM = Verdict.STALE_STREAM.value
     NO_AUTOPILOT = "no_autopilot"
     OTHER_SYSTEM = "other_system"
     OTHER_COMPONENT = "other_component"
     NOT_FINITE = "not_finite"
-
-
-_SIGNING_REJECTIONS = {
-    Verdict.UNSIGNED: Rejection.UNSIGNED,
-    Verdict.BAD_SIGNATURE: Rejection.BAD_SIGNATURE,
-    Verdict.REPLAYED: Rejection.REPLAYED,
-    Verdict.STALE_STREAM: Rejection.STALE_STREAM,
-}
 
 
 @dataclass
@@ -335,7 +327,7 @@ class MavlinkParser:
         if self.signing is not None:
             verdict = self.signing.verify(bytes(msg.get_msgbuf()), *source)
             if verdict is not Verdict.ACCEPTED:
-                return _SIGNING_REJECTIONS[verdict]
+                return Rejection(verdict.value)
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
             self._identify(source)
