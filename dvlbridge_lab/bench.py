@@ -12,6 +12,14 @@ What is measured:
   (default order, two beams missing, stages on the daemon's
   :class:`~dvlbridge.runtime.bridge.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
+  Shadow scoring runs as in the daemon, after each ensemble's messages: the
+  chain's :class:`~dvlbridge.repair.shadow.ShadowScorer` observes the
+  simulator's complete beams of that ensemble and its round runs to the end,
+  on the same thread, before the next ensemble; the chain's repairs consult
+  its trust rule and shadow sigma.
+* ``shadow_core_share_at_10hz``: the CPU time (every thread) of those shadow
+  rounds, mean per ensemble, times 10 ensembles/s: the share of one core
+  shadow scoring takes at 10 ensembles/s.
 * ``stage_latency_us``: each estimator's ``estimate`` alone, on the requests
   of the chain run; the stages are timed in turn on each request, so a burst
   of load on the machine hits all of them alike and their ratios hold.
@@ -66,7 +74,7 @@ from dvlbridge.config import Config
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
-from dvlbridge.pipeline import Pipeline, configured_chain
+from dvlbridge.pipeline import Pipeline, configured_chain, ensemble_time_s
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
 from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
@@ -89,6 +97,8 @@ FIRST_STAGE = DEFAULT_ORDER[0]
 #: ... at least this often (a fall-back under load is an outcome to report, not an error).
 MIN_FIRST_STAGE_SHARE = 0.9
 VMDAS = "vmdas02_os"
+#: The ensemble rate at which the shadow rounds' CPU share is stated: 0.1 s per ensemble.
+SHADOW_INTERVAL_S = 0.1
 #: PyTorch and onnxruntime outputs of the same weights agree within this (m/s, float32).
 TORCH_TOLERANCE = 1e-5
 
@@ -100,6 +110,7 @@ E2E_MIN_ENSEMBLES = 200
 
 TARGETS: dict[str, tuple[str, float]] = {
     "chain_p99_us": ("<=", 1000.0),
+    "shadow_core_share_at_10hz": ("<=", 0.10),
     "onnx_speedup_missbeamnet": (">=", 2.0),
     "onnx_speedup_libeamsnet": (">=", 2.0),
     "decode_vmdas02_os_per_s": (">=", 25_000.0),
@@ -176,13 +187,21 @@ def drop_pair(ensemble: Ensemble, pair: tuple[int, int]) -> Ensemble:
     return dataclasses.replace(ensemble, bottom_track=BottomTrack.from_si(velocity, ranges))
 
 
-def two_beam_stream(n: int) -> list[bytes]:
-    """PD0: ``HISTORY`` complete ensembles, then ``n`` with a pair missing (all six in turn)."""
+def two_beam_stream(n: int) -> tuple[list[bytes], list[Array]]:
+    """PD0: ``HISTORY`` complete ensembles, then ``n`` with a pair missing (all six in turn);
+    and every ensemble's complete beams."""
     ensembles = sim_ensembles(n + HISTORY)
-    return [
+    frames = [
         encode(e if i < HISTORY else drop_pair(e, PAIRS[i % len(PAIRS)]))
         for i, e in enumerate(ensembles)
     ]
+    return frames, [_beams(e) for e in ensembles]
+
+
+def _beams(ensemble: Ensemble) -> Array:
+    if ensemble.bottom_track is None:
+        raise BenchError("simulator ensemble without bottom track")
+    return ensemble.bottom_track.velocity_m_s()
 
 
 # -- chain and stages ----------------------------------------------------------------------------
@@ -194,10 +213,15 @@ class ChainRun:
     cpu_s: list[float]  # CPU time of the process (every thread) for the same ensembles
     stages: Counter[str]
     requests: list[RepairRequest]
+    shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its messages
+    outcomes: Counter[str]  # "stage:outcome" of every attempt
 
 
-def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRun:
-    """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline."""
+def bench_chain(
+    config: Config, frames: Sequence[bytes], complete: Sequence[Array], warmup: int
+) -> ChainRun:
+    """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline;
+    after each, a shadow round on its ``complete`` beams."""
     runner = ThreadedStageRunner()
     try:
         mav = config.mavlink
@@ -209,7 +233,10 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
         )
         parser = mavlink2.MAVLink(None)
         decoder = Pd0Decoder()
-        run = ChainRun([], [], Counter(), [])
+        shadow = pipeline.chain.shadow
+        if shadow is None:
+            raise BenchError("the configured chain has no shadow scoring")
+        run = ChainRun([], [], Counter(), [], [], Counter())
         for i, data in enumerate(frames):
             began, began_cpu = time.perf_counter(), time.process_time()
             decoder.feed(data)
@@ -218,6 +245,9 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
                 raise BenchError(f"frame {i} did not decode: {event!r}")
             outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
             elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
+            shadow_began = time.process_time()
+            shadow.observe(ensemble_time_s(event), complete[i]).run()
+            shadow_cpu = time.process_time() - shadow_began
             if i < HISTORY:  # complete ensembles that fill the history
                 continue
             result, request = outputs.repair, outputs.request
@@ -229,6 +259,8 @@ def bench_chain(config: Config, frames: Sequence[bytes], warmup: int) -> ChainRu
                 run.cpu_s.append(cpu)
                 run.stages[result.stage] += 1
                 run.requests.append(request)
+                run.shadow_cpu_s.append(shadow_cpu)
+                run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
         return run
     finally:
         runner.close()
@@ -622,6 +654,7 @@ def _models_config(models: Path, workdir: Path) -> Path:
 def _verdicts(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     values: dict[str, float | None] = {
         "chain_p99_us": result["chain_latency_us"]["p99"],
+        "shadow_core_share_at_10hz": result["shadow_core_share_at_10hz"],
         "decode_vmdas02_os_per_s": result["decode_ensembles_per_s"][VMDAS],
         "decode_sim_per_s": result["decode_ensembles_per_s"]["sim"],
         "rss_mb": result["rss_mb"],
@@ -657,7 +690,8 @@ def _bench_decoder(sizes: Sizes, details: dict[str, Any]) -> dict[str, float]:
 
 def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> ChainRun:
     """The product's pipeline on two-beam ensembles; it must answer with the first stage."""
-    chain = bench_chain(config, two_beam_stream(sizes.warmup + sizes.chain), sizes.warmup)
+    frames, complete = two_beam_stream(sizes.warmup + sizes.chain)
+    chain = bench_chain(config, frames, complete, sizes.warmup)
     details["chain"] = {
         "ensembles": len(chain.latency_s),
         "warmup": sizes.warmup,
@@ -665,7 +699,11 @@ def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> Ch
         "cpu_us": percentiles(chain.cpu_s),
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "answered_by": dict(chain.stages),
+        "attempts": dict(chain.outcomes),
+        "shadow_cpu_us": percentiles(chain.shadow_cpu_s),
     }
+    if max(chain.shadow_cpu_s) <= 0.0:
+        raise BenchError("the shadow rounds did no measurable work")
     if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
         raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
     return chain
@@ -785,6 +823,7 @@ def run_bench(
     details["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     result: dict[str, Any] = {
         "chain_latency_us": percentiles(chain.latency_s),
+        "shadow_core_share_at_10hz": float(np.mean(chain.shadow_cpu_s)) / SHADOW_INTERVAL_S,
         "stage_latency_us": stage_latency,
         "torch_eager_us": torch_latency,
         "decode_ensembles_per_s": decode,

@@ -35,9 +35,10 @@ from dvlbridge import logs
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, MavlinkEncoder, MavlinkParser
+from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, build_link
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
+from dvlbridge.repair.shadow import ShadowRound
 from dvlbridge.runtime.link import MavlinkLink
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
@@ -76,6 +77,10 @@ class Sources:
     endpoint: Callable[[Config], Endpoint] = lambda c: open_endpoint(c.mavlink.url)
 
 
+#: How long a stopping bridge waits for the stage call in progress on its inference thread.
+INFERENCE_DRAIN_S = 0.5
+
+
 class Bridge:
     """Tasks, queues, threads and signals around one :class:`Pipeline`."""
 
@@ -99,16 +104,11 @@ class Bridge:
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.source = self.sources.source(config)
-        mav = config.mavlink
+        encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
-            config,
-            configured_chain(config, self._runner),
-            MavlinkEncoder(mav.system_id, mav.component_id),
-            boot_s=time.monotonic(),
+            config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
-        self.link = MavlinkLink(
-            self.sources.endpoint(config), MavlinkParser(mav.target_system), self._on_attitude
-        )
+        self.link = MavlinkLink(self.sources.endpoint(config), parser, self._on_attitude)
 
     def stop(self) -> None:
         self._stop.set()
@@ -156,6 +156,9 @@ class Bridge:
                 loop.remove_signal_handler(sig)
             self._io.shutdown(wait=False)
             self._inference.shutdown(wait=False)
+            # a shadow stage call may be in progress: a process exiting under a running
+            # onnxruntime session aborts
+            self._inference.join(INFERENCE_DRAIN_S)
             self._runner.close()
             self.source.close()
             self.link.close()
@@ -177,18 +180,21 @@ class Bridge:
             chain = await loop.run_in_executor(
                 self._inference, configured_chain, config, self._runner
             )
+            # new ids, trust rules or key: a new signing state and a new identification
+            link = (
+                build_link(config.mavlink, time.time)
+                if config.mavlink != self.config.mavlink
+                else None
+            )
         except ConfigError as err:
             log.error("config.reload_failed", problems=err.problems)
             return
         old, self.config = self.config, config
         logs.configure(config.log.format, config.log.level)
         mav = config.mavlink
-        encoder = self.pipeline.encoder
-        if (mav.system_id, mav.component_id) != (encoder.system_id, encoder.component_id):
-            encoder = MavlinkEncoder(mav.system_id, mav.component_id)
-        self.pipeline.encoder = encoder
+        if link is not None:
+            self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
-        self.link.parser = MavlinkParser(mav.target_system)
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
         if mav.url != old.mavlink.url:
@@ -276,16 +282,28 @@ class Bridge:
                 continue
             for message in outputs.messages:
                 self.link.send(message)
+            if outputs.shadow is not None:
+                await self._shadow(outputs.shadow)
 
     async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
         if isinstance(step, RepairNeeded):
             chain = self.pipeline.chain
             result = await asyncio.get_running_loop().run_in_executor(
-                self._inference, chain.repair, step.request
+                self._inference, chain.repair, step.request, step.time_s
             )
             return self.pipeline.complete(step, result, time.monotonic())
         return step
+
+    async def _shadow(self, work: ShadowRound) -> None:
+        """Shadow scoring after the messages are sent: one stage call at a time on the
+        inference thread, given up as soon as an ensemble is waiting."""
+        loop = asyncio.get_running_loop()
+        while work.pending:
+            if not self._queue.empty():
+                work.abandon()
+                return
+            await loop.run_in_executor(self._inference, work.step)
 
     def _drop_stale(self, ensemble: Ensemble, why: str) -> None:
         self.stats.queue_dropped += 1
@@ -337,6 +355,10 @@ class Bridge:
             mavlink_dropped=e.dropped,
             mavlink_errors=e.errors,
             mavlink_bad_frames=self.link.parser.bad_frames,
+            mavlink_accepted=self.link.parser.stats.accepted,
+            mavlink_ignored=self.link.parser.stats.ignored,
+            mavlink_rejected=dict(self.link.parser.stats.rejected),
+            autopilot=self.link.parser.autopilot,
         )
 
     async def _watchdog_loop(self) -> None:
