@@ -190,3 +190,27 @@ def body_to_ned(velocity_body: Array, roll: float, pitch: float, yaw: float) -> 
 def paper_geometry() -> BeamGeometry:
     """The paper's layout at its 20-degree beam angle."""
     return BeamGeometry.create("paper", PAPER_BEAM_ANGLE_DEG)
+
+
+def rdi_earth_rotation(heading_deg: float, pitch_deg: float, roll_deg: float) -> Array:
+    """TRDI's instrument -> earth rotation (RDI instrument frame X, Y, Z -> east, north, up).
+
+    After TRDI's coordinate-transformation note: roll about Y first, then pitch
+    about X, then heading about Z (clockwise from north), for a down-looking
+    head whose heading, pitch and roll refer to its Y axis (beam 3). Pitch is
+    positive with Y (beam 3) up, roll positive with X (beam 2) down. With the
+    heading alignment in place of the heading it gives TRDI's ship coordinates.
+    The pitch is used as given (gimbal pitch): the correction of an internal
+    pendulum sensor's reading is the instrument's business.
+    """
+    h, p, r = (math.radians(a) for a in (heading_deg, pitch_deg, roll_deg))
+    ch, sh = math.cos(h), math.sin(h)
+    cp, sp = math.cos(p), math.sin(p)
+    cr, sr = math.cos(r), math.sin(r)
+    return np.array(
+        [
+            [ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr],
+            [-sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr],
+            [-cp * sr, sp, cp * cr],
+        ]
+    )

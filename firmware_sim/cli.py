@@ -1,28 +1,43 @@
-"""``firmware-sim``: replay a Snapir trajectory as a Navigator's PD0 stream.
+"""``firmware-sim``: replay a Snapir trajectory as a Navigator's PD0 stream, or a recorded PD0 file.
 
-Stdout carries only pseudo-terminal paths, one line per pty opened (the first
-line is the first pty); everything else is logged on stderr.
+A simulated trajectory answers the command interface on its pty and TCP
+connections (:mod:`firmware_sim.commands`); a replayed file sends its bytes
+unchanged and ignores what it receives. Stdout carries only pseudo-terminal
+paths, one line per pty opened (the first line is the first pty); everything
+else is logged on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import signal
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import structlog
 
+from dvlbridge.frames import CoordinateSystem, Ensemble
 from dvlbridge.pd0 import encode
 from dvlbridge.snapir import TRAJECTORIES, load_trajectory
+from firmware_sim.commands import COORDINATE_BITS, CommandInterpreter, Settings
 from firmware_sim.faults import Corruptor, Dropouts, DropSpec, Window
 from firmware_sim.outputs import FileOutput, PtyOutput, TcpOutput
-from firmware_sim.synth import DEFAULT_ALTITUDE_M, Generators, stream
+from firmware_sim.replay import pieces, timeline
+from firmware_sim.synth import (
+    DEFAULT_ALTITUDE_M,
+    START_TIME,
+    Generators,
+    Sample,
+    in_coordinates,
+    stream,
+)
 
 log = structlog.get_logger("firmware_sim")
 
@@ -64,6 +79,15 @@ def _trajectory(text: str) -> int:
     return n
 
 
+def _coordinates(text: str) -> CoordinateSystem:
+    try:
+        return CoordinateSystem[text.upper()]
+    except KeyError:
+        raise argparse.ArgumentTypeError(
+            f"coordinates {text!r} not one of beam, instrument, ship, earth"
+        ) from None
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or int(port) > 65_535:
@@ -97,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_TRAJECTORY,
         help=f"Snapir trajectory 1-13 (default {DEFAULT_TRAJECTORY})",
     )
+    src.add_argument(
+        "--replay",
+        type=Path,
+        metavar="FILE",
+        help="send this PD0 file unchanged (junk included), paced by its ensembles' clock, "
+        "instead of a trajectory",
+    )
     src.add_argument("--seed", type=int, default=0, help="seed of beam noise and faults")
     src.add_argument(
         "--layout",
@@ -104,6 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         help="beam layout: the paper's (identity mounting) or an RDI Janus head mounted "
         "down, beam 3 forward (mounting roll 180, pitch 0, yaw 90)",
+    )
+    src.add_argument(
+        "--coordinates",
+        type=_coordinates,
+        default=CoordinateSystem.BEAM,
+        metavar="{beam,instrument,ship,earth}",
+        help="coordinate system of the bottom-track velocities at start (TRDI EX; the "
+        "command interface can change it); anything but beam needs --layout janus",
     )
     src.add_argument(
         "--altitude",
@@ -218,108 +257,212 @@ async def _drain(pty: PtyOutput, stop: asyncio.Event) -> None:
         empty = empty + 1 if pty.unread() == 0 else 0
 
 
+class _Station:
+    """The outputs, the command interface between them and the host, and the counters."""
+
+    def __init__(self, args: argparse.Namespace, interpreter: CommandInterpreter | None) -> None:
+        self.args = args
+        self.interpreter = interpreter
+        self.pty: PtyOutput | None = None
+        self.tcp = TcpOutput(self._on_input) if args.tcp else None
+        self.file: FileOutput | None = None
+        self.sent = 0
+        self.held = 0  # ensembles not sent while the command interface had stopped pinging
+
+    async def open(self) -> None:
+        if self.args.output:
+            self.file = FileOutput(self.args.output)
+        if self.args.pty:
+            self.pty = PtyOutput(self.args.link, _announce, self._on_input)
+            self.pty.open()
+        if self.tcp is not None:
+            await self.tcp.start(*self.args.tcp)
+
+    @property
+    def paced(self) -> bool:
+        return self.args.speed is not None and (self.pty is not None or self.tcp is not None)
+
+    def _on_input(self, data: bytes) -> None:
+        if self.interpreter is None:
+            return
+        was_pinging = self.interpreter.pinging
+        reply = self.interpreter.feed(data)
+        if self.interpreter.pinging != was_pinging:
+            log.info("sim.pinging", pinging=self.interpreter.pinging)
+        for output in (self.pty, self.tcp):
+            if output is not None and reply:
+                output.write(reply)
+
+    def unplug_at(self, stream_time: float) -> None:
+        """Hang up or reopen the pty for the ``--unplug`` windows."""
+        if self.pty is None:
+            return
+        unplugged = any(w.contains(stream_time) for w in self.args.unplug)
+        if unplugged and self.pty.plugged:
+            log.info("pty.unplugged", stream_time=round(stream_time, 2))
+            self.pty.close()
+        elif not unplugged and not self.pty.plugged:
+            self.pty.open()
+
+    def send(self, data: bytes) -> bool:
+        """Send one ensemble's bytes; False (and counted) while pinging is stopped."""
+        if self.interpreter is not None and not self.interpreter.pinging:
+            self.held += 1
+            return False
+        for output in (self.pty, self.tcp, self.file):
+            if output is not None:
+                output.write(data)
+        self.sent += 1
+        return True
+
+    async def close(self, stop: asyncio.Event) -> dict[str, int]:
+        stats: dict[str, int] = {"ensembles": self.sent, "held": self.held}
+        if self.pty is not None:
+            if not stop.is_set():
+                await _drain(self.pty, stop)
+            self.pty.close()
+            stats |= self.pty.stats.prefixed("pty")
+        if self.tcp is not None:
+            await self.tcp.close()
+            stats |= self.tcp.stats.prefixed("tcp")
+        if self.file is not None:
+            self.file.close()
+            stats |= self.file.stats.prefixed("file")
+        if self.interpreter is not None:
+            stats |= {"breaks": self.interpreter.breaks, "commands": self.interpreter.commands}
+        return stats
+
+
+async def _wait_turn(station: _Station, stop: asyncio.Event, start: float, t: float) -> bool:
+    """Wait until stream time ``t`` is due (only yield when unpaced); False if stopped."""
+    if station.paced:
+        return await _sleep_until(stop, start + t / station.args.speed)
+    return await _sleep_until(stop, 0.0)
+
+
+@dataclass
+class _StreamClock:
+    """Stream time of the ensemble being sent: the command interface's clock."""
+
+    now: float = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+async def _simulate(
+    args: argparse.Namespace, station: _Station, clock: _StreamClock, stop: asyncio.Event
+) -> dict[str, int]:
+    """Stream the trajectory; returns the fault counters."""
+    rngs = Generators.from_seed(args.seed)
+    dropouts = Dropouts(args.drop, args.drop_random, rngs.dropouts)
+    corruptor = Corruptor(args.corrupt, rngs.corruption)
+    samples = stream(
+        load_trajectory(args.trajectory),
+        rngs.beams,
+        layout=args.layout,
+        dropouts=dropouts,
+        altitude_m=args.altitude,
+        loop=args.loop,
+    )
+    start = asyncio.get_running_loop().time()
+    faults = 0
+    missing = np.zeros(4, dtype=bool)
+    for sample in samples:
+        if args.count is not None and sample.index >= args.count:
+            break
+        if not await _wait_turn(station, stop, start, sample.stream_time):
+            break
+        clock.now = sample.stream_time
+        now_missing = ~np.isfinite(sample.beams)
+        if (now_missing != missing).any():
+            log.info(
+                "beams.missing_changed",
+                index=sample.index,
+                stream_time=round(sample.stream_time, 2),
+                missing=_beam_list(now_missing),
+            )
+            missing = now_missing
+        station.unplug_at(sample.stream_time)
+        data, fault = corruptor.apply(sample.index, encode(_as_configured(sample, station)))
+        if fault is not None:
+            faults += 1
+            log.info(
+                "fault.injected",
+                index=fault.index,
+                ensemble=sample.ensemble.variable.ensemble_number,
+                kind=fault.kind.value,
+                lost=fault.lost,
+            )
+        station.send(data)
+    return {"faults": faults, "random_dropouts": dropouts.random_started}
+
+
+def _as_configured(sample: Sample, station: _Station) -> Ensemble:
+    """The sample in the coordinates and with the clock the command interface has set."""
+    interpreter = station.interpreter
+    assert interpreter is not None
+    ensemble = sample.ensemble
+    variable = dataclasses.replace(ensemble.variable, time=interpreter.rtc())
+    ensemble = dataclasses.replace(ensemble, variable=variable)
+    return in_coordinates(ensemble, interpreter.settings.coord_transform)
+
+
+async def _replay(
+    args: argparse.Namespace, station: _Station, stop: asyncio.Event
+) -> dict[str, int]:
+    """Stream the recorded file unchanged; returns how many pieces held no good ensemble."""
+    schedule = pieces(args.replay.read_bytes())
+    start = asyncio.get_running_loop().time()
+    ensembles = junk = 0
+    for piece in timeline(schedule, loop=args.loop):
+        if args.count is not None and ensembles >= args.count:
+            break
+        if not await _wait_turn(station, stop, start, piece.time):
+            break
+        station.unplug_at(piece.time)
+        station.send(piece.data)
+        ensembles += piece.ensembles
+        junk += 1 - piece.ensembles
+    return {"junk_pieces": junk}
+
+
 async def _run(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-
-    rngs = Generators.from_seed(args.seed)
-    trajectory = load_trajectory(args.trajectory)
-    dropouts = Dropouts(args.drop, args.drop_random, rngs.dropouts)
-    corruptor = Corruptor(args.corrupt, rngs.corruption)
-
-    pty: PtyOutput | None = None
-    tcp = TcpOutput() if args.tcp else None
-    file_out: FileOutput | None = None
-    paced = args.speed is not None and (args.pty or tcp is not None)
-    sent = faults = 0
-    missing = np.zeros(4, dtype=bool)
+    interpreter = None
+    clock = _StreamClock()
+    if args.replay is None:
+        interpreter = CommandInterpreter(
+            Settings(coord_transform=COORDINATE_BITS[args.coordinates]),
+            clock,
+            START_TIME,
+            transformed_ok=args.layout == "janus",
+        )
+    station = _Station(args, interpreter)
+    stats: dict[str, int] = {}
     try:
-        if args.output:
-            file_out = FileOutput(args.output)
-        if args.pty:
-            pty = PtyOutput(args.link, _announce)
-            pty.open()
-        if tcp is not None:
-            await tcp.start(*args.tcp)
+        await station.open()
         log.info(
             "sim.started",
-            trajectory=args.trajectory,
+            source=str(args.replay) if args.replay else f"trajectory {args.trajectory}",
             layout=args.layout,
+            coordinates=args.coordinates.name.lower(),
             seed=args.seed,
             speed=args.speed or "max",
         )
-        start = loop.time()
-        samples = stream(
-            trajectory,
-            rngs.beams,
-            layout=args.layout,
-            dropouts=dropouts,
-            altitude_m=args.altitude,
-            loop=args.loop,
-        )
-        for sample in samples:
-            if args.count is not None and sample.index >= args.count:
-                break
-            if paced:
-                if not await _sleep_until(stop, start + sample.stream_time / args.speed):
-                    break
-            elif not await _sleep_until(stop, 0.0):  # unpaced: only yield to the loop
-                break
-            now_missing = ~np.isfinite(sample.beams)
-            if (now_missing != missing).any():
-                log.info(
-                    "beams.missing_changed",
-                    index=sample.index,
-                    stream_time=round(sample.stream_time, 2),
-                    missing=_beam_list(now_missing),
-                )
-                missing = now_missing
-            if pty is not None:
-                unplugged = any(w.contains(sample.stream_time) for w in args.unplug)
-                if unplugged and pty.plugged:
-                    log.info("pty.unplugged", stream_time=round(sample.stream_time, 2))
-                    pty.close()
-                elif not unplugged and not pty.plugged:
-                    pty.open()
-            data, fault = corruptor.apply(sample.index, encode(sample.ensemble))
-            if fault is not None:
-                faults += 1
-                log.info(
-                    "fault.injected",
-                    index=fault.index,
-                    ensemble=sample.ensemble.variable.ensemble_number,
-                    kind=fault.kind.value,
-                    lost=fault.lost,
-                )
-            for output in (pty, tcp, file_out):
-                if output is not None:
-                    output.write(data)
-            sent += 1
-        if pty is not None and not stop.is_set():
-            await _drain(pty, stop)
+        if args.replay is None:
+            stats |= await _simulate(args, station, clock, stop)
+        else:
+            stats |= await _replay(args, station, stop)
     except OSError as err:
         log.error("sim.failed", error=str(err))
         return 2
     finally:
-        stats: dict[str, int] = {}
-        if pty is not None:
-            pty.close()
-            stats |= pty.stats.prefixed("pty")
-        if tcp is not None:
-            await tcp.close()
-            stats |= tcp.stats.prefixed("tcp")
-        if file_out is not None:
-            file_out.close()
-            stats |= file_out.stats.prefixed("file")
-        log.info(
-            "sim.stopped",
-            ensembles=sent,
-            faults=faults,
-            random_dropouts=dropouts.random_started,
-            **stats,
-        )
+        stats |= await station.close(stop)
+        log.info("sim.stopped", **stats)
     return 0
 
 
@@ -332,6 +475,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--link needs --pty")
     if args.unplug and not args.pty:
         parser.error("--unplug needs --pty")
+    if args.coordinates is not CoordinateSystem.BEAM and args.layout != "janus":
+        parser.error("--coordinates other than beam need --layout janus (an RDI head)")
+    if args.replay is not None and (args.drop or args.drop_random or args.corrupt):
+        parser.error("--replay sends the file unchanged: no --drop, --drop-random or --corrupt")
     _configure_logging()
     return asyncio.run(_run(args))
 

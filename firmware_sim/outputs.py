@@ -2,7 +2,9 @@
 
 A real serial wire never waits for its reader, so no output here ever blocks
 the simulator: a write that does not fit is dropped (the pty's rest of an
-ensemble, or a whole ensemble for a slow TCP client) and counted.
+ensemble, or a whole ensemble for a slow TCP client) and counted. What the
+reader sends back goes to an ``on_input`` callback (the command interface),
+or is discarded without one.
 """
 
 from __future__ import annotations
@@ -26,7 +28,14 @@ log = structlog.get_logger("firmware_sim")
 
 #: A TCP client with more than this many bytes unsent is skipped until it catches up.
 TCP_BUFFER_LIMIT = 65_536
-_DISCARD_CHUNK = 4096
+_INPUT_CHUNK = 4096
+
+#: Where the bytes a reader sends go.
+InputHandler = Callable[[bytes], None]
+
+
+def _ignore(data: bytes) -> None:
+    del data
 
 
 @dataclass(slots=True)
@@ -51,16 +60,22 @@ class PtyOutput:
 
     The simulator keeps the slave side open itself (so the pty lives while no
     reader is attached) and sets it raw without echo. Bytes the reader writes
-    back are read and discarded, so its writes never stall.
+    back are read as they come and handed to ``on_input``, so its writes never stall.
     """
 
-    def __init__(self, link: Path | None, announce: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        link: Path | None,
+        announce: Callable[[str], None],
+        on_input: InputHandler = _ignore,
+    ) -> None:
         if link is not None and link.exists() and not link.is_symlink():
             raise FileExistsError(f"--link {link} exists and is not a symlink")
         self.link = link
         self.path: str | None = None
         self.stats = OutputStats()
         self._announce = announce
+        self._on_input = on_input
         self._master: int | None = None
         self._slave: int | None = None
 
@@ -81,14 +96,17 @@ class PtyOutput:
                 tmp.unlink()
             tmp.symlink_to(self.path)
             tmp.replace(self.link)  # atomic re-point: a reader never sees a dangling name
-        asyncio.get_running_loop().add_reader(master, self._discard_input)
+        asyncio.get_running_loop().add_reader(master, self._read_input)
         self._announce(self.path)
         log.info("pty.opened", path=self.path, link=str(self.link) if self.link else None)
 
-    def _discard_input(self) -> None:
+    def _read_input(self) -> None:
         assert self._master is not None
-        with contextlib.suppress(OSError):
-            os.read(self._master, _DISCARD_CHUNK)
+        try:
+            data = os.read(self._master, _INPUT_CHUNK)
+        except OSError:
+            return
+        self._on_input(data)
 
     def write(self, data: bytes) -> None:
         if self._master is None:
@@ -125,10 +143,11 @@ class PtyOutput:
 
 
 class TcpOutput:
-    """A TCP server sending the stream to every connected client; what clients send is ignored."""
+    """A TCP server sending the stream to every client; what they send goes to ``on_input``."""
 
-    def __init__(self) -> None:
+    def __init__(self, on_input: InputHandler = _ignore) -> None:
         self.stats = OutputStats()
+        self._on_input = on_input
         self._server: asyncio.Server | None = None
         self._clients: dict[asyncio.StreamWriter, asyncio.Task[None]] = {}
 
@@ -145,8 +164,8 @@ class TcpOutput:
         peer = writer.get_extra_info("peername")
         log.info("tcp.client_connected", peer=str(peer), clients=len(self._clients))
         try:
-            while await reader.read(_DISCARD_CHUNK):
-                pass
+            while data := await reader.read(_INPUT_CHUNK):
+                self._on_input(data)
         except OSError:
             pass
         finally:

@@ -22,6 +22,7 @@ from the ground-truth file (body -> NED, Z-Y-X), in PD0 units.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from dvlbridge.frames import (
     BAD_VELOCITY,
     N_BEAMS,
     BottomTrack,
+    CoordinateSystem,
     Ensemble,
     FixedLeader,
     VariableLeader,
@@ -40,9 +42,12 @@ from dvlbridge.frames import (
 )
 from dvlbridge.geometry import (
     Array,
+    BeamGeometry,
     Layout,
     janus_beam_matrix,
     paper_beam_matrix,
+    rdi_earth_rotation,
+    rdi_instrument_matrix,
     rotation_rpy_deg,
 )
 from dvlbridge.snapir import BeamModel, Trajectory
@@ -133,6 +138,59 @@ def make_ensemble(
     )
     bottom = BottomTrack.from_si(beams, ranges)
     return Ensemble(FIXED_LEADER, variable, bottom, _BAD_CELL)
+
+
+#: Bottom-track percent good of transformed data (per field: 3-beam solutions,
+#: transformations rejected, more than one beam bad, 4-beam solutions).
+_PERCENT_GOOD_4 = (0, 0, 0, 100)
+_PERCENT_GOOD_3 = (100, 0, 0, 0)
+_PERCENT_GOOD_NONE = (0, 0, 100, 0)
+_JANUS = BeamGeometry.create("janus", BEAM_ANGLE_DEG, FIXED_LEADER.convex)
+
+
+def _components(beams: Array, bits: int, heading_pitch_roll: tuple[float, float, float]) -> Array:
+    """X, Y, Z (or E, N, U) and error velocity of four finite beams, as the instrument computes."""
+    xyze = rdi_instrument_matrix(BEAM_ANGLE_DEG, FIXED_LEADER.convex) @ beams
+    system = CoordinateSystem((bits >> 3) & 0x03)
+    if system in (CoordinateSystem.SHIP, CoordinateSystem.EARTH):
+        heading, pitch, roll = heading_pitch_roll if bits & 0x04 else (heading_pitch_roll[0], 0, 0)
+        if system is CoordinateSystem.SHIP:
+            heading = FIXED_LEADER.heading_alignment_cdeg / 100.0
+        xyze[:3] = rdi_earth_rotation(heading, pitch, roll) @ xyze[:3]
+    return xyze
+
+
+def in_coordinates(ensemble: Ensemble, bits: int) -> Ensemble:
+    """The ensemble as a Janus head set to transform ``bits`` (EX, fixed-leader byte 25) sends it.
+
+    Beam coordinates leave the bottom track as it is. Otherwise its four
+    velocity fields become X/Y/Z (instrument), or the same rotated by the
+    heading alignment (ship) or the heading (earth) and, with tilts, pitch and
+    roll: the bottom's velocity relative to the instrument, with the error
+    velocity fourth. One bad beam gives RDI's 3-beam solution (when allowed)
+    with the error velocity bad; two bad beams make every component bad.
+    Ranges and correlations stay per beam; percent good takes the transformed
+    pattern.
+    """
+    fixed = dataclasses.replace(ensemble.fixed, coord_transform=bits)
+    bt = ensemble.bottom_track
+    if bt is None or not bits >> 3:
+        return dataclasses.replace(ensemble, fixed=fixed)
+    beams = bt.velocity_m_s()
+    missing = int(np.count_nonzero(~np.isfinite(beams)))
+    if missing == 0 or (missing == 1 and bits & 0x02):
+        v = ensemble.variable
+        if missing:
+            beams = _JANUS.complete_three_beam(beams)
+        mm = np.rint(_components(beams, bits, (v.heading_deg, v.pitch_deg, v.roll_deg)) * 1000.0)
+        velocity = [int(x) for x in mm]
+        if missing:
+            velocity[3] = BAD_VELOCITY
+        good = _PERCENT_GOOD_3 if missing else _PERCENT_GOOD_4
+    else:
+        velocity, good = [BAD_VELOCITY] * N_BEAMS, _PERCENT_GOOD_NONE
+    bottom = dataclasses.replace(bt, velocity_mm_s=tuple(velocity), percent_good=good)
+    return dataclasses.replace(ensemble, fixed=fixed, bottom_track=bottom)
 
 
 def loop_period(trajectory: Trajectory) -> float:
