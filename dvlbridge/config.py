@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
+from dvlbridge.dvl_setup import DEFAULT_COMMANDS, DEFAULT_TIMEOUT_S, check_commands
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.chain import STAGE_NAMES
 from dvlbridge.transport.mavlink_endpoints import parse_url
@@ -93,6 +94,17 @@ class DvlConfig:
     mounting_yaw_deg: float = _opt(0.0, _between(-360.0, 360.0))
     beam_sigma_m_s: float = _opt(0.002, _between(1e-5, 1.0), "1-sigma noise of a measured beam")
     max_history_gap_s: float = _opt(3.0, _between(0.1, 600.0), "older beam history is dropped")
+    configure: bool = _opt(False, doc="send the command set at start-up and after each reconnect")
+    commands: tuple[str, ...] = _opt(DEFAULT_COMMANDS, check_commands)
+    command_timeout_s: float = _opt(DEFAULT_TIMEOUT_S, _between(0.1, 60.0), "per command")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    dir: str = _opt("", doc="empty: no recording")
+    file_bytes: int = _opt(16 * 1024 * 1024, _between(4096, 2**40), "rotate at this size")
+    file_age_s: float = _opt(3600.0, _between(1.0, 7 * 86_400.0), "rotate at this age")
+    budget_bytes: int = _opt(1024**3, _between(8192, 2**50), "oldest files deleted beyond")
 
 
 @dataclass(frozen=True)
@@ -117,6 +129,7 @@ class Config:
     dvl: DvlConfig = field(default_factory=DvlConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
     #: The file the configuration came from (kept for SIGHUP reloads).
     source_file: Path | None = None
 
@@ -144,6 +157,7 @@ CLI_KEYS: dict[str, tuple[str, str]] = {
     "attitude": ("attitude", "source"),
     "log_format": ("log", "format"),
     "log_level": ("log", "level"),
+    "record": ("record", "dir"),
 }
 
 #: section -> key -> (value, where it came from, whether it is text to parse)
@@ -297,6 +311,8 @@ def _cross_checks(config: Config) -> list[str]:
         problems.append(f"repair.order: unknown stages {unknown} (valid: {', '.join(STAGE_NAMES)})")
     if len(set(config.repair.order)) != len(config.repair.order):
         problems.append(f"repair.order names a stage twice: {list(config.repair.order)}")
+    if config.record.budget_bytes < 2 * config.record.file_bytes:
+        problems.append("record.budget_bytes must hold at least two files of record.file_bytes")
     try:
         parse_url(config.mavlink.url)
     except ValueError as err:

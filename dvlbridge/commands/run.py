@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "/dev/ttyX[,BAUD] (default udpout:127.0.0.1:14550)",
     )
     parser.add_argument("--config", type=Path, help="TOML configuration file")
+    parser.add_argument(
+        "--record", metavar="DIR", help="record the DVL's raw bytes as PD0 files in DIR"
+    )
     parser.add_argument("--budget-ms", type=float, help="repair budget per ensemble (default 10)")
     parser.add_argument(
         "--attitude",

@@ -13,6 +13,8 @@ from dvlbridge.errors import TransportError
 READ_TIMEOUT_S = 0.1
 #: Largest single read.
 READ_MAX = 4096
+#: Length of a hard break (s): TRDI instruments wake on a break of at least 300 ms.
+HARD_BREAK_S = 0.3
 
 
 class SerialSource:
@@ -45,6 +47,32 @@ class SerialSource:
             # TypeError/AttributeError: pyserial touching a descriptor closed under it
             raise TransportError(f"{self.url}: {err}") from err
         return data
+
+    def write(self, data: bytes) -> None:
+        """Send bytes to the DVL (its command interface)."""
+        port = self._port
+        if port is None:
+            raise TransportError(f"{self.url} is not open")
+        try:
+            port.write(data)
+            port.flush()
+        except (serial.SerialException, OSError, TypeError, AttributeError) as err:
+            raise TransportError(f"{self.url}: {err}") from err
+
+    def send_break(self, duration_s: float = HARD_BREAK_S) -> bool:
+        """A hard break where the port is a real serial line; False where it cannot send one.
+
+        Only a device opened as a serial port can (a ``socket://`` or other URL
+        cannot); a device that refuses is treated the same way.
+        """
+        port = self._port
+        if not isinstance(port, serial.Serial):
+            return False
+        try:
+            port.send_break(duration_s)
+        except (serial.SerialException, OSError, ValueError):
+            return False
+        return True
 
     def close(self) -> None:
         port, self._port = self._port, None
