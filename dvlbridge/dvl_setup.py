@@ -7,7 +7,10 @@ the monotonic time ``now`` at which it starts; the caller then sends what
 timeouts. Each command gives one :class:`CommandResult`:
 
 * the soft break ``===`` (preceded by a hard break where the port can send
-  one, see :attr:`Send.hard_break`) is answered when the ``>`` prompt arrives;
+  one, see :attr:`Send.hard_break`) is answered when the ``>`` prompt ends
+  what the DVL said and it has been quiet for :data:`BREAK_SETTLE_S` (a hard
+  and a soft break each wake it with a banner, and ensembles may still be in
+  flight);
 * an ordinary command when the prompt arrives, failed when an ``ERR`` line does;
 * the start command ``CS`` (the DVL answers with its echo and starts pinging,
   no prompt) when its echo or the first PD0 ensemble arrives;
@@ -47,6 +50,8 @@ DEFAULT_COMMANDS: tuple[str, ...] = (
     START_COMMAND,
 )
 DEFAULT_TIMEOUT_S = 3.0
+#: Quiet time after the break's prompt before the first command is sent.
+BREAK_SETTLE_S = 0.3
 #: What ends a command line.
 LINE_END = b"\r"
 #: Response text kept per result.
@@ -126,6 +131,7 @@ class DvlSetup:
         self._buffer = bytearray()
         self._current: str | None = None
         self._sent_at = now
+        self._heard_at = now
         self._next(now)
 
     @property
@@ -146,17 +152,25 @@ class DvlSetup:
         """Bytes from the DVL; the results they complete."""
         if self._current is None:
             return []
-        self._buffer += data
-        outcome = self._judge(self._current)
+        if data:
+            self._buffer += data
+            self._heard_at = now
+        outcome = self._judge(self._current, now)
         return [] if outcome is None else self._finish(outcome, now)
 
     def poll(self, now: float) -> list[CommandResult]:
-        """Time passing: the result of a command that timed out."""
-        if self._current is None or now - self._sent_at < self.timeout_s:
+        """Time passing: a settled break, or a command that timed out."""
+        if self._current is None:
             return []
-        return self._finish(Outcome.TIMEOUT, now)
+        outcome = self._judge(self._current, now)
+        if outcome is None and now - self._sent_at >= self.timeout_s:
+            outcome = Outcome.TIMEOUT
+        return [] if outcome is None else self._finish(outcome, now)
 
-    def _judge(self, command: str) -> Outcome | None:
+    def _judge(self, command: str, now: float) -> Outcome | None:
+        if command == SOFT_BREAK:
+            settled = now - self._heard_at >= BREAK_SETTLE_S
+            return Outcome.OK if settled and _PROMPT.search(self._buffer) else None
         if _ERR.search(self._buffer):
             return Outcome.ERROR
         if command == START_COMMAND:

@@ -267,7 +267,8 @@ class _Station:
         self.tcp = TcpOutput(self._on_input) if args.tcp else None
         self.file: FileOutput | None = None
         self.sent = 0
-        self.held = 0  # ensembles not sent while the command interface had stopped pinging
+        self.pinging = asyncio.Event()
+        self.pinging.set()
 
     async def open(self) -> None:
         if self.args.output:
@@ -285,10 +286,13 @@ class _Station:
     def _on_input(self, data: bytes) -> None:
         if self.interpreter is None:
             return
-        was_pinging = self.interpreter.pinging
         reply = self.interpreter.feed(data)
-        if self.interpreter.pinging != was_pinging:
+        if self.interpreter.pinging != self.pinging.is_set():
             log.info("sim.pinging", pinging=self.interpreter.pinging)
+            if self.interpreter.pinging:
+                self.pinging.set()
+            else:
+                self.pinging.clear()
         for output in (self.pty, self.tcp):
             if output is not None and reply:
                 output.write(reply)
@@ -304,19 +308,30 @@ class _Station:
         elif not unplugged and not self.pty.plugged:
             self.pty.open()
 
-    def send(self, data: bytes) -> bool:
-        """Send one ensemble's bytes; False (and counted) while pinging is stopped."""
-        if self.interpreter is not None and not self.interpreter.pinging:
-            self.held += 1
-            return False
+    async def wait_pinging(self, stop: asyncio.Event) -> float | None:
+        """Wait while the command interface has stopped pinging: the time waited, None if stopped.
+
+        The stream (its clock, the trajectory and the fault windows) stands still meanwhile.
+        """
+        if self.pinging.is_set():
+            return 0.0
+        loop = asyncio.get_running_loop()
+        since = loop.time()
+        stopping = asyncio.ensure_future(stop.wait())
+        resumed = asyncio.ensure_future(self.pinging.wait())
+        await asyncio.wait((stopping, resumed), return_when=asyncio.FIRST_COMPLETED)
+        for task in (stopping, resumed):
+            task.cancel()
+        return None if stop.is_set() else loop.time() - since
+
+    def send(self, data: bytes) -> None:
         for output in (self.pty, self.tcp, self.file):
             if output is not None:
                 output.write(data)
         self.sent += 1
-        return True
 
     async def close(self, stop: asyncio.Event) -> dict[str, int]:
-        stats: dict[str, int] = {"ensembles": self.sent, "held": self.held}
+        stats: dict[str, int] = {"ensembles": self.sent}
         if self.pty is not None:
             if not stop.is_set():
                 await _drain(self.pty, stop)
@@ -373,6 +388,10 @@ async def _simulate(
             break
         if not await _wait_turn(station, stop, start, sample.stream_time):
             break
+        paused = await station.wait_pinging(stop)
+        if paused is None:
+            break
+        start += paused
         clock.now = sample.stream_time
         now_missing = ~np.isfinite(sample.beams)
         if (now_missing != missing).any():

@@ -9,7 +9,14 @@ from datetime import UTC, datetime, timedelta
 import numpy as np
 import pytest
 
-from dvlbridge.dvl_setup import DEFAULT_COMMANDS, DvlSetup, Outcome, Send, trdi_clock
+from dvlbridge.dvl_setup import (
+    BREAK_SETTLE_S,
+    DEFAULT_COMMANDS,
+    DvlSetup,
+    Outcome,
+    Send,
+    trdi_clock,
+)
 from dvlbridge.frames import BAD_VELOCITY, CoordinateSystem, Ensemble
 from dvlbridge.geometry import rdi_earth_rotation, rotation_rpy_deg
 from dvlbridge.pd0 import decode_all, encode
@@ -171,11 +178,18 @@ def test_start_is_acknowledged_by_ensemble_bytes_without_an_echo() -> None:
     assert result.ok and setup.done
 
 
-def test_a_prompt_inside_binary_data_before_the_break_takes_is_not_an_answer() -> None:
+def test_the_break_is_answered_once_the_dvl_is_quiet_after_its_prompt() -> None:
     setup = DvlSetup(["===", "CS"], START_TIME, 0.0)
-    assert setup.receive(b"\x7f\x7f\x10\r>\x01\x02", 0.1) == []
-    (result,) = setup.receive(b"\r\nbanner\r\n>", 0.2)
-    assert result.ok
+    assert setup.outgoing() == [Send(b"===", hard_break=True)]
+    # a ">" after a CR that ends one read of binary data still in flight
+    assert setup.receive(b"\x7f\x7f\x10\r>", 0.1) == []
+    assert setup.receive(b"\x01\x02", 0.2) == [] and setup.poll(0.6) == []
+    # the hard break's banner, then the soft break's within the settling time
+    assert setup.receive(b"\r\nbanner\r\n>", 0.7) == [] and setup.poll(0.9) == []
+    assert setup.receive(b"\r\nbanner\r\n>", 0.9) == [] and setup.poll(1.1) == []
+    assert setup.outgoing() == []  # nothing sent into the second banner
+    (result,) = setup.poll(1.0 + BREAK_SETTLE_S)
+    assert result.ok and setup.outgoing() == [Send(b"CS\r")]
 
 
 def test_command_lists_are_checked() -> None:

@@ -86,14 +86,19 @@ def clean_env() -> Iterator[dict[str, str]]:
     yield env
 
 
-def run_bridge_and_sim(
-    tmp_path: Path,
-    env: dict[str, str],
-    port_arg: str,
-    sim_args: list[str],
-    extra: list[str] | None = None,
-) -> Run:
-    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
+@dataclass
+class Bridge:
+    """A running bridge, the UDP socket it sends to, and its log file."""
+
+    proc: subprocess.Popen[bytes]
+    udp: socket.socket
+    log_path: Path
+
+
+def start_bridge(
+    tmp_path: Path, env: dict[str, str], port_arg: str, extra: list[str] | None = None
+) -> Bridge:
+    """Start ``dvlbridge`` as a user does and wait until it says it is starting."""
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     udp.settimeout(0.1)
@@ -116,62 +121,99 @@ def run_bridge_and_sim(
         "debug",
         *(extra or []),
     ]
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(bridge_cmd, stderr=log, env=env)
+    bridge = Bridge(proc, udp, log_path)
+    wait_for_log(bridge, '"bridge.starting"')
+    return bridge
+
+
+def wait_for_log(bridge: Bridge, text: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in bridge.log_path.read_text():
+        assert bridge.proc.poll() is None, bridge.log_path.read_text()
+        assert time.monotonic() < deadline, f"the bridge did not log {text}"
+        time.sleep(0.05)
+
+
+def start_sim(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
+
+
+def listen_until_done(bridge: Bridge, sim: subprocess.Popen[bytes], timeout: float = 30.0) -> Run:
+    """Take MAVLink until the simulator is done (and 1 s more); SIGTERM the bridge."""
     run = Run()
     parser = mavlink2.MAVLink(None)
-    with log_path.open("w") as log:
-        bridge = subprocess.Popen(bridge_cmd, stderr=log, env=env)
-    sim = None
-    try:
-        deadline = time.monotonic() + 60
-        while '"bridge.starting"' not in log_path.read_text():
-            assert bridge.poll() is None, log_path.read_text()
-            assert time.monotonic() < deadline, "the bridge did not start"
-            time.sleep(0.05)
-        sim = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "firmware_sim",
-                "--trajectory",
-                str(TRAJECTORY),
-                "--speed",
-                SPEED,
-                "--count",
-                str(COUNT),
-                "--seed",
-                "3",
-                *sim_args,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            env=env,
-        )
-        done_at = None
-        deadline = time.monotonic() + 30
-        while done_at is None or time.monotonic() - done_at < 1.0:
-            assert time.monotonic() < deadline, "the simulator did not finish"
-            if done_at is None and sim.poll() is not None:
-                done_at = time.monotonic()
-            try:
-                data = udp.recv(65_536)
-            except TimeoutError:
-                continue
-            run.messages += parser.parse_buffer(data) or []
-        start = time.monotonic()
-        bridge.send_signal(signal.SIGTERM)
-        run.exit_code = bridge.wait(timeout=5)
-        run.stop_s = time.monotonic() - start
-    finally:
-        for proc in (sim, bridge):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        udp.close()
-    run.events = read_events(log_path)
+    done_at = None
+    deadline = time.monotonic() + timeout
+    while done_at is None or time.monotonic() - done_at < 1.0:
+        assert time.monotonic() < deadline, "the simulator did not finish"
+        if done_at is None and sim.poll() is not None:
+            done_at = time.monotonic()
+        try:
+            data = bridge.udp.recv(65_536)
+        except TimeoutError:
+            continue
+        run.messages += parser.parse_buffer(data) or []
+    start = time.monotonic()
+    bridge.proc.send_signal(signal.SIGTERM)
+    run.exit_code = bridge.proc.wait(timeout=5)
+    run.stop_s = time.monotonic() - start
     return run
 
 
-def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None:
+def finish(run: Run, bridge: Bridge, *procs: subprocess.Popen[bytes] | None) -> Run:
+    """Kill what is still running, close the socket, read the bridge's log."""
+    for proc in (*procs, bridge.proc):
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    bridge.udp.close()
+    run.events = read_events(bridge.log_path)
+    return run
+
+
+def sim_args(*extra: str) -> list[str]:
+    return [
+        "--trajectory",
+        str(TRAJECTORY),
+        "--speed",
+        SPEED,
+        "--count",
+        str(COUNT),
+        "--seed",
+        "3",
+        *extra,
+    ]
+
+
+def run_bridge_and_sim(
+    tmp_path: Path,
+    env: dict[str, str],
+    port_arg: str,
+    sim_extra: list[str],
+    extra: list[str] | None = None,
+) -> Run:
+    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
+    bridge = start_bridge(tmp_path, env, port_arg, extra)
+    sim = None
+    run = Run()
+    try:
+        sim = start_sim(sim_args(*sim_extra), env)
+        run = listen_until_done(bridge, sim)
+    finally:
+        finish(run, bridge, sim)
+    return run
+
+
+def check_stream(
+    run: Run, trajectory: Trajectory, *, with_faults: bool, first_at_most: int = 10
+) -> None:
     """Everything the bridge must deliver for the stream it decoded."""
     assert run.exit_code == 0 and run.stop_s < 1.0, (run.exit_code, run.stop_s)
     sent = {e["usec"]: e for e in run.logged("velocity.sent")}
@@ -181,7 +223,7 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
     decoded = sorted([e["ensemble"] for e in sent.values()] + [e["ensemble"] for e in none])
     assert decoded == list(range(decoded[0], COUNT + 1)), "an ensemble was lost or repeated"
-    assert decoded[0] <= 10, decoded[:3]  # the bridge found the port within 0.5 s of stream
+    assert decoded[0] <= first_at_most, decoded[:3]  # the bridge found the port early
     usecs = [m.usec for m in vse]
     assert all(b > a for a, b in itertools.pairwise(usecs))
     assert len(run.of_type("HEARTBEAT")) >= 2
@@ -246,12 +288,18 @@ def test_tcp_socket_url(tmp_path: Path, clean_env: dict[str, str]) -> None:
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
 
 
-def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str, str]) -> None:
+def janus_config(tmp_path: Path) -> Path:
     """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
     config = tmp_path / "dvlbridge.toml"
     config.write_text(
         '[dvl]\nlayout = "janus"\nmounting_roll_deg = 180.0\nmounting_yaw_deg = 90.0\n'
     )
+    return config
+
+
+def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str, str]) -> None:
+    """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
+    config = janus_config(tmp_path)
     link = tmp_path / "dvl"
     run = run_bridge_and_sim(
         tmp_path,

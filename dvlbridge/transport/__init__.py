@@ -38,6 +38,17 @@ class ByteSource(Protocol):
     def close(self) -> None: ...
 
 
+class CommandPort(ByteSource, Protocol):
+    """A byte source that can also talk to the DVL's command interface."""
+
+    def write(self, data: bytes) -> None:
+        """Send bytes; raises :class:`~dvlbridge.errors.TransportError`."""
+
+    def send_break(self) -> bool:
+        """A hard break where the line can carry one; False where it cannot."""
+        ...
+
+
 class Endpoint(Protocol):
     """A MAVLink peer connection. Never blocks and never raises: failures are counted."""
 

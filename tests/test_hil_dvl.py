@@ -1,0 +1,224 @@
+"""Hardware-in-the-loop over a pty with a DVL that talks: the command interface and
+configuration, transformed coordinates, and real PD0 files replayed through the bridge.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_hil import (
+    MEASURED_TOLERANCE,
+    NO_VELOCITY,
+    TRAJECTORY,
+    TWO_BEAM,
+    Run,
+    check_stream,
+    clean_env,
+    finish,
+    janus_config,
+    listen_until_done,
+    run_bridge_and_sim,
+    sim_args,
+    start_bridge,
+    start_sim,
+    wait_for_log,
+    window,
+)
+
+from dvlbridge.dvl_setup import DEFAULT_COMMANDS, START_COMMAND, Outcome
+from dvlbridge.frames import BAD_VELOCITY, CoordinateSystem, Ensemble
+from dvlbridge.geometry import BeamGeometry, body_to_ned
+from dvlbridge.pd0 import decode_all
+from dvlbridge.runtime.configure import configure
+from dvlbridge.snapir import load_trajectory
+from dvlbridge.transport.serial_source import SerialSource
+
+pytestmark = pytest.mark.hil
+__all__ = ["clean_env"]  # the fixture, imported for the tests here
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_FILES = sorted(
+    [REPO / "data" / "pd0" / "vmdas02_os.ENR", *(REPO / "data" / "pd0-corpus").glob("*")]
+)
+#: DROPS's windows for a Janus head: beams 1 and 3 (port and forward) are neighbours there,
+#: as beams 1 and 2 are in the paper's layout (Janus 1 and 2 face each other).
+JANUS_DROPS = ["--drop", "1,3@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
+#: Replay pace: the files run at 1.3-3 s per ensemble.
+REPLAY_SPEED = "100"
+#: Speed from the bridge against the speed the file records (m/s): PD0 carries 1 mm/s.
+SPEED_TOLERANCE = 0.004
+
+
+def wait_for(path: Path, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < deadline, f"{path} did not appear"
+        time.sleep(0.01)
+
+
+def type_into(link: Path, text: bytes) -> None:
+    """Write to the DVL through the pty another process reads (the pty keeps one queue per side)."""
+    fd = os.open(link, os.O_WRONLY | os.O_NOCTTY)
+    try:
+        os.write(fd, text)
+    finally:
+        os.close(fd)
+
+
+def test_configuring_an_earth_coordinate_dvl_to_beam_then_the_bridge_repairs(
+    tmp_path: Path, clean_env: dict[str, str]
+) -> None:
+    """The simulator starts in earth coordinates; the default set (over the pty, as the
+    bridge sends it) switches it to beam coordinates; the bridge then repairs the dropout.
+
+    The shipped networks learnt the paper's layout, so the Janus head is repaired by the
+    model-based stage that knows its geometry."""
+    env = {**clean_env, "DVLBRIDGE_REPAIR_ORDER": "constrained,average"}
+    link = tmp_path / "dvl"
+    sim = start_sim(
+        sim_args("--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth")
+        + JANUS_DROPS,
+        env,
+    )
+    bridge = None
+    run = Run()
+    try:
+        wait_for(link)
+        port = SerialSource(str(link), 115_200)
+        port.open()
+        seen = bytearray()
+        commands = [c for c in DEFAULT_COMMANDS if c != START_COMMAND]  # CS once the bridge runs
+        results = configure(port, commands, 3.0, on_bytes=seen.extend)
+        port.close()
+        assert [(r.command[:2], r.outcome) for r in results] == [
+            (c[:2], Outcome.OK) for c in commands
+        ], results
+        before = [e for e in decode_all(bytes(seen))[0] if isinstance(e, Ensemble)]
+        assert before and {e.fixed.coordinates for e in before} == {CoordinateSystem.EARTH}
+        bridge = start_bridge(tmp_path, env, str(link), ["--config", str(janus_config(tmp_path))])
+        wait_for_log(bridge, '"serial.connected"')
+        type_into(link, b"CS\r")
+        run = listen_until_done(bridge, sim)
+    finally:
+        if bridge is not None:
+            finish(run, bridge, sim)
+        elif sim.poll() is None:
+            sim.kill()
+            sim.wait()
+    assert bridge is not None
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True, first_at_most=len(before) + 1)
+
+
+def test_earth_coordinates_flow_as_the_dvls_own_velocity_without_configure(
+    tmp_path: Path, clean_env: dict[str, str]
+) -> None:
+    """No configuration: the DVL's own earth velocity goes out as stage ``dvl``, and a
+    two-beam dropout (every component bad) gives no velocity at all."""
+    link = tmp_path / "dvl"
+    run = run_bridge_and_sim(
+        tmp_path,
+        clean_env,
+        str(link),
+        ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
+        extra=["--config", str(janus_config(tmp_path))],
+    )
+    trajectory = load_trajectory(TRAJECTORY)
+    assert run.exit_code == 0
+    sent = {e["usec"]: e for e in run.logged("velocity.sent")}
+    vse = run.of_type("VISION_SPEED_ESTIMATE")
+    assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
+    assert {e["stage"] for e in sent.values()} == {"dvl"}
+    gone = window(trajectory, TWO_BEAM) | window(trajectory, NO_VELOCITY)
+    by_ensemble = {sent[m.usec]["ensemble"]: m for m in vse}
+    assert not gone & set(by_ensemble), "a velocity was sent for an ensemble with two beams"
+    assert gone <= {e["ensemble"] for e in run.logged("velocity.none")}
+    for n, m in by_ensemble.items():
+        k = n - 1
+        ref = body_to_ned(
+            trajectory.velocity[k], trajectory.roll[k], trajectory.pitch[k], trajectory.yaw[k]
+        )
+        np.testing.assert_allclose([m.x, m.y, m.z], ref, atol=MEASURED_TOLERANCE, err_msg=str(n))
+
+
+def file_order(path: Path) -> list[int]:
+    """The ensemble numbers of a file in the order it holds them."""
+    return [
+        e.variable.ensemble_number
+        for e in decode_all(path.read_bytes())[0]
+        if isinstance(e, Ensemble)
+    ]
+
+
+def recorded_speeds(path: Path) -> dict[int, float | None]:
+    """Per ensemble number, the speed over ground the file records (None: to be repaired).
+
+    Ensembles that cannot give a velocity are left out. In transformed coordinates the
+    speed is the norm of the three components (any rotation keeps it); in beam
+    coordinates that of the least-squares solution of the valid beams.
+    """
+    out: dict[int, float | None] = {}
+    for event in decode_all(path.read_bytes())[0]:
+        if not isinstance(event, Ensemble) or event.bottom_track is None:
+            continue
+        v = np.array(event.bottom_track.velocity_mm_s, dtype=float)
+        bad = v == BAD_VELOCITY
+        number = event.variable.ensemble_number
+        if event.fixed.coordinates is not CoordinateSystem.BEAM:
+            if not bad[:3].any():
+                out[number] = float(np.linalg.norm(v[:3])) / 1000.0
+            continue
+        angle = event.fixed.beam_angle_deg
+        assert angle is not None
+        geometry = BeamGeometry.create("janus", angle, event.fixed.convex)
+        if bad.sum() <= 1:
+            beams = np.where(bad, np.nan, v / 1000.0)
+            out[number] = float(np.linalg.norm(geometry.least_squares(beams)))
+        elif bad.sum() == 2:
+            out[number] = None
+    return out
+
+
+@pytest.mark.parametrize("path", REAL_FILES, ids=lambda p: p.name)
+def test_replayed_real_file_gives_one_message_per_usable_ensemble(
+    path: Path, tmp_path: Path, clean_env: dict[str, str]
+) -> None:
+    link = tmp_path / "dvl"
+    # RDI heads; the files ping every 1.3-3 s, so the repair history must span 3 s gaps
+    env = {**clean_env, "DVLBRIDGE_DVL_LAYOUT": "janus", "DVLBRIDGE_DVL_MAX_HISTORY_GAP_S": "10"}
+    bridge = start_bridge(tmp_path, env, str(link))
+    sim = None
+    run = Run()
+    try:
+        sim = start_sim(
+            ["--replay", str(path), "--pty", "--link", str(link), "--speed", REPLAY_SPEED], env
+        )
+        run = listen_until_done(bridge, sim, timeout=120.0)
+    finally:
+        finish(run, bridge, sim)
+    sent = {e["usec"]: e for e in run.logged("velocity.sent")}
+    vse = run.of_type("VISION_SPEED_ESTIMATE")
+    assert run.exit_code == 0
+    assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
+    numbers = [e["ensemble"] for e in sent.values()]
+    assert len(numbers) == len(set(numbers))
+    # the bridge opens the pty a moment after the replay starts
+    order = file_order(path)
+    decoded = numbers + [e["ensemble"] for e in run.logged("velocity.none")]
+    first = min(order.index(n) for n in decoded)
+    assert first < 10, first
+    expected = {n: v for n, v in recorded_speeds(path).items() if order.index(n) >= first}
+    assert set(numbers) == set(expected), (
+        sorted(set(expected) - set(numbers))[:10],
+        sorted(set(numbers) - set(expected))[:10],
+    )
+    for m in vse:
+        e = sent[m.usec]
+        speed = expected[e["ensemble"]]
+        got = math.sqrt(m.x**2 + m.y**2 + m.z**2)
+        if speed is not None:
+            assert got == pytest.approx(speed, abs=SPEED_TOLERANCE), e
