@@ -4,7 +4,10 @@ them, the simulator's transformed coordinates and the instrument -> earth rotati
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +23,7 @@ from dvlbridge.dvl_setup import (
 from dvlbridge.frames import BAD_VELOCITY, CoordinateSystem, Ensemble
 from dvlbridge.geometry import rdi_earth_rotation, rotation_rpy_deg
 from dvlbridge.pd0 import decode_all, encode
+from dvlbridge.snapir import load_trajectory
 from firmware_sim.commands import COORDINATE_BITS, CommandInterpreter, Settings
 from firmware_sim.synth import (
     JANUS_MOUNTING_DEG,
@@ -269,3 +273,26 @@ def test_one_bad_beam_is_a_three_beam_solution_two_make_every_component_bad() ->
     one_bad = make_ensemble(1, 0.0, beams, (0.0, 0.0, 0.0))
     no_three_beam = in_coordinates(one_bad, bits & ~0b10).bottom_track  # 3-beam not allowed
     assert no_three_beam is not None and set(no_three_beam.velocity_mm_s) == {BAD_VELOCITY}
+
+
+def test_simulator_streams_the_coordinates_it_was_started_in(tmp_path: Path) -> None:
+    out = tmp_path / "inst.pd0"
+    args = ["--trajectory", "3", "--layout", "janus", "--coordinates", "instrument"]
+    run = subprocess.run(
+        [sys.executable, "-m", "firmware_sim", *args, "--count", "20", "--output", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    ensembles = [e for e in decode_all(out.read_bytes())[0] if isinstance(e, Ensemble)]
+    assert len(ensembles) == 20
+    trajectory = load_trajectory(3)
+    mounting = rotation_rpy_deg(*JANUS_MOUNTING_DEG)
+    for k, e in enumerate(ensembles):
+        assert e.fixed.coord_transform == COORDINATE_BITS[CoordinateSystem.INSTRUMENT]
+        assert e.bottom_track is not None
+        xyz = np.array(e.bottom_track.velocity_mm_s[:3]) / 1000.0
+        # beam noise and bias of 1 mm/s each through the transform, and PD0's 1 mm/s
+        np.testing.assert_allclose(xyz, -(mounting.T @ trajectory.velocity[k]), atol=0.01)

@@ -444,6 +444,9 @@ def test_sigterm_exits_cleanly_and_removes_the_link(
         ["--output", "x", "--speed", "0"],
         ["--output", "x", "--unplug", "1:1"],  # needs --pty
         ["--tcp", "localhost"],
+        ["--output", "x", "--coordinates", "earth"],  # transformed needs --layout janus
+        ["--output", "x", "--coordinates", "sideways", "--layout", "janus"],
+        ["--output", "x", "--replay", "f.pd0", "--drop", "1,2@1:2"],  # replay is unchanged
     ],
 )
 def test_bad_arguments_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
