@@ -206,11 +206,13 @@ def test_command_lists_are_checked() -> None:
 
 
 def test_rdi_earth_rotation_is_the_attitude_for_a_janus_head_mounted_beam_3_forward() -> None:
+    """With the pitch its sensor records corrected to the gimbal pitch."""
     rng = np.random.default_rng(4)
     mounting = rotation_rpy_deg(*JANUS_MOUNTING_DEG)
     for _ in range(20):
         h, p, r = rng.uniform(0, 360), rng.uniform(-40, 40), rng.uniform(-40, 40)
-        expected = NED_TO_ENU @ rotation_rpy_deg(r, p, h) @ mounting
+        gimbal = math.degrees(math.atan(math.tan(math.radians(p)) * math.cos(math.radians(r))))
+        expected = NED_TO_ENU @ rotation_rpy_deg(r, gimbal, h) @ mounting
         np.testing.assert_allclose(rdi_earth_rotation(h, p, r), expected, atol=1e-12)
     np.testing.assert_allclose(rdi_earth_rotation(90, 0, 0) @ [0, 1, 0], [1, 0, 0], atol=1e-12)
 
