@@ -224,4 +224,3 @@ def body_to_ned(velocity_body: Array, roll: float, pitch: float, yaw: float) -> 
 def paper_geometry() -> BeamGeometry:
     """The paper's layout at its 20-degree beam angle."""
     return BeamGeometry.create("paper", PAPER_BEAM_ANGLE_DEG)
-
