@@ -4,8 +4,10 @@ them, the simulator's transformed coordinates and the instrument -> earth rotati
 from __future__ import annotations
 
 import math
+import socket
 import subprocess
 import sys
+import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -298,3 +300,50 @@ def test_simulator_streams_the_coordinates_it_was_started_in(tmp_path: Path) -> 
         xyz = np.array(e.bottom_track.velocity_mm_s[:3]) / 1000.0
         # beam noise and bias of 1 mm/s each through the transform, and PD0's 1 mm/s
         np.testing.assert_allclose(xyz, -(mounting.T @ trajectory.velocity[k]), atol=0.01)
+
+
+def read_until(sock: socket.socket, marker: bytes, got: bytearray, seconds: float = 20.0) -> None:
+    deadline = time.monotonic() + seconds
+    while marker not in got:
+        assert time.monotonic() < deadline, bytes(got[-200:])
+        got += sock.recv(65_536)
+
+
+def test_tcp_clients_talk_to_the_command_interface() -> None:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    args = ["--layout", "janus", "--tcp", f"127.0.0.1:{port}", "--loop", "--speed", "20"]
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+                break
+            except OSError:
+                assert time.monotonic() < deadline and sim.poll() is None
+                time.sleep(0.05)
+        with sock:
+            got = bytearray()
+            read_until(sock, b"\x7f\x7f", got)  # pinging
+            sock.sendall(b"===")
+            read_until(sock, b"command mode\r\n>", got)
+            got.clear()
+            sock.sendall(b"EX11110\rXY\r")
+            read_until(sock, b"XY\r\nERR", got)
+            assert got.startswith(b"EX11110\r\n>XY\r\nERR ")
+            got.clear()
+            sock.sendall(b"CS\r")
+            while len([e for e in decode_all(bytes(got))[0] if isinstance(e, Ensemble)]) < 3:
+                got += sock.recv(65_536)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    assert got.startswith(b"CS\r\n\x7f\x7f")
+    ensembles = [e for e in decode_all(bytes(got))[0] if isinstance(e, Ensemble)]
+    assert {e.fixed.coordinates for e in ensembles} == {CoordinateSystem.EARTH}
