@@ -204,3 +204,11 @@ class DvlSetup:
             self._outgoing.append(Send(command.encode(), hard_break=True))
         else:
             self._outgoing.append(Send(command.encode() + LINE_END))
+
+
+def failure_text(results: Sequence[CommandResult]) -> str | None:
+    """The STATUSTEXT for a configuration run that failed (None when every command passed)."""
+    failed = next((r for r in results if not r.ok), None)
+    if failed is None:
+        return None
+    return f"DVL: setup failed at {failed.command} ({failed.outcome.value})"

@@ -5,8 +5,6 @@ configuration, transformed coordinates, and real PD0 files replayed through the 
 from __future__ import annotations
 
 import math
-import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +21,16 @@ from test_hil import (
     janus_config,
     listen_until_done,
     run_bridge_and_sim,
-    sim_args,
     start_bridge,
     start_sim,
-    wait_for_log,
     window,
 )
 
-from dvlbridge.dvl_setup import DEFAULT_COMMANDS, START_COMMAND, Outcome
+from dvlbridge.dvl_setup import DEFAULT_COMMANDS
 from dvlbridge.frames import BAD_VELOCITY, CoordinateSystem, Ensemble
 from dvlbridge.geometry import BeamGeometry, body_to_ned
-from dvlbridge.pd0 import decode_all
-from dvlbridge.runtime.configure import configure
+from dvlbridge.pd0 import decode_all, split_ensembles
 from dvlbridge.snapir import load_trajectory
-from dvlbridge.transport.serial_source import SerialSource
 
 pytestmark = pytest.mark.hil
 __all__ = ["clean_env"]  # the fixture, imported for the tests here
@@ -54,64 +48,61 @@ REPLAY_SPEED = "100"
 SPEED_TOLERANCE = 0.004
 
 
-def wait_for(path: Path, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        assert time.monotonic() < deadline, f"{path} did not appear"
-        time.sleep(0.01)
-
-
-def type_into(link: Path, text: bytes) -> None:
-    """Write to the DVL through the pty another process reads (the pty keeps one queue per side)."""
-    fd = os.open(link, os.O_WRONLY | os.O_NOCTTY)
-    try:
-        os.write(fd, text)
-    finally:
-        os.close(fd)
-
-
-def test_configuring_an_earth_coordinate_dvl_to_beam_then_the_bridge_repairs(
+def test_the_bridge_configures_an_earth_coordinate_dvl_to_beam_and_repairs(
     tmp_path: Path, clean_env: dict[str, str]
 ) -> None:
-    """The simulator starts in earth coordinates; the default set (over the pty, as the
-    bridge sends it) switches it to beam coordinates; the bridge then repairs the dropout.
-
-    The shipped networks learnt the paper's layout, so the Janus head is repaired by the
-    model-based stage that knows its geometry."""
-    env = {**clean_env, "DVLBRIDGE_REPAIR_ORDER": "constrained,average"}
+    """The simulator starts in earth coordinates; the bridge with ``configure = true``
+    switches it to beam coordinates when it connects; messages flow and the dropout is
+    repaired. The shipped networks learnt the paper's layout, so the Janus head is
+    repaired by the model-based stage that knows its geometry."""
+    env = {
+        **clean_env,
+        "DVLBRIDGE_REPAIR_ORDER": "constrained,average",
+        "DVLBRIDGE_DVL_CONFIGURE": "true",
+    }
     link = tmp_path / "dvl"
-    sim = start_sim(
-        sim_args("--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth")
-        + JANUS_DROPS,
+    run = run_bridge_and_sim(
+        tmp_path,
         env,
+        str(link),
+        ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
+        extra=["--config", str(janus_config(tmp_path))],
     )
-    bridge = None
-    run = Run()
-    try:
-        wait_for(link)
-        port = SerialSource(str(link), 115_200)
-        port.open()
-        seen = bytearray()
-        commands = [c for c in DEFAULT_COMMANDS if c != START_COMMAND]  # CS once the bridge runs
-        results = configure(port, commands, 3.0, on_bytes=seen.extend)
-        port.close()
-        assert [(r.command[:2], r.outcome) for r in results] == [
-            (c[:2], Outcome.OK) for c in commands
-        ], results
-        before = [e for e in decode_all(bytes(seen))[0] if isinstance(e, Ensemble)]
-        assert before and {e.fixed.coordinates for e in before} == {CoordinateSystem.EARTH}
-        bridge = start_bridge(tmp_path, env, str(link), ["--config", str(janus_config(tmp_path))])
-        wait_for_log(bridge, '"serial.connected"')
-        type_into(link, b"CS\r")
-        run = listen_until_done(bridge, sim)
-    finally:
-        if bridge is not None:
-            finish(run, bridge, sim)
-        elif sim.poll() is None:
-            sim.kill()
-            sim.wait()
-    assert bridge is not None
-    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True, first_at_most=len(before) + 1)
+    commands = [(e["command"][:2], e["outcome"]) for e in run.logged("dvl.command")]
+    assert commands == [(c[:2], "ok") for c in DEFAULT_COMMANDS], commands
+    assert len(run.logged("dvl.configured")) == 1 and not run.logged("dvl.setup_failed")
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
+
+
+def test_a_failed_setup_is_reported_and_the_bridge_runs_on(
+    tmp_path: Path, clean_env: dict[str, str]
+) -> None:
+    """A command the DVL refuses: a log event and a STATUSTEXT, the rest skipped but
+    pinging restarted, and the bridge goes on with what the DVL sends (beam coordinates).
+    The recording holds every byte read, the DVL's answers included."""
+    env = {**clean_env, "DVLBRIDGE_DVL_CONFIGURE": "true"}
+    env["DVLBRIDGE_DVL_COMMANDS"] = "===,EX00000,WZ9,BP001,CS"
+    link, sent, recordings = tmp_path / "dvl", tmp_path / "sent.pd0", tmp_path / "rec"
+    run = run_bridge_and_sim(
+        tmp_path,
+        env,
+        str(link),
+        ["--pty", "--link", str(link), "--output", str(sent)],
+        extra=["--record", str(recordings)],
+    )
+    commands = [(e["command"], e["outcome"]) for e in run.logged("dvl.command")]
+    assert commands == [("===", "ok"), ("EX00000", "ok"), ("WZ9", "error"), ("CS", "ok")]
+    (failed,) = run.logged("dvl.setup_failed")
+    assert failed["level"] == "warning" and "WZ9" in failed["reason"]
+    texts = [m.text for m in run.of_type("STATUSTEXT")]
+    assert texts[0] == "DVL: setup failed at WZ9 (error)"
+    check_stream(run, load_trajectory(TRAJECTORY), with_faults=False)
+    recorded = b"".join(p.read_bytes() for p in sorted(recordings.glob("dvl-*.pd0")))
+    assert b"WZ9\r\nERR " in recorded
+    ensembles = split_ensembles(sent.read_bytes())  # every ensemble the simulator sent
+    assert sum(recorded.count(e) for e in ensembles) == len(ensembles)
+    after_start = recorded[recorded.rindex(b"CS\r\n") + 4 :]  # pinging again: PD0 only
+    assert after_start == b"".join(ensembles[-len(split_ensembles(after_start)) :])
 
 
 def test_earth_coordinates_flow_as_the_dvls_own_velocity_without_configure(

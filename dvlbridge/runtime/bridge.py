@@ -3,9 +3,11 @@
 :class:`Bridge` wires, in one :class:`asyncio.TaskGroup`:
 
 * the reader: the DVL port is read on a dedicated thread (a blocking read
-  with a short timeout), bytes go through the sans-IO PD0 decoder, ensembles
-  into a bounded queue that drops the oldest (a stale velocity is worse than
-  none); a vanished port is reopened with capped exponential backoff;
+  with a short timeout), bytes go to the recorder (``[record] dir``) and
+  through the sans-IO PD0 decoder, ensembles into a bounded queue that drops
+  the oldest (a stale velocity is worse than none); a vanished port is
+  reopened with capped exponential backoff, and with ``[dvl] configure`` the
+  DVL is set up (:mod:`dvlbridge.runtime.configure`) after every (re)connect;
 * the processor: each ensemble through :class:`~dvlbridge.pipeline.Pipeline`;
   a two-beam ensemble's repair runs on the inference thread (its network
   stages on :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads),
@@ -24,25 +26,37 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
 
 import structlog
 
 from dvlbridge import logs
-from dvlbridge.config import Config
+from dvlbridge.config import Config, RecordConfig
+from dvlbridge.dvl_setup import failure_text
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, MavlinkEncoder, MavlinkParser
+from dvlbridge.mavlink_out import (
+    MSG_ID_ATTITUDE,
+    SEVERITY_WARNING,
+    AutopilotAttitude,
+    MavlinkEncoder,
+    MavlinkParser,
+)
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
+from dvlbridge.runtime.configure import configure
 from dvlbridge.runtime.link import MavlinkLink
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
-from dvlbridge.transport import ByteSource, Endpoint
+from dvlbridge.transport import ByteSource, CommandPort, Endpoint
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
+from dvlbridge.transport.recorder import Recorder
 from dvlbridge.transport.serial_source import Backoff, SerialSource
 
 log = structlog.get_logger("dvlbridge")
@@ -66,6 +80,8 @@ class BridgeStats:
     queue_dropped: int = 0
     reconnects: int = 0
     internal_errors: int = 0
+    setups: int = 0
+    setup_failures: int = 0
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,20 @@ class Sources:
 
     source: Callable[[Config], ByteSource] = lambda c: SerialSource(c.serial.port, c.serial.baud)
     endpoint: Callable[[Config], Endpoint] = lambda c: open_endpoint(c.mavlink.url)
+
+
+def make_recorder(config: RecordConfig) -> Recorder | None:
+    """The raw-capture recorder a configuration asks for (None: recording off)."""
+    if not config.dir:
+        return None
+    return Recorder(
+        Path(config.dir),
+        file_bytes=config.file_bytes,
+        file_age_s=config.file_age_s,
+        budget_bytes=config.budget_bytes,
+        clock=time.monotonic,
+        wall_clock=lambda: datetime.now(UTC),
+    )
 
 
 class Bridge:
@@ -99,6 +129,7 @@ class Bridge:
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.source = self.sources.source(config)
+        self.recorder = make_recorder(config.record)
         mav = config.mavlink
         self.pipeline = Pipeline(
             config,
@@ -159,6 +190,8 @@ class Bridge:
             self._runner.close()
             self.source.close()
             self.link.close()
+            if self.recorder is not None:
+                self.recorder.close()
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -193,6 +226,10 @@ class Bridge:
             self._reopen_source = True
         if mav.url != old.mavlink.url:
             self.link.replace(self.sources.endpoint(config))
+        if config.record != old.record:
+            if self.recorder is not None:
+                self.recorder.close()
+            self.recorder = make_recorder(config.record)
         log.info(
             "config.reloaded",
             stages=list(chain.names),
@@ -228,6 +265,7 @@ class Bridge:
             connected_once = True
             log.info("serial.connected", port=self.source.name)
             try:
+                await self._set_up_dvl(loop)
                 await self._read_until_lost(loop)
             except TransportError as err:
                 log.warning("serial.lost", port=self.source.name, error=str(err))
@@ -237,9 +275,46 @@ class Bridge:
                 self._reopen_source = False
                 self.source = self.sources.source(self.config)
 
+    async def _set_up_dvl(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Send ``[dvl] commands`` when asked to; log each result, report a failure."""
+        dvl = self.config.dvl
+        if not dvl.configure:
+            return
+        port = self.source
+        if not isinstance(port, CommandPort):
+            log.warning("dvl.setup_unsupported", port=port.name)
+            return
+        seen = bytearray()
+        run = functools.partial(
+            configure, port, dvl.commands, dvl.command_timeout_s, on_bytes=seen.extend
+        )
+        results = await loop.run_in_executor(self._io, run)
+        self._record(bytes(seen))
+        self.stats.setups += 1
+        for r in results:
+            log.info(
+                "dvl.command",
+                command=r.command,
+                outcome=r.outcome.value,
+                response=r.response,
+                elapsed_ms=round(r.elapsed_s * 1e3, 1),
+            )
+        text = failure_text(results)
+        if text is None:
+            log.info("dvl.configured", commands=len(results))
+            return
+        self.stats.setup_failures += 1
+        log.warning("dvl.setup_failed", reason=text, sent=[r.command for r in results])
+        self.link.send(self.pipeline.encoder.statustext(SEVERITY_WARNING, text))
+
+    def _record(self, data: bytes) -> None:
+        if self.recorder is not None:
+            self.recorder.write(data)
+
     async def _read_until_lost(self, loop: asyncio.AbstractEventLoop) -> None:
         while not self._reopen_source:
             data = await loop.run_in_executor(self._io, self.source.read)
+            self._record(data)  # an empty read still lets the recorder flush on time
             if not data:
                 continue
             arrival_us = wall_us()
@@ -330,13 +405,27 @@ class Bridge:
             decode_errors=d.header_errors + d.length_errors + d.malformed + d.truncated,
             bytes_skipped=d.bytes_skipped,
             reconnects=s.reconnects,
+            dvl_setups=s.setups,
+            dvl_setup_failures=s.setup_failures,
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,
             mavlink_sent=e.sent,
             mavlink_dropped=e.dropped,
             mavlink_errors=e.errors,
             mavlink_bad_frames=self.link.parser.bad_frames,
+            **self._record_stats(),
         )
+
+    def _record_stats(self) -> dict[str, int]:
+        if self.recorder is None:
+            return {}
+        r = self.recorder.stats
+        return {
+            "record_bytes": r.bytes_written,
+            "record_bytes_lost": r.bytes_lost,
+            "record_files": r.files_opened,
+            "record_errors": r.errors,
+        }
 
     async def _watchdog_loop(self) -> None:
         interval = watchdog_interval()

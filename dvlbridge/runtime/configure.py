@@ -1,9 +1,10 @@
 """Drive a :class:`~dvlbridge.dvl_setup.DvlSetup` over an open DVL port (blocking).
 
 This runs where the port is read (the daemon's reader thread), right after
-each (re)connect and before the bytes go back to the decoder. Every byte read
-meanwhile is also handed to ``on_bytes`` (the recorder and the decoder see the
-whole stream, the DVL's text answers included). A lost port raises
+each (re)connect and before the bytes go to the decoder. Every byte read
+meanwhile is also handed to ``on_bytes`` (the daemon records them; it does not
+decode them: ensembles in flight while the DVL is being set up are stale and
+in its old configuration). A lost port raises
 :class:`~dvlbridge.errors.TransportError` like any read.
 """
 

@@ -8,7 +8,7 @@ drives the non-blocking :class:`Endpoint` from the event loop.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 
 @dataclass
@@ -38,6 +38,7 @@ class ByteSource(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
 class CommandPort(ByteSource, Protocol):
     """A byte source that can also talk to the DVL's command interface."""
 
