@@ -437,6 +437,29 @@ def test_serial_source_on_a_pty_and_its_hangup() -> None:
         SerialSource("/dev/does-not-exist", 115_200).open()
 
 
+def test_serial_source_writes_and_breaks_only_where_a_line_can() -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    source = SerialSource(os.ttyname(slave), 115_200)
+    with pytest.raises(TransportError):
+        source.write(b"EX00000\r")  # not open
+    assert not source.send_break()
+    source.open()
+    source.write(b"EX00000\r")
+    assert os.read(master, 64) == b"EX00000\r"
+    assert source.send_break(0.01)  # a device opened as a serial port
+    source.close()
+    os.close(slave)
+    os.close(master)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        url = SerialSource(f"socket://127.0.0.1:{server.getsockname()[1]}", 115_200)
+        url.open()
+        assert not url.send_break()  # a socket carries no break
+        url.close()
+
+
 def test_backoff_is_capped() -> None:
     backoff = Backoff(initial=0.05, cap=1.0)
     delays = [backoff.next_delay() for _ in range(8)]
