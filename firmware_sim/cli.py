@@ -443,7 +443,7 @@ async def _replay(
         station.send(piece.data)
         ensembles += piece.ensembles
         junk += 1 - piece.ensembles
-    return {"junk_pieces": junk}
+    return {"faults": 0, "junk_pieces": junk}
 
 
 async def _run(args: argparse.Namespace) -> int:

@@ -9,14 +9,8 @@ beam count and ``usec``) and joins it to the messages by ``usec``.
 from __future__ import annotations
 
 import itertools
-import json
-import os
-import signal
 import socket
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.geometry import body_to_ned
 from dvlbridge.snapir import Trajectory, load_trajectory
+from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
 pytestmark = pytest.mark.hil
 
@@ -69,151 +64,59 @@ class Run:
         return [e for e in self.events if e.get("event") == name]
 
 
-def read_events(path: Path) -> list[dict[str, Any]]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
-
-
 @pytest.fixture
-def clean_env() -> Iterator[dict[str, str]]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DVLBRIDGE_")}
-    env["DVLBRIDGE_SERIAL_RECONNECT_MAX_S"] = "0.1"  # the test starts the bridge first
-    yield env
-
-
-@dataclass
-class Bridge:
-    """A running bridge, the UDP socket it sends to, and its log file."""
-
-    proc: subprocess.Popen[bytes]
-    udp: socket.socket
-    log_path: Path
-
-
-def start_bridge(
-    tmp_path: Path, env: dict[str, str], port_arg: str, extra: list[str] | None = None
-) -> Bridge:
-    """Start ``dvlbridge`` as a user does and wait until it says it is starting."""
-    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    udp.bind(("127.0.0.1", 0))
-    udp.settimeout(0.1)
-    log_path = tmp_path / "bridge.log"
-    bridge_cmd = [
-        sys.executable,
-        "-m",
-        "dvlbridge.cli",
-        "--port",
-        port_arg,
-        "--attitude",
-        "dvl",
-        "--mavlink",
-        f"udpout:127.0.0.1:{udp.getsockname()[1]}",
-        "--budget-ms",
-        "200",
-        "--log-format",
-        "json",
-        "--log-level",
-        "debug",
-        *(extra or []),
-    ]
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(bridge_cmd, stderr=log, env=env)
-    bridge = Bridge(proc, udp, log_path)
-    wait_for_log(bridge, '"bridge.starting"')
-    return bridge
-
-
-def wait_for_log(bridge: Bridge, text: str, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while text not in bridge.log_path.read_text():
-        assert bridge.proc.poll() is None, bridge.log_path.read_text()
-        assert time.monotonic() < deadline, f"the bridge did not log {text}"
-        time.sleep(0.05)
-
-
-def start_sim(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "firmware_sim", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        env=env,
-    )
-
-
-def listen_until_done(bridge: Bridge, sim: subprocess.Popen[bytes], timeout: float = 30.0) -> Run:
-    """Take MAVLink until the simulator is done (and 1 s more); SIGTERM the bridge."""
-    run = Run()
-    parser = mavlink2.MAVLink(None)
-    done_at = None
-    deadline = time.monotonic() + timeout
-    while done_at is None or time.monotonic() - done_at < 1.0:
-        assert time.monotonic() < deadline, "the simulator did not finish"
-        if done_at is None and sim.poll() is not None:
-            done_at = time.monotonic()
-        try:
-            data = bridge.udp.recv(65_536)
-        except TimeoutError:
-            continue
-        run.messages += parser.parse_buffer(data) or []
-    start = time.monotonic()
-    bridge.proc.send_signal(signal.SIGTERM)
-    run.exit_code = bridge.proc.wait(timeout=5)
-    run.stop_s = time.monotonic() - start
-    return run
-
-
-def finish(run: Run, bridge: Bridge, *procs: subprocess.Popen[bytes] | None) -> Run:
-    """Kill what is still running, close the socket, read the bridge's log."""
-    for proc in (*procs, bridge.proc):
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    bridge.udp.close()
-    run.events = read_events(bridge.log_path)
-    return run
-
-
-def sim_args(*extra: str) -> list[str]:
-    return [
-        "--trajectory",
-        str(TRAJECTORY),
-        "--speed",
-        SPEED,
-        "--count",
-        str(COUNT),
-        "--seed",
-        "3",
-        *extra,
-    ]
+def clean_env() -> dict[str, str]:
+    """The bridge's settings for these tests (the harness drops the caller's DVLBRIDGE_*)."""
+    return {"DVLBRIDGE_SERIAL_RECONNECT_MAX_S": "0.1"}  # the test starts the bridge first
 
 
 def run_bridge_and_sim(
     tmp_path: Path,
     env: dict[str, str],
     port_arg: str,
-    sim_extra: list[str],
+    sim_args: list[str],
     extra: list[str] | None = None,
 ) -> Run:
-    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
-    bridge = start_bridge(tmp_path, env, port_arg, extra)
-    sim = None
+    """Start the bridge, then the simulator on the test trajectory; listen; SIGTERM."""
+    stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
+    return run_bridge(tmp_path, env, port_arg, [*stream, "--seed", "3", *sim_args], extra)
+
+
+def run_bridge(
+    tmp_path: Path,
+    env: dict[str, str],
+    port_arg: str,
+    sim_args: list[str],
+    extra: list[str] | None = None,
+    *,
+    timeout: float = 30.0,
+) -> Run:
+    """Start the bridge, then ``firmware-sim SIM_ARGS``; listen until the simulator is done."""
+    listener = MavlinkListener(keep_messages=True)
+    args = ["--attitude", "dvl", "--budget-ms", "200", "--log-level", "debug", *(extra or [])]
+    bridge = BridgeProcess(port_arg, listener.url, tmp_path / "bridge.log", args, env=env)
+    sim: SimProcess | None = None
     run = Run()
     try:
-        sim = start_sim(sim_args(*sim_extra), env)
-        run = listen_until_done(bridge, sim)
+        assert bridge.wait_for_event("bridge.starting", timeout=60), bridge.log_path.read_text()
+        sim = SimProcess(None, sim_args, tmp_path / "sim.log")
+        deadline = time.monotonic() + timeout
+        while sim.running():
+            assert time.monotonic() < deadline, "the simulator did not finish"
+            listener.poll(0.1)
+        listener.drain_quiet(1.0, timeout=30)
     finally:
-        finish(run, bridge, sim)
+        if sim is not None:
+            sim.stop()
+        run.exit_code, run.stop_s = bridge.terminate()
+        listener.close()
+    assert listener.messages is not None
+    run.messages = listener.messages
+    run.events = [e for e in bridge.log_lines() if isinstance(e, dict)]
     return run
 
 
-def check_stream(
-    run: Run, trajectory: Trajectory, *, with_faults: bool, first_at_most: int = 10
-) -> None:
+def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None:
     """Everything the bridge must deliver for the stream it decoded."""
     assert run.exit_code == 0 and run.stop_s < 1.0, (run.exit_code, run.stop_s)
     sent = {e["usec"]: e for e in run.logged("velocity.sent")}
@@ -223,7 +126,7 @@ def check_stream(
     assert len(vse) == len(sent) and {m.usec for m in vse} == set(sent)
     decoded = sorted([e["ensemble"] for e in sent.values()] + [e["ensemble"] for e in none])
     assert decoded == list(range(decoded[0], COUNT + 1)), "an ensemble was lost or repeated"
-    assert decoded[0] <= first_at_most, decoded[:3]  # the bridge found the port early
+    assert decoded[0] <= 10, decoded[:3]  # the bridge found the port within 0.5 s of stream
     usecs = [m.usec for m in vse]
     assert all(b > a for a, b in itertools.pairwise(usecs))
     assert len(run.of_type("HEARTBEAT")) >= 2
@@ -288,18 +191,12 @@ def test_tcp_socket_url(tmp_path: Path, clean_env: dict[str, str]) -> None:
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
 
 
-def janus_config(tmp_path: Path) -> Path:
+def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str, str]) -> None:
     """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
     config = tmp_path / "dvlbridge.toml"
     config.write_text(
         '[dvl]\nlayout = "janus"\nmounting_roll_deg = 180.0\nmounting_yaw_deg = 90.0\n'
     )
-    return config
-
-
-def test_janus_head_through_the_config_file(tmp_path: Path, clean_env: dict[str, str]) -> None:
-    """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
-    config = janus_config(tmp_path)
     link = tmp_path / "dvl"
     run = run_bridge_and_sim(
         tmp_path,

@@ -17,12 +17,8 @@ from test_hil import (
     Run,
     check_stream,
     clean_env,
-    finish,
-    janus_config,
-    listen_until_done,
+    run_bridge,
     run_bridge_and_sim,
-    start_bridge,
-    start_sim,
     window,
 )
 
@@ -48,6 +44,27 @@ REPLAY_SPEED = "100"
 SPEED_TOLERANCE = 0.004
 
 
+def janus_config(tmp_path: Path) -> Path:
+    """An RDI Janus head mounted down, beam 3 forward, described in a TOML file."""
+    config = tmp_path / "dvlbridge.toml"
+    config.write_text(
+        '[dvl]\nlayout = "janus"\nmounting_roll_deg = 180.0\nmounting_yaw_deg = 90.0\n'
+    )
+    return config
+
+
+def run_earth_janus_head(tmp_path: Path, env: dict[str, str]) -> Run:
+    """The bridge on a simulated Janus head started in earth coordinates, with the dropouts."""
+    link = tmp_path / "dvl"
+    return run_bridge_and_sim(
+        tmp_path,
+        env,
+        str(link),
+        ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
+        extra=["--config", str(janus_config(tmp_path))],
+    )
+
+
 def test_the_bridge_configures_an_earth_coordinate_dvl_to_beam_and_repairs(
     tmp_path: Path, clean_env: dict[str, str]
 ) -> None:
@@ -60,14 +77,7 @@ def test_the_bridge_configures_an_earth_coordinate_dvl_to_beam_and_repairs(
         "DVLBRIDGE_REPAIR_ORDER": "constrained,average",
         "DVLBRIDGE_DVL_CONFIGURE": "true",
     }
-    link = tmp_path / "dvl"
-    run = run_bridge_and_sim(
-        tmp_path,
-        env,
-        str(link),
-        ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
-        extra=["--config", str(janus_config(tmp_path))],
-    )
+    run = run_earth_janus_head(tmp_path, env)
     commands = [(e["command"][:2], e["outcome"]) for e in run.logged("dvl.command")]
     assert commands == [(c[:2], "ok") for c in DEFAULT_COMMANDS], commands
     assert len(run.logged("dvl.configured")) == 1 and not run.logged("dvl.setup_failed")
@@ -110,14 +120,7 @@ def test_earth_coordinates_flow_as_the_dvls_own_velocity_without_configure(
 ) -> None:
     """No configuration: the DVL's own earth velocity goes out as stage ``dvl``, and a
     two-beam dropout (every component bad) gives no velocity at all."""
-    link = tmp_path / "dvl"
-    run = run_bridge_and_sim(
-        tmp_path,
-        clean_env,
-        str(link),
-        ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
-        extra=["--config", str(janus_config(tmp_path))],
-    )
+    run = run_earth_janus_head(tmp_path, clean_env)
     trajectory = load_trajectory(TRAJECTORY)
     assert run.exit_code == 0
     sent = {e["usec"]: e for e in run.logged("velocity.sent")}
@@ -181,16 +184,8 @@ def test_replayed_real_file_gives_one_message_per_usable_ensemble(
     link = tmp_path / "dvl"
     # RDI heads; the files ping every 1.3-3 s, so the repair history must span 3 s gaps
     env = {**clean_env, "DVLBRIDGE_DVL_LAYOUT": "janus", "DVLBRIDGE_DVL_MAX_HISTORY_GAP_S": "10"}
-    bridge = start_bridge(tmp_path, env, str(link))
-    sim = None
-    run = Run()
-    try:
-        sim = start_sim(
-            ["--replay", str(path), "--pty", "--link", str(link), "--speed", REPLAY_SPEED], env
-        )
-        run = listen_until_done(bridge, sim, timeout=120.0)
-    finally:
-        finish(run, bridge, sim)
+    replay = ["--replay", str(path), "--pty", "--link", str(link), "--speed", REPLAY_SPEED]
+    run = run_bridge(tmp_path, env, str(link), replay, timeout=120.0)
     sent = {e["usec"]: e for e in run.logged("velocity.sent")}
     vse = run.of_type("VISION_SPEED_ESTIMATE")
     assert run.exit_code == 0
