@@ -109,8 +109,12 @@ def test_a_failed_setup_is_reported_and_the_bridge_runs_on(
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=False)
     recorded = b"".join(p.read_bytes() for p in sorted(recordings.glob("dvl-*.pd0")))
     assert b"WZ9\r\nERR " in recorded
-    ensembles = split_ensembles(sent.read_bytes())  # every ensemble the simulator sent
-    assert sum(recorded.count(e) for e in ensembles) == len(ensembles)
+    # every ensemble the simulator sent, once, from the first one after the bridge opened
+    # the port (opening a serial port discards what was waiting in it)
+    ensembles = split_ensembles(sent.read_bytes())
+    first = next(k for k, e in enumerate(ensembles) if e in recorded)
+    assert first < 10
+    assert [recorded.count(e) for e in ensembles[first:]] == [1] * (len(ensembles) - first)
     after_start = recorded[recorded.rindex(b"CS\r\n") + 4 :]  # pinging again: PD0 only
     assert after_start == b"".join(ensembles[-len(split_ensembles(after_start)) :])
 
