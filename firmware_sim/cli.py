@@ -112,8 +112,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="firmware-sim",
         description="Replay a Snapir AUV trajectory as the PD0 bottom-track stream of a "
-        "Teledyne RDI Navigator, with beam dropouts and byte faults on demand.",
+        "Teledyne RDI Navigator, with beam dropouts and byte faults on demand, answering "
+        "TRDI-style commands (===, CR, EX, BP, TE, TP, TS, CS) on its pty and TCP "
+        "connections; or replay a recorded PD0 file unchanged (--replay).",
     )
+    _source_arguments(parser)
+    _output_arguments(parser)
+    _pace_arguments(parser)
+    _fault_arguments(parser)
+    return parser
+
+
+def _source_arguments(parser: argparse.ArgumentParser) -> None:
+    """What is streamed: a trajectory (and how the head sees it) or a file."""
     src = parser.add_argument_group("source")
     src.add_argument(
         "--trajectory",
@@ -150,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_ALTITUDE_M,
         help=f"altitude over the bottom for the beam ranges, m (default {DEFAULT_ALTITUDE_M})",
     )
+
+
+def _output_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where the stream goes."""
     out = parser.add_argument_group("outputs (at least one)")
     out.add_argument(
         "--pty", action="store_true", help="stream on a pseudo-terminal; its path is printed"
@@ -159,6 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--tcp", type=_host_port, metavar="HOST:PORT", help="serve the stream to TCP clients"
     )
     out.add_argument("--output", type=Path, metavar="FILE", help="write a PD0 file")
+
+
+def _pace_arguments(parser: argparse.ArgumentParser) -> None:
+    """How fast and how long."""
     pace = parser.add_argument_group("pace")
     pace.add_argument(
         "--speed",
@@ -169,6 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pace.add_argument("--loop", action="store_true", help="repeat the trajectory forever")
     pace.add_argument("--count", type=_positive_int, help="stop after N ensembles")
+
+
+def _fault_arguments(parser: argparse.ArgumentParser) -> None:
+    """Beam dropouts, byte faults and hang-ups."""
     faults = parser.add_argument_group("faults")
     faults.add_argument(
         "--drop",
@@ -204,7 +227,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --pty: hang up the pty and remove --link at START seconds of stream time, "
         "open a fresh pty DURATION later; repeatable",
     )
-    return parser
 
 
 def _configure_logging() -> None:
