@@ -33,6 +33,7 @@ from dvlbridge.repair.base import Outcome
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.runtime.bridge import Bridge, Sources
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
+from dvlbridge.signing import ticks
 from dvlbridge.transport.mavlink_endpoints import (
     TcpClient,
     UdpIn,
@@ -99,9 +100,16 @@ class Harness:
     def of_type(self, name: str) -> list[Any]:
         return [m for m in self.collect() if m.get_type() == name]
 
-    def send_attitude(self, roll: float, pitch: float, yaw: float) -> None:
+    def send_heartbeat(self, sender: Any = None) -> None:
+        """An ArduSub HEARTBEAT, from the autopilot unless another ``sender`` is given."""
+        msg = mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+        )
+        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
+
+    def send_attitude(self, roll: float, pitch: float, yaw: float, sender: Any = None) -> None:
         msg = mavlink2.MAVLink_attitude_message(0, roll, pitch, yaw, 0, 0, 0)
-        self.endpoint.peer.send(msg.pack(self.autopilot))
+        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
 
     async def feed(self, *chunks: bytes, gap: float | None = None) -> None:
         """Push each chunk and wait until the bridge has dealt with it; with ``gap``, push
@@ -291,6 +299,7 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
 
     async def script(h: Harness) -> None:
         await h.feed(pd0(1))  # no ATTITUDE yet: the DVL's heading (45)
+        h.send_heartbeat()
         h.send_attitude(0.0, 0.0, yaw)
         await until(lambda: h.bridge.pipeline.attitude_fresh(time.monotonic()))
         await h.feed(pd0(2))  # fresh autopilot attitude (120)
@@ -307,6 +316,86 @@ def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None
     requests = h.of_type("COMMAND_LONG")
     assert requests and requests[0].command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
     assert requests[0].param1 == mavlink2.MAVLINK_MSG_ID_ATTITUDE
+
+
+def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Path) -> None:
+    config = config_module.load({"port": "loop", "attitude": "autopilot"}, env=_env(tmp_path))
+    h = Harness(config)
+    stranger = mavlink2.MAVLink(None, srcSystem=1, srcComponent=50)  # the vehicle's id, spoofed
+    other_system = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    spoofed = np.radians(-60.0)
+
+    async def script(h: Harness) -> None:
+        h.send_heartbeat()
+        h.send_heartbeat(stranger)
+        h.send_attitude(0.0, 0.0, spoofed, stranger)
+        h.send_attitude(0.0, 0.0, spoofed, other_system)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(1))  # only strangers' attitudes: the DVL's heading (45)
+        h.send_attitude(0.0, 0.0, np.radians(120.0))
+        h.send_attitude(0.0, 0.0, spoofed, stranger)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(2))  # the autopilot's (120), not the later spoofed one
+
+    run_with(h, script)
+    got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
+    np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
+    np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, np.radians(120.0)), atol=0.01)
+    stats = h.bridge.link.parser.stats
+    assert h.bridge.link.parser.autopilot == (1, 1)
+    assert stats.rejected == {"other_component": 3, "other_system": 1}
+    assert stats.accepted == 1
+
+
+def test_signed_link_rejects_unsigned_wrongly_signed_and_replayed_attitude(
+    tmp_path: Path,
+) -> None:
+    key = bytes(range(100, 132))
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(key)
+    key_file.chmod(0o600)
+    env = {
+        **_env(tmp_path),
+        "DVLBRIDGE_MAVLINK_SIGNING_KEY_FILE": str(key_file),
+        "DVLBRIDGE_ATTITUDE_STALE_S": "10",
+    }
+    h = Harness(config_module.load({"port": "loop", "attitude": "autopilot"}, env=env))
+    h.autopilot.signing.secret_key = key
+    h.autopilot.signing.timestamp = ticks(time.time())
+    h.autopilot.signing.sign_outgoing = True
+    h.parser.signing.secret_key = key  # the test's parser checks the bridge's signatures
+    unsigned = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)  # the autopilot's ids
+    wrong_key = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    wrong_key.signing.secret_key = bytes(32)
+    wrong_key.signing.timestamp = ticks(time.time()) + 10**6
+    wrong_key.signing.sign_outgoing = True
+    spoofed = np.radians(-60.0)
+
+    async def script(h: Harness) -> None:
+        h.send_heartbeat(unsigned)  # cannot identify the autopilot
+        h.send_attitude(0.0, 0.0, spoofed, unsigned)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(1))  # no trusted attitude: the DVL's heading (45)
+        h.send_heartbeat()
+        genuine = mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, np.radians(120.0), 0, 0, 0)
+        recorded = genuine.pack(h.autopilot)
+        h.endpoint.peer.send(recorded)
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(2))  # the autopilot's (120)
+        h.send_attitude(0.0, 0.0, spoofed, wrong_key)
+        h.send_attitude(0.0, 0.0, spoofed, unsigned)
+        h.send_attitude(0.0, 0.0, np.radians(30.0))  # genuine, newer
+        h.endpoint.peer.send(recorded)  # an old genuine one, replayed
+        await asyncio.sleep(0.05)
+        await h.feed(pd0(3))  # the newest genuine one (30), not the replayed 120
+
+    run_with(h, script)
+    got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
+    for vse, yaw in zip(got, (45.0, 120.0, 30.0), strict=True):
+        np.testing.assert_allclose(vse, body_to_ned(V, 0, 0, np.radians(yaw)), atol=0.01)
+    assert h.messages and all(m.get_signed() for m in h.messages)
+    assert h.parser.signing.goodsig_count == len(h.messages)
+    assert h.bridge.link.parser.stats.rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
@@ -371,6 +460,39 @@ def test_sighup_reloads_and_bad_reload_keeps_running(tmp_path: Path) -> None:
     run_with(h, script)
     vse = h.of_type("VISION_SPEED_ESTIMATE")
     assert [m.reset_counter for m in vse] == [0, 1]
+
+
+def test_reload_keeps_the_link_state_unless_the_mavlink_section_changes(tmp_path: Path) -> None:
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(bytes(32))
+    key_file.chmod(0o600)
+    base = {**_env(tmp_path), "DVLBRIDGE_MAVLINK_SIGNING_KEY_FILE": str(key_file)}
+    changes = iter(
+        [
+            {"DVLBRIDGE_REPAIR_ORDER": "average,constrained"},
+            {"DVLBRIDGE_MAVLINK_AUTOPILOT_SYSID": "1"},
+            {"DVLBRIDGE_MAVLINK_AUTOPILOT_SYSID": "1"},
+        ]
+    )
+
+    def reload() -> Config:
+        return config_module.load({"port": "loop"}, env={**base, **next(changes)})
+
+    h = Harness(config_module.load({"port": "loop"}, env=base), reload=reload)
+
+    async def script(h: Harness) -> None:
+        first = h.bridge.link.parser
+        await h.bridge._reload_config()  # the repair order only: same identification, streams
+        assert h.bridge.link.parser is first
+        key_file.chmod(0o644)
+        await h.bridge._reload_config()  # an unfit key file: the running configuration stays
+        assert h.bridge.link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
+        key_file.chmod(0o600)
+        await h.bridge._reload_config()
+        assert h.bridge.link.parser is not first
+        assert h.bridge.link.parser.signing is h.bridge.pipeline.encoder.signing is not None
+
+    run_with(h, script)
 
 
 def test_sigterm_stops_quickly(tmp_path: Path) -> None:
