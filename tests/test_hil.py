@@ -77,7 +77,21 @@ def run_bridge_and_sim(
     sim_args: list[str],
     extra: list[str] | None = None,
 ) -> Run:
-    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
+    """Start the bridge, then the simulator on the test trajectory; listen; SIGTERM."""
+    stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
+    return run_bridge(tmp_path, env, port_arg, [*stream, "--seed", "3", *sim_args], extra)
+
+
+def run_bridge(
+    tmp_path: Path,
+    env: dict[str, str],
+    port_arg: str,
+    sim_args: list[str],
+    extra: list[str] | None = None,
+    *,
+    timeout: float = 30.0,
+) -> Run:
+    """Start the bridge, then ``firmware-sim SIM_ARGS``; listen until the simulator is done."""
     listener = MavlinkListener(keep_messages=True)
     args = ["--attitude", "dvl", "--budget-ms", "200", "--log-level", "debug", *(extra or [])]
     bridge = BridgeProcess(port_arg, listener.url, tmp_path / "bridge.log", args, env=env)
@@ -85,9 +99,8 @@ def run_bridge_and_sim(
     run = Run()
     try:
         assert bridge.wait_for_event("bridge.starting", timeout=60), bridge.log_path.read_text()
-        stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
-        sim = SimProcess(None, [*stream, "--seed", "3", *sim_args], tmp_path / "sim.log")
-        deadline = time.monotonic() + 30
+        sim = SimProcess(None, sim_args, tmp_path / "sim.log")
+        deadline = time.monotonic() + timeout
         while sim.running():
             assert time.monotonic() < deadline, "the simulator did not finish"
             listener.poll(0.1)

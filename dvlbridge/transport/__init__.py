@@ -8,7 +8,7 @@ drives the non-blocking :class:`Endpoint` from the event loop.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 
 @dataclass
@@ -36,6 +36,18 @@ class ByteSource(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class CommandPort(ByteSource, Protocol):
+    """A byte source that can also talk to the DVL's command interface."""
+
+    def write(self, data: bytes) -> None:
+        """Send bytes; raises :class:`~dvlbridge.errors.TransportError`."""
+
+    def send_break(self) -> bool:
+        """A hard break where the line can carry one; False where it cannot."""
+        ...
 
 
 class Endpoint(Protocol):
