@@ -4,7 +4,8 @@ Everything the sandbox applies is read from ``systemd/dvlbridge.service``.
 The probe shows what a process inside may and may not do; the
 hardware-in-the-loop run puts the real daemon inside, on a pty that is
 accessible as a serial port is (root:dialout 0660), and checks that it
-repairs two-beam dropouts with its network and reports to systemd.
+repairs two-beam dropouts with its network, records the raw stream ([record]
+dir) under its state directory and reports to systemd.
 
 These need root (as CI has) and a kernel with seccomp and mount namespaces;
 they skip, saying why, where the machine lacks one.
@@ -177,6 +178,8 @@ def _pty_as_serial_port(link: Path) -> str:
 
 #: The simulator drops beams 1 and 2 from this stream time (s) for DROP_S seconds.
 DROP_AT_S, DROP_S = 200, 30
+#: The recording directory the daemon is given: inside the unit's StateDirectory=.
+RECORD_DIR = f"/var/lib/{UNIT.state_directories[0]}/recordings"
 #: Velocities repaired by the network to wait for.
 REPAIRS = 20
 
@@ -208,7 +211,7 @@ def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
             port,
             listener.url,
             tmp_path / "bridge.log",
-            ["--attitude", "dvl", "--log-level", "debug"],
+            ["--attitude", "dvl", "--log-level", "debug", "--record", RECORD_DIR],
             env={"NOTIFY_SOCKET": address},
             wrapper=["sandbox-run", *dirs.args(), "--"],
         )
@@ -227,6 +230,10 @@ def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
     assert got, f"messages {listener.speeds}; see {bridge.log_path}"
     assert code == 0
     assert min(digest.sent) < DROP_AT_S  # it had the history before the dropout began
+    # [record] dir under the state directory: the raw stream, written by the service user
+    recordings = list((dirs.state / Path(RECORD_DIR).name).glob("*.pd0"))
+    assert recordings and sum(f.stat().st_size for f in recordings) > 0
+    assert {f.stat().st_uid for f in recordings} == {sandbox.Identity.of(UNIT).uid}
     assert digest.final["stages"]["missbeamnet"] >= REPAIRS
     assert digest.errors == 0, digest.unparsed[:5]
     assert not digest.unexpected(), digest.unexpected()
