@@ -25,18 +25,49 @@ CONFIDENCE_ZERO_SIGMA = 0.1
 MAX_DELTA_GAP_S = 2.0
 #: STATUSTEXT text field length.
 STATUSTEXT_LEN = 50
+#: NAMED_VALUE_FLOAT / NAMED_VALUE_INT name field length.
+NAMED_VALUE_LEN = 10
 #: DISTANCE_SENSOR limits (cm): what a bottom-tracking DVL can range.
 DISTANCE_MIN_CM = 20
 DISTANCE_MAX_CM = 20_000
 
 MSG_ID_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+MSG_ID_GPS_GLOBAL_ORIGIN = mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 SEVERITY_WARNING = mavlink2.MAV_SEVERITY_WARNING
 SEVERITY_INFO = mavlink2.MAV_SEVERITY_INFO
 
 
+def sigma_confidence(sigma: float) -> float:
+    """0-100 % from a velocity sigma: linear from 100 % at 0 to 0 % at CONFIDENCE_ZERO_SIGMA.
+
+    A sigma that is not finite gives 0 %.
+    """
+    if not math.isfinite(sigma):
+        return 0.0
+    return float(np.clip(100.0 * (1.0 - sigma / CONFIDENCE_ZERO_SIGMA), 0.0, 100.0))
+
+
 def confidence(estimate: VelocityEstimate) -> float:
-    """0-100 % from the velocity sigma: linear from 100 % at 0 to 0 % at CONFIDENCE_ZERO_SIGMA."""
-    return float(np.clip(100.0 * (1.0 - estimate.sigma / CONFIDENCE_ZERO_SIGMA), 0.0, 100.0))
+    """VISION_POSITION_DELTA ``confidence``: :func:`sigma_confidence` of the estimate's sigma."""
+    return sigma_confidence(estimate.sigma)
+
+
+def sigma_quality(sigma: float) -> int:
+    """ODOMETRY ``quality``: the confidence as 1-100, or -1 (invalid) when it is 0 %.
+
+    ODOMETRY reserves 0 for "unknown"; the bridge always knows its sigma, so a
+    trustworthy velocity is at least 1 and one whose sigma reaches
+    CONFIDENCE_ZERO_SIGMA (or is not finite) is marked invalid rather than sent as 0.
+    """
+    value = sigma_confidence(sigma)
+    return -1 if value <= 0.0 else max(1, round(value))
+
+
+def _name(name: str) -> bytes:
+    raw = name.encode("ascii")
+    if len(raw) > NAMED_VALUE_LEN:
+        raise ValueError(f"NAMED_VALUE name {name!r} is longer than {NAMED_VALUE_LEN}")
+    return raw
 
 
 def _wrap(angle: float) -> float:
@@ -104,6 +135,65 @@ class MavlinkEncoder:
             )
         )
 
+    def param_request_read(self, target_system: int, target_component: int, name: str) -> bytes:
+        return self._pack(
+            mavlink2.MAVLink_param_request_read_message(
+                target_system, target_component, name.encode("ascii"), -1
+            )
+        )
+
+    def param_set(
+        self, target_system: int, target_component: int, name: str, wire: float, kind: int
+    ) -> bytes:
+        """PARAM_SET with the value already encoded for the wire (see autopilot.params)."""
+        return self._pack(
+            mavlink2.MAVLink_param_set_message(
+                target_system, target_component, name.encode("ascii"), wire, kind
+            )
+        )
+
+    def set_gps_global_origin(
+        self, target_system: int, lat_e7: int, lon_e7: int, alt_mm: int, time_usec: int
+    ) -> bytes:
+        return self._pack(
+            mavlink2.MAVLink_set_gps_global_origin_message(
+                target_system, lat_e7, lon_e7, alt_mm, time_usec
+            )
+        )
+
+    def request_message(self, target_system: int, target_component: int, msg_id: int) -> bytes:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one ``msg_id`` now."""
+        return self._pack(
+            mavlink2.MAVLink_command_long_message(
+                target_system,
+                target_component,
+                mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                0,
+                float(msg_id),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            )
+        )
+
+    def timesync(self, tc1: int, ts1: int) -> bytes:
+        return self._pack(mavlink2.MAVLink_timesync_message(tc1, ts1))
+
+    def named_value_float(self, time_boot_ms: int, name: str, value: float) -> bytes:
+        return self._pack(
+            mavlink2.MAVLink_named_value_float_message(
+                time_boot_ms % 2**32, _name(name), float(value)
+            )
+        )
+
+    def named_value_int(self, time_boot_ms: int, name: str, value: int) -> bytes:
+        return self._pack(
+            mavlink2.MAVLink_named_value_int_message(time_boot_ms % 2**32, _name(name), int(value))
+        )
+
     def vision_speed_estimate(self, estimate: VelocityEstimate, reset_counter: int) -> bytes:
         v = estimate.velocity_ned
         cov = [float(c) for c in estimate.covariance_ned.reshape(9)]
@@ -140,13 +230,19 @@ class MavlinkEncoder:
         """A discontinuity: the next position delta has no predecessor."""
         self._previous = None
 
-    def odometry(self, estimate: VelocityEstimate, reset_counter: int) -> bytes:
-        """PX4's input: body-frame (FRD) velocity, position unknown (NaN)."""
+    def odometry(
+        self, estimate: VelocityEstimate, reset_counter: int, time_usec: int | None = None
+    ) -> bytes:
+        """PX4's input: body-frame (FRD) velocity, position unknown (NaN).
+
+        ``time_usec`` is the measurement time in the autopilot's clock once time sync
+        has converged; without it the bridge's own ``estimate.usec`` is sent.
+        """
         v = estimate.body.velocity
         nan = math.nan
         return self._pack(
             mavlink2.MAVLink_odometry_message(
-                estimate.usec,
+                estimate.usec if time_usec is None else time_usec,
                 mavlink2.MAV_FRAME_LOCAL_FRD,
                 mavlink2.MAV_FRAME_BODY_FRD,
                 nan,
@@ -163,7 +259,7 @@ class MavlinkEncoder:
                 odometry_velocity_covariance(estimate.body.covariance),
                 reset_counter % 256,
                 mavlink2.MAV_ESTIMATOR_TYPE_VISION,
-                round(confidence(estimate)),
+                sigma_quality(estimate.sigma),
             )
         )
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from support.estimates import body, estimate
 
 from dvlbridge.mavlink_out import (
     MSG_ID_ATTITUDE,
@@ -17,29 +17,9 @@ from dvlbridge.mavlink_out import (
     confidence,
     odometry_velocity_covariance,
     quaternion,
+    sigma_quality,
 )
-from dvlbridge.velocity import Attitude, BodyVelocity, VelocityEstimate, to_ned
-
-
-def body(
-    v: tuple[float, float, float], sigma: float = 0.01, altitude: float | None = 9.5
-) -> BodyVelocity:
-    return BodyVelocity(
-        ensemble_number=1,
-        time=datetime(2022, 6, 8, tzinfo=UTC),
-        velocity=np.array(v),
-        covariance=np.diag([sigma**2, 2 * sigma**2, 3 * sigma**2]) + 1e-6,
-        beams=np.zeros(4),
-        stage="measured",
-        n_valid=4,
-        beam_sigma=sigma,
-        altitude_m=altitude,
-        dvl_attitude=Attitude(0.0, 0.0, 0.0, "dvl"),
-    )
-
-
-def estimate(usec: int = 1_000_000, yaw: float = 0.3, sigma: float = 0.01) -> VelocityEstimate:
-    return to_ned(body((1.0, 0.2, -0.1), sigma), Attitude(0.05, -0.02, yaw, "autopilot"), usec)
+from dvlbridge.velocity import Attitude, to_ned
 
 
 def parse(data: bytes) -> list[Any]:
@@ -172,3 +152,34 @@ def test_parser_keeps_target_attitude_only_and_counts_garbage() -> None:
     assert len(got) == 1
     assert got[0].attitude.roll == pytest.approx(0.1) and got[0].attitude.source == "autopilot"
     assert parser.bad_frames == 2
+
+
+def test_odometry_quality_from_sigma_and_invalid_when_untrustworthy() -> None:
+    enc = MavlinkEncoder(1, 197)
+    good = one(enc.odometry(estimate(sigma=0.002), 0))
+    poor = one(enc.odometry(estimate(sigma=0.04), 0))
+    assert 1 <= poor.quality < good.quality <= 100
+    assert good.quality == sigma_quality(estimate(sigma=0.002).sigma)
+    assert one(enc.odometry(estimate(sigma=1.0), 0)).quality == -1
+    assert sigma_quality(math.nan) == -1
+
+
+def test_odometry_time_in_the_autopilots_clock_when_given() -> None:
+    enc = MavlinkEncoder(1, 197)
+    assert one(enc.odometry(estimate(usec=5), 0)).time_usec == 5
+    assert one(enc.odometry(estimate(usec=5), 0, time_usec=77)).time_usec == 77
+
+
+def test_autopilot_messages_round_trip() -> None:
+    enc = MavlinkEncoder(1, 197)
+    read = one(enc.param_request_read(1, 1, "EK3_SRC1_POSXY"))
+    assert (read.param_id, read.param_index, read.target_system) == ("EK3_SRC1_POSXY", -1, 1)
+    origin = one(enc.set_gps_global_origin(1, 328201000, 349551000, -12500, 7))
+    assert (origin.latitude, origin.longitude, origin.altitude) == (328201000, 349551000, -12500)
+    sync = one(enc.timesync(0, 123))
+    assert (sync.tc1, sync.ts1) == (0, 123)
+    named = one(enc.named_value_float(1000, "DVL_SIGH", 0.25))
+    assert (named.name, named.value) == ("DVL_SIGH", 0.25)
+    assert one(enc.named_value_int(1000, "DVL_BEAMS", 3)).value == 3
+    with pytest.raises(ValueError, match="longer than 10"):
+        enc.named_value_float(0, "ELEVEN_CHARS", 1.0)
