@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
+from dvlbridge.autopilot.origin import origin_problem
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.chain import STAGE_NAMES
 from dvlbridge.transport.mavlink_endpoints import parse_url
@@ -50,6 +51,28 @@ def _one_of(*choices: str) -> Check:
 
 def _not_empty(value: Any) -> str | None:
     return None if value else "must not be empty"
+
+
+def _origin(value: Any) -> str | None:
+    return origin_problem(value) if value else None
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """(host, port) of ``HOST:PORT``; ValueError says why not."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65_536:
+        raise ValueError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def _listen(value: Any) -> str | None:
+    if not value:
+        return None
+    try:
+        parse_listen(value)
+    except ValueError as err:
+        return str(err)
+    return None
 
 
 def _opt(default: Any, check: Check | None = None, doc: str = "") -> Any:
@@ -110,6 +133,22 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class AutopilotConfig:
+    origin: tuple[float, ...] = _opt((), _origin, "[lat_deg, lon_deg, alt_m]; empty: none sent")
+    origin_tries: int = _opt(6, _between(1, 100))
+    check_parameters: bool = _opt(True, doc="read and compare the EKF's parameters")
+    param_retry_s: float = _opt(1.0, _between(0.05, 60.0))
+    param_tries: int = _opt(3, _between(1, 20))
+    timesync: bool = _opt(True, doc="answer TIMESYNC and estimate the autopilot's clock")
+    health: bool = _opt(True, doc="NAMED_VALUE_* at 1 Hz and STATUSTEXT on state changes")
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    listen: str = _opt("", _listen, 'HOST:PORT of the status page ("127.0.0.1:8088"); "": off')
+
+
+@dataclass(frozen=True)
 class Config:
     serial: SerialConfig = field(default_factory=SerialConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
@@ -117,6 +156,8 @@ class Config:
     dvl: DvlConfig = field(default_factory=DvlConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    status: StatusConfig = field(default_factory=StatusConfig)
     #: The file the configuration came from (kept for SIGHUP reloads).
     source_file: Path | None = None
 
@@ -164,6 +205,17 @@ def _convert(value: Any, hint: Any, from_text: bool) -> Any:
         if from_text and isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
             return False
         raise ValueError("must be true or false" + (" or auto" if optional else ""))
+    if "tuple[float" in text:
+        if from_text and isinstance(value, str):
+            try:
+                value = [float(v) for v in value.split(",") if v.strip()]
+            except ValueError:
+                raise ValueError("must be a list of numbers") from None
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise ValueError("must be a list of numbers")
+        return tuple(float(v) for v in value)
     if "tuple" in text:
         if from_text and isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
@@ -236,12 +288,14 @@ def load(
     cli: Mapping[str, Any] | None = None,
     env: Mapping[str, str] | None = None,
     config_file: Path | None = None,
+    require_port: bool = True,
 ) -> Config:
     """Merge defaults, the file, the environment and the command line; validate once.
 
     ``cli`` maps argparse destinations (see :data:`CLI_KEYS`) to values, None
     meaning "not given". ``env`` defaults to :data:`os.environ`. The file is
-    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none.
+    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none. Tools that never open
+    the DVL pass ``require_port=False``.
     """
     env = os.environ if env is None else env
     cli = cli or {}
@@ -280,15 +334,15 @@ def load(
         sections[section] = cls(**values)
 
     config = Config(**sections, source_file=config_file)
-    problems += _cross_checks(config)
+    problems += _cross_checks(config, require_port)
     if problems:
         raise ConfigError(problems)
     return config
 
 
-def _cross_checks(config: Config) -> list[str]:
+def _cross_checks(config: Config, require_port: bool) -> list[str]:
     problems = []
-    if not config.serial.port:
+    if require_port and not config.serial.port:
         problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
     if not config.repair.order:
         problems.append("repair.order must name at least one stage")
