@@ -58,9 +58,9 @@ def _origin(value: Any) -> str | None:
 
 
 def parse_listen(text: str) -> tuple[str, int]:
-    """(host, port) of ``HOST:PORT``; ValueError says why not."""
+    """(host, port) of ``HOST:PORT``, port 0 meaning any free one; ValueError says why not."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65_536:
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65_536:
         raise ValueError(f"{text!r}: expected HOST:PORT")
     return host, int(port)
 

@@ -1,0 +1,1 @@
+"""The live status page: its model (sans-IO) and shipped assets."""
