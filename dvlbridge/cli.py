@@ -19,6 +19,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "replay Snapir data through the bridge and report",
     ),
     "decode": ("dvlbridge.commands.decode", "print the ensembles of a PD0 file as JSON lines"),
+    "check-autopilot": (
+        "dvlbridge.commands.check_autopilot",
+        "check (and with --fix set) the autopilot's EKF parameters",
+    ),
     "train": ("dvlbridge_lab.commands.train", "train MissBeamNet and LiBeamsNet, export ONNX"),
     "eval": ("dvlbridge_lab.commands.evaluate", "evaluate the estimators on held-out trajectories"),
     "bench": ("dvlbridge_lab.commands.bench", "measure latency, throughput and memory"),
