@@ -10,6 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.estimates import body, estimate
 
+from dvlbridge.autopilot.covariance import ardupilot_velocity_error
 from dvlbridge.mavlink_out import (
     MSG_ID_ATTITUDE,
     MavlinkEncoder,
@@ -183,3 +184,23 @@ def test_autopilot_messages_round_trip() -> None:
     assert one(enc.named_value_int(1000, "DVL_BEAMS", 3)).value == 3
     with pytest.raises(ValueError, match="longer than 10"):
         enc.named_value_float(0, "ELEVEN_CHARS", 1.0)
+
+
+def test_vision_speed_covariance_is_what_ardupilot_master_reads() -> None:
+    """Row-major 3x3 NED variances (m^2/s^2): ArduPilot's velocity error is the root of the
+    diagonal's sum, sqrt(3) times the bridge's per-axis RMS sigma."""
+    est = estimate(sigma=0.01)
+    msg = one(MavlinkEncoder(1, 197).vision_speed_estimate(est, 0))
+    c = est.covariance_ned
+    assert msg.covariance[0] == pytest.approx(c[0, 0]) and msg.covariance[4] == pytest.approx(
+        c[1, 1]
+    )
+    assert msg.covariance[8] == pytest.approx(c[2, 2]) and msg.covariance[1] == pytest.approx(
+        c[0, 1]
+    )
+    assert msg.covariance[3] == pytest.approx(c[1, 0]) and msg.covariance[5] == pytest.approx(
+        c[1, 2]
+    )
+    error = ardupilot_velocity_error(msg.covariance)
+    assert error == pytest.approx(math.sqrt(3.0) * est.sigma, rel=1e-5)
+    assert ardupilot_velocity_error([math.nan] + [0.0] * 8) is None

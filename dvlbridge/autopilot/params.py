@@ -21,7 +21,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.config import Config
-from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
+from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, Array, BeamGeometry
 from dvlbridge.mavlink_out import sigma_quality
 from dvlbridge.velocity import ls_covariance
 
@@ -117,16 +117,18 @@ def _exactly(name: str, value: float, why: str) -> Need:
     return Need(name, value, value, why=why)
 
 
-def four_beam_sigma(config: Config) -> float:
-    """The per-axis 1-sigma (m/s) of a four-beam velocity with the configured beam noise."""
+def four_beam_covariance(config: Config) -> Array:
+    """Body-frame covariance (m^2/s^2) of a four-beam velocity with the configured beam noise."""
     dvl = config.dvl
     geometry = BeamGeometry.create(
         dvl.layout, dvl.beam_angle_deg or PAPER_BEAM_ANGLE_DEG, dvl.convex is not False
     )
-    covariance = ls_covariance(
-        geometry.matrix, np.ones(4, dtype=bool), np.full(4, dvl.beam_sigma_m_s)
-    )
-    return math.sqrt(float(np.trace(covariance)) / 3.0)
+    return ls_covariance(geometry.matrix, np.ones(4, dtype=bool), np.full(4, dvl.beam_sigma_m_s))
+
+
+def four_beam_sigma(config: Config) -> float:
+    """The per-axis RMS 1-sigma (m/s) of a four-beam velocity with the configured beam noise."""
+    return math.sqrt(float(np.trace(four_beam_covariance(config))) / 3.0)
 
 
 def needs(config: Config, autopilot: Autopilot) -> tuple[Need, ...]:

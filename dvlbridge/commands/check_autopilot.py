@@ -15,8 +15,15 @@ import sys
 from pathlib import Path
 
 from dvlbridge import config as config_module
+from dvlbridge.autopilot.covariance import ardupilot_velocity_error
 from dvlbridge.autopilot.link import AutopilotLink
-from dvlbridge.autopilot.params import format_table
+from dvlbridge.autopilot.params import (
+    Autopilot,
+    format_table,
+    four_beam_covariance,
+    four_beam_sigma,
+)
+from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.runtime.autopilot_check import drive
@@ -59,4 +66,17 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_NOT_HEARD
     print(f"{link.kind.value} system {link.system} component {link.component}")
     print(format_table(check))
+    if link.kind is Autopilot.ARDUPILOT:
+        print(noise_advice(config))
     return EXIT_MISMATCH if check.mismatches else 0
+
+
+def noise_advice(config: Config) -> str:
+    """What VISO_VEL_M_NSE matches the bridge's sigma, for versions that ignore the covariance."""
+    covariance = four_beam_covariance(config)
+    master = ardupilot_velocity_error([float(c) for c in covariance.reshape(9)])
+    return (
+        f"VISO_VEL_M_NSE for ArduPilot up to 4.6 (covariance ignored): "
+        f"{four_beam_sigma(config):.4f} m/s, a four-beam velocity's 1-sigma per axis; "
+        f"master takes {master:.4f} m/s from the covariance (the root of its trace)"
+    )
