@@ -274,6 +274,19 @@ class BridgeProcess:
 # -- the MAVLink peer ----------------------------------------------------------
 
 
+def poll_until(
+    poll: Callable[[float], None], condition: Callable[[], bool], timeout: float
+) -> bool:
+    """Call ``poll(at most 50 ms)`` until ``condition()`` holds; False on timeout."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return False
+        poll(min(0.05, remaining))
+    return True
+
+
 class MavlinkListener:
     """A UDP socket on 127.0.0.1 that counts the MAVLink messages sent to it.
 
@@ -326,13 +339,7 @@ class MavlinkListener:
 
     def wait(self, condition: Callable[[], bool], timeout: float) -> bool:
         """Poll until ``condition()`` holds; False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not condition():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.poll(min(0.05, remaining))
-        return True
+        return poll_until(self.poll, condition, timeout)
 
     def drain_quiet(self, quiet_s: float, timeout: float) -> None:
         """Receive until no VISION_SPEED_ESTIMATE arrived for ``quiet_s`` (or ``timeout``)."""

@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.autopilot.params import Autopilot, decode_value, encode_value
 from dvlbridge.autopilot.timesync import answer
+from dvlbridge_lab.harness import poll_until
 
 HEARTBEAT_S = 1.0
 ARDUPILOT_PARAMS: dict[str, tuple[float, int]] = {
@@ -225,13 +226,7 @@ class StandinAutopilot:
 
     def wait(self, condition: Callable[[], bool], timeout: float) -> bool:
         """Poll until ``condition()`` holds; False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not condition():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.poll(min(0.05, remaining))
-        return True
+        return poll_until(self.poll, condition, timeout)
 
     def close(self) -> None:
         self.sock.close()
