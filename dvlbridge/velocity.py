@@ -32,7 +32,7 @@ from datetime import datetime
 import numpy as np
 
 from dvlbridge.config import DvlConfig
-from dvlbridge.frames import CoordinateSystem, Ensemble
+from dvlbridge.frames import BottomTrack, CoordinateSystem, Ensemble
 from dvlbridge.geometry import Array, BeamGeometry, rotation_rpy, rotation_rpy_deg
 from dvlbridge.repair.base import HISTORY, RepairRequest
 
@@ -241,8 +241,6 @@ class VelocitySolver:
         self._history.append(complete.copy())
         bt = ensemble.bottom_track
         assert bt is not None
-        ranges = bt.range_m()
-        ranges = ranges[np.isfinite(ranges) & np.isfinite(bt.velocity_m_s())]
         return BodyVelocity(
             ensemble_number=ensemble.variable.ensemble_number,
             time=ensemble.variable.time,
@@ -252,9 +250,16 @@ class VelocitySolver:
             stage=stage,
             n_valid=bt.n_valid,
             beam_sigma=beam_sigma,
-            altitude_m=float(ranges.mean()) if ranges.size else None,
+            altitude_m=bottom_range(bt),
             dvl_attitude=dvl_attitude(ensemble),
         )
+
+
+def bottom_range(bt: BottomTrack) -> float | None:
+    """Mean range (m) of the beams with both a range and a velocity; None without one."""
+    ranges = bt.range_m()
+    ranges = ranges[np.isfinite(ranges) & np.isfinite(bt.velocity_m_s())]
+    return float(ranges.mean()) if ranges.size else None
 
 
 def to_ned(body: BodyVelocity, attitude: Attitude, usec: int) -> VelocityEstimate:
