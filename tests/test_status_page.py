@@ -3,32 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import socket
-import subprocess
 import urllib.request
 from pathlib import Path
 
-import pytest
+from support.browser import render
 from support.estimates import estimate
 from support.status_fixture import NOW, filled_model, serving
 
 from dvlbridge.status.model import StatusModel
 from dvlbridge.velocity import NoVelocity
-
-#: Set by .ci/run, where Chromium is installed: the browser test must run there.
-NEED_BROWSER = "NEED_CHROMIUM"
-CHROMIUM_FLAGS = (
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-)
 
 
 def get(url: str) -> tuple[int, str, bytes]:
@@ -83,36 +67,6 @@ def test_a_silent_client_does_not_block_the_others() -> None:
     ):
         idle.sendall(b"GET /status.json HTTP/1.1\r\n")  # never finishes its request
         assert get(f"http://127.0.0.1:{server.port}/status.json")[0] == 200
-
-
-def chromium() -> str | None:
-    found = shutil.which("chromium")
-    if found is None and os.environ.get(NEED_BROWSER):
-        pytest.fail(f"{NEED_BROWSER} is set but chromium is not installed")
-    return found
-
-
-def render(url: str, profile: Path) -> str:
-    """The DOM after the page's script has run (headless Chromium, virtual time)."""
-    browser = chromium()
-    if browser is None:
-        pytest.skip("chromium is not installed (.ci/run installs it)")
-    proc = subprocess.run(
-        [
-            browser,
-            *CHROMIUM_FLAGS,
-            f"--user-data-dir={profile}",
-            "--virtual-time-budget=5000",
-            "--dump-dom",
-            url,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return proc.stdout
 
 
 def test_page_renders_live_values_in_chromium(tmp_path: Path) -> None:

@@ -42,6 +42,7 @@ class StatusServer:
         self.host, self.port = parse_listen(listen)
         self._snapshot = snapshot
         self._server: asyncio.Server | None = None
+        self._clients: set[asyncio.Task[None]] = set()
         self.requests = 0
         self.errors = 0
 
@@ -55,10 +56,14 @@ class StatusServer:
         log.info("status.listening", url=f"http://{self.host}:{self.port}/")
 
     async def close(self) -> None:
+        """Stop listening and end the connections still open."""
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
+        for task in self._clients:
+            task.cancel()
+        await asyncio.gather(*self._clients, return_exceptions=True)
 
     def respond(self, path: str) -> bytes:
         path = path.split("?", 1)[0]
@@ -71,6 +76,10 @@ class StatusServer:
         return _response("404 Not Found", "text/plain", b"not found\n")
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        if task is not None:
+            self._clients.add(task)
+            task.add_done_callback(self._clients.discard)
         try:
             head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), REQUEST_TIMEOUT_S)
             method, path, _ = head.split(b"\r\n", 1)[0].decode("latin-1").split(" ", 2)
