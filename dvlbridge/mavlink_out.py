@@ -316,9 +316,13 @@ class MavlinkParser:
     def bad_frames(self) -> int:
         return int(self._mav.total_receive_errors)
 
-    def feed(self, data: bytes) -> list[AutopilotAttitude]:
-        """Attitudes from the target system found in ``data``; everything else is ignored."""
-        messages: Sequence[Any] = self._mav.parse_buffer(data) or ()
+    def messages(self, data: bytes) -> list[Any]:
+        """Every well-formed message in ``data``, decoded (bad bytes are only counted)."""
+        parsed: Sequence[Any] = self._mav.parse_buffer(data) or ()
+        return [msg for msg in parsed if msg.get_type() != "BAD_DATA"]
+
+    def attitudes(self, messages: Sequence[Any]) -> list[AutopilotAttitude]:
+        """The finite ATTITUDEs of the target system among ``messages``."""
         out = []
         for msg in messages:
             if msg.get_type() != "ATTITUDE" or msg.get_srcSystem() != self.target_system:
@@ -327,3 +331,7 @@ class MavlinkParser:
             if all(math.isfinite(x) for x in values):
                 out.append(AutopilotAttitude(msg.get_srcSystem(), Attitude(*values, "autopilot")))
         return out
+
+    def feed(self, data: bytes) -> list[AutopilotAttitude]:
+        """Attitudes from the target system found in ``data``; everything else is ignored."""
+        return self.attitudes(self.messages(data))

@@ -24,6 +24,7 @@ monotonic clock, for the attitude's age and the distance sensor's boot time.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import structlog
@@ -31,7 +32,7 @@ import structlog
 from dvlbridge.config import Config
 from dvlbridge.frames import Ensemble
 from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
-from dvlbridge.mavlink_out import SEVERITY_INFO, SEVERITY_WARNING, MavlinkEncoder
+from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.repair.base import RepairRequest, StageRunner
 from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, build_chain
 from dvlbridge.velocity import (
@@ -119,6 +120,9 @@ class Pipeline:
         self._autopilot: tuple[Attitude, float] | None = None  # (attitude, monotonic time)
         self._attitude_source: str | None = None
         self._boot_s = boot_s
+        #: A measurement time (µs) in the autopilot's clock, None until time sync has converged
+        #: (the runtime sets its estimate here); ODOMETRY carries it.
+        self.autopilot_time: Callable[[int], int | None] = lambda _usec: None
         self._take(config, chain)
 
     def _take(self, config: Config, chain: RepairChain) -> None:
@@ -241,14 +245,11 @@ class Pipeline:
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
         self.stats.no_velocity[reason.value] += 1
         log.debug("velocity.none", ensemble=number, reason=reason.value)
-        messages: tuple[bytes, ...] = ()
         if self.velocity_ok is not False:
             self.velocity_ok = False
             log.warning("velocity.lost", reason=reason.value, ensemble=number)
-            text = f"DVL: no velocity ({reason.value})"
-            messages = (self.encoder.statustext(SEVERITY_WARNING, text),)
         self.mark_discontinuity()
-        return messages
+        return ()
 
     def _velocity(self, estimate: VelocityEstimate, now_s: float) -> tuple[bytes, ...]:
         encoder, mav = self.encoder, self.config.mavlink
@@ -258,7 +259,6 @@ class Pipeline:
             self.reset_counter = (self.reset_counter + 1) % 256
             encoder.forget()
         if self.velocity_ok is False:
-            messages.append(encoder.statustext(SEVERITY_INFO, "DVL: velocity restored"))
             log.info("velocity.restored", ensemble=estimate.body.ensemble_number)
         self.velocity_ok = True
         messages.append(encoder.vision_speed_estimate(estimate, self.reset_counter))
@@ -267,7 +267,8 @@ class Pipeline:
         if mav.vision_position_delta and (delta := encoder.vision_position_delta(estimate)):
             messages.append(delta)
         if mav.odometry:
-            messages.append(encoder.odometry(estimate, self.reset_counter))
+            remote = self.autopilot_time(estimate.usec)
+            messages.append(encoder.odometry(estimate, self.reset_counter, remote))
         if mav.distance_sensor:
             boot_ms = int((now_s - self._boot_s) * 1000)
             if (distance := encoder.distance_sensor(estimate, boot_ms)) is not None:

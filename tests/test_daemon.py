@@ -147,8 +147,14 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert var[3] < var[5] < var[4]  # 3 beams: a little larger than 4
     assert [m.reset_counter for m in vse] == [0] * 6 + [1]  # the outage is a discontinuity
     texts = [m.text for m in h.of_type("STATUSTEXT")]
-    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    assert texts == [
+        "DVL: repair starting, stage average",
+        "DVL: too few beams, 1 valid",
+        "DVL: bottom lock lost (too_few_beams)",
+        "DVL: bottom lock regained",
+    ]
     assert h.of_type("HEARTBEAT")
+    assert {m.name for m in h.of_type("NAMED_VALUE_INT")} == {"DVL_BEAMS", "DVL_STAGE"}
     stats = h.bridge.pipeline.stats
     assert stats.ensembles == 9 and stats.velocities_sent == 7
     assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
@@ -311,6 +317,17 @@ def test_optional_messages_off_by_default(tmp_path: Path) -> None:
 
     async def script(h: Harness) -> None:
         await h.feed(pd0(1), pd0(2))
+
+    run_with(h, script)
+    types = {m.get_type() for m in h.collect()}
+    assert types == {"HEARTBEAT", "VISION_SPEED_ESTIMATE", "NAMED_VALUE_INT", "NAMED_VALUE_FLOAT"}
+
+
+def test_health_off_sends_neither_named_values_nor_texts(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path, DVLBRIDGE_AUTOPILOT_HEALTH="false"))
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), pd0(2, drop=(0, 1, 2)), pd0(3))
 
     run_with(h, script)
     types = {m.get_type() for m in h.collect()}

@@ -7,16 +7,20 @@ import math
 from support.estimates import estimate
 
 from dvlbridge.autopilot.health import (
-    INFO,
     NAMED_VALUES,
     STAGE_CODES,
-    WARNING,
     HealthMonitor,
     StatusLimiter,
     stage_code,
 )
-from dvlbridge.mavlink_out import NAMED_VALUE_LEN, STATUSTEXT_LEN
-from dvlbridge.repair.chain import STAGE_NAMES
+from dvlbridge.mavlink_out import (
+    NAMED_VALUE_LEN,
+    SEVERITY_INFO,
+    SEVERITY_WARNING,
+    STATUSTEXT_LEN,
+)
+from dvlbridge.repair.base import Outcome
+from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge.velocity import MEASURED, THREE_BEAM, NoVelocity
 
 
@@ -57,15 +61,30 @@ def test_each_state_change_gives_its_text() -> None:
     monitor.port(up=True)  # folds into the port slot: the latest state, counted
     monitor.stage_state("libeamsnet", "disabled")
     texts = monitor.texts(3.0)
-    assert (INFO, "DVL: repair starting, stage missbeamnet") in texts
-    assert (WARNING, "DVL: too few beams, 1 valid") in texts
-    assert (WARNING, "DVL: bottom lock lost (too_few_beams)") in texts
-    assert (INFO, "DVL: port back (x2)") in texts
+    assert (SEVERITY_INFO, "DVL: repair starting, stage missbeamnet") in texts
+    assert (SEVERITY_WARNING, "DVL: too few beams, 1 valid") in texts
+    assert (SEVERITY_WARNING, "DVL: bottom lock lost (too_few_beams)") in texts
+    assert (SEVERITY_INFO, "DVL: port back (x2)") in texts
     monitor.velocity(20.0, estimate())
-    monitor.stage_state("libeamsnet", "disabled")  # its slot's interval has passed by 20 s
+    monitor.stage_state("libeamsnet", "disabled")  # no change: no text
+    monitor.attempts([("missbeamnet", Outcome.NONFINITE), ("average", Outcome.OK)])
     texts = monitor.texts(20.0)
-    assert (INFO, "DVL: bottom lock regained") in texts
-    assert (WARNING, "DVL: stage libeamsnet disabled") in texts
+    assert texts == [
+        (SEVERITY_INFO, "DVL: bottom lock regained"),
+        (SEVERITY_WARNING, "DVL: stage missbeamnet untrusted"),
+    ]
+
+
+def test_lost_and_regained_both_go_out_at_once() -> None:
+    monitor = HealthMonitor(started=0.0)
+    monitor.velocity(0.0, estimate())
+    monitor.no_velocity(0.1, NoVelocity.NO_BOTTOM_TRACK, 0, None)
+    first = monitor.texts(0.1)
+    monitor.velocity(0.2, estimate())
+    assert first + monitor.texts(0.2) == [
+        (SEVERITY_WARNING, "DVL: bottom lock lost (no_bottom_track)"),
+        (SEVERITY_INFO, "DVL: bottom lock regained"),
+    ]
 
 
 def test_a_flapping_lock_is_never_a_flood() -> None:
@@ -80,7 +99,7 @@ def test_a_flapping_lock_is_never_a_flood() -> None:
         sent += monitor.texts(t)
         t += 0.1
     sent += monitor.texts(t + 5.0)  # what was still waiting
-    assert len(sent) <= 100 / 5 + 2  # one per 5 s for the one kind that changes
+    assert len(sent) <= 2 + 100 / 5 + 1  # two at once, then one per 5 s for the one kind
     assert all(len(text) <= STATUSTEXT_LEN for _, text in sent)
     counted = sum(int(text.rsplit("(x", 1)[1].rstrip(")")) for _, text in sent if "(x" in text)
     assert counted + sum("(x" not in text for _, text in sent) == 1000  # every change counted
@@ -89,7 +108,7 @@ def test_a_flapping_lock_is_never_a_flood() -> None:
 def test_the_overall_budget_holds_across_kinds() -> None:
     limiter = StatusLimiter(min_interval_s=0.0, rate_hz=0.5, burst=5)
     for k in range(50):
-        limiter.submit(f"kind{k}", WARNING, f"text {k}")
+        limiter.submit(f"kind{k}", SEVERITY_WARNING, f"text {k}")
     assert len(limiter.poll(0.0)) == 5
     assert len(limiter.poll(1.0)) == 0
     assert len(limiter.poll(2.0)) == 1  # 0.5 per second
@@ -99,6 +118,6 @@ def test_the_overall_budget_holds_across_kinds() -> None:
 def test_long_texts_keep_their_count() -> None:
     limiter = StatusLimiter()
     for _ in range(3):
-        limiter.submit("k", WARNING, "x" * 80)
+        limiter.submit("k", SEVERITY_WARNING, "x" * 80)
     [(_, text)] = limiter.poll(0.0)
     assert len(text) == STATUSTEXT_LEN and text.endswith(" (x3)")

@@ -227,7 +227,15 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     assert {e["ensemble"] for e in none} == lost
     assert {e["reason"] for e in none} == {"too_few_beams"}
     texts = [m.text for m in run.of_type("STATUSTEXT")]
-    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    expected = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
+    expected += [
+        f"DVL: repair starting, stage {available[0]}",
+        "DVL: too few beams, 1 valid",
+        "DVL: bottom lock lost (too_few_beams)",
+        "DVL: bottom lock regained",
+    ]
+    assert texts[: len(expected)] == expected
+    assert set(texts[len(expected) :]) <= {"DVL: port lost"}  # the simulator hangs up
     after = by_ensemble[max(lost) + 1][1]
     assert after.reset_counter == vse[0].reset_counter + 1  # the outage is a discontinuity
 

@@ -15,6 +15,7 @@ from dvlbridge import config as config_module
 from dvlbridge.autopilot.session import PilotSession, beam_validity
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.pipeline import Outputs
 from dvlbridge.velocity import NoVelocity
 
 WALL = 1_765_000_000 * 10**9
@@ -53,9 +54,10 @@ def test_a_lost_lock_reaches_the_ground_station_and_the_page() -> None:
     pilot = session()
     pilot.tick(0.0, WALL)
     one_beam = ensemble([0.1, np.nan, np.nan, np.nan])
-    pilot.no_velocity(0.2, WALL, one_beam, NoVelocity.TOO_FEW_BEAMS)
-    texts = [m.text for m in messages(pilot.tick(0.3, WALL)) if m.get_type() == "STATUSTEXT"]
+    now = pilot.ensemble(0.2, WALL, one_beam, Outputs(1, (), reason=NoVelocity.TOO_FEW_BEAMS))
+    texts = [m.text for m in messages(now)]
     assert texts == ["DVL: too few beams, 1 valid", "DVL: bottom lock lost (too_few_beams)"]
+    assert not any(m.get_type() == "STATUSTEXT" for m in messages(pilot.tick(0.3, WALL)))
     snapshot = pilot.snapshot(WALL, {"ensembles": 1})
     assert snapshot["beams"] == ["valid", "missing", "missing", "missing"]
     assert snapshot["range_m"] == 10.0 and snapshot["stats"] == {"ensembles": 1}
@@ -65,16 +67,25 @@ def test_a_lost_lock_reaches_the_ground_station_and_the_page() -> None:
 def test_a_velocity_goes_to_the_page_with_its_beams() -> None:
     pilot = session()
     two = ensemble([0.1, np.nan, 0.2, np.nan])
-    pilot.velocity(0.0, WALL, two, estimate(stage="average", n_valid=2))
+    out = Outputs(1, (), estimate=estimate(stage="average", n_valid=2))
+    texts = [m.text for m in messages(pilot.ensemble(0.0, WALL, two, out))]
+    assert texts == ["DVL: repair starting, stage average"]
     snapshot = pilot.snapshot(WALL, {})
     assert snapshot["beams"] == ["valid", "repaired", "valid", "repaired"]
     assert snapshot["stage"] == "average"
     assert beam_validity(two) == [True, False, True, False]
 
 
+def test_the_port_and_unloaded_stages_are_told() -> None:
+    pilot = session()
+    assert [m.text for m in messages(pilot.port(False, 0.0))] == ["DVL: port lost"]
+    texts = [m.text for m in messages(pilot.stages_disabled(["missbeamnet"], 0.0))]
+    assert texts == ["DVL: stage missbeamnet disabled"]
+
+
 def test_health_off_sends_no_values_or_texts() -> None:
     pilot = session(health=False)
-    pilot.port(up=False)
+    assert pilot.port(False, 0.0) == []
     assert pilot.tick(0.0, WALL) == []
 
 

@@ -6,29 +6,31 @@ lost or back, a repair stage disabled or untrusted) with the time, and keeps:
 * the values the runtime sends at 1 Hz as NAMED_VALUE_FLOAT/INT
   (:data:`NAMED_VALUES`: the names, 10 characters at most, and their meaning);
 * a STATUSTEXT for each change of state, through a :class:`StatusLimiter`:
-  per kind of change at most one text every ``min_interval_s``, and at most
-  ``burst`` texts then one per ``1 / rate_hz`` seconds overall. Changes that
-  arrive faster are counted, and the next text sent for that kind carries the
-  latest state with the count (``DVL: bottom lock lost (x4)``): never a flood,
-  and nothing silently lost.
+  per kind of change at most ``slot_burst`` texts at once, then one every
+  ``min_interval_s``, and overall at most ``burst`` texts at once, then one
+  per ``1 / rate_hz`` seconds. Changes that arrive faster are counted, and the
+  next text sent for that kind carries the latest state with the count
+  (``DVL: bottom lock lost (x4)``): never a flood, and nothing silently lost.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-from dvlbridge.mavlink_out import STATUSTEXT_LEN
+from dvlbridge.mavlink_out import SEVERITY_INFO, SEVERITY_WARNING, STATUSTEXT_LEN
+from dvlbridge.repair.base import Outcome
 from dvlbridge.velocity import MEASURED, THREE_BEAM, NoVelocity, VelocityEstimate
 
-WARNING = mavlink2.MAV_SEVERITY_WARNING
-INFO = mavlink2.MAV_SEVERITY_INFO
 MIN_INTERVAL_S = 5.0
+SLOT_BURST = 2
 RATE_HZ = 0.5
 BURST = 5
+#: Repair outcomes that make a stage's answers untrustworthy, or show it disabled.
+UNTRUSTED = frozenset({Outcome.ERROR, Outcome.NONFINITE, Outcome.IMPLAUSIBLE})
+DISABLED = frozenset({Outcome.UNAVAILABLE})
 
 #: The answering stage as NAMED_VALUE_INT DVL_STAGE. 0: no velocity.
 NO_STAGE = 0
@@ -78,9 +80,14 @@ def horizontal_sigma(estimate: VelocityEstimate) -> float:
 
 @dataclass
 class _Slot:
-    last_sent: float = -math.inf
+    tokens: float
+    refilled: float | None = None
     pending: tuple[int, str] | None = None
     count: int = 0  # changes the pending text stands for
+
+
+def _refill(tokens: float, since: float | None, now: float, rate: float, cap: float) -> float:
+    return tokens if since is None else min(cap, tokens + (now - since) * rate)
 
 
 @dataclass
@@ -88,18 +95,19 @@ class StatusLimiter:
     """Rate limits STATUSTEXT per kind of change and overall; repeats are counted."""
 
     min_interval_s: float = MIN_INTERVAL_S
+    slot_burst: int = SLOT_BURST
     rate_hz: float = RATE_HZ
     burst: int = BURST
     suppressed: int = 0  # changes folded into a later text
     _slots: dict[str, _Slot] = field(default_factory=dict)
     _tokens: float = field(init=False)
-    _refilled: float = field(default=-math.inf)
+    _refilled: float | None = None
 
     def __post_init__(self) -> None:
         self._tokens = float(self.burst)
 
     def submit(self, key: str, severity: int, text: str) -> None:
-        slot = self._slots.setdefault(key, _Slot())
+        slot = self._slots.setdefault(key, _Slot(float(self.slot_burst)))
         if slot.pending is not None:
             self.suppressed += 1
         slot.pending = (severity, text)
@@ -107,21 +115,22 @@ class StatusLimiter:
 
     def poll(self, now: float) -> list[tuple[int, str]]:
         """The texts to send now (oldest kind first)."""
-        if self._refilled > -math.inf:
-            self._tokens = min(
-                float(self.burst), self._tokens + (now - self._refilled) * self.rate_hz
-            )
+        self._tokens = _refill(self._tokens, self._refilled, now, self.rate_hz, self.burst)
         self._refilled = now
+        slot_rate = 1.0 / self.min_interval_s if self.min_interval_s > 0 else math.inf
         out = []
         for slot in self._slots.values():
-            if slot.pending is None or now - slot.last_sent < self.min_interval_s:
+            slot.tokens = _refill(slot.tokens, slot.refilled, now, slot_rate, self.slot_burst)
+            slot.refilled = now
+            if slot.pending is None or slot.tokens < 1.0:
                 continue
             if self._tokens < 1.0:
                 break
             self._tokens -= 1.0
+            slot.tokens -= 1.0
             severity, text = slot.pending
             out.append((severity, _with_count(text, slot.count)))
-            slot.pending, slot.count, slot.last_sent = None, 0, now
+            slot.pending, slot.count = None, 0
         return out
 
 
@@ -146,6 +155,7 @@ class HealthMonitor:
     last_velocity: float | None = None
     _reason: str | None = None
     _repairing: str | None = None
+    _stage_states: dict[str, str] = field(default_factory=dict)
 
     def velocity(self, now: float, estimate: VelocityEstimate) -> None:
         body = estimate.body
@@ -154,11 +164,11 @@ class HealthMonitor:
         self.range_m = math.nan if body.altitude_m is None else body.altitude_m
         self.last_velocity = now
         if self.locked is False:
-            self.limiter.submit("lock", INFO, "DVL: bottom lock regained")
+            self.limiter.submit("lock", SEVERITY_INFO, "DVL: bottom lock regained")
         self.locked, self._reason = True, None
         repair = body.stage if body.stage not in (MEASURED, THREE_BEAM) else None
         if repair is not None and repair != self._repairing:
-            self.limiter.submit("repair", INFO, f"DVL: repair starting, stage {repair}")
+            self.limiter.submit("repair", SEVERITY_INFO, f"DVL: repair starting, stage {repair}")
         self._repairing = repair
 
     def no_velocity(
@@ -171,20 +181,34 @@ class HealthMonitor:
         self._reason = reason.value
         self._repairing = None
         if reason is NoVelocity.TOO_FEW_BEAMS:
-            self.limiter.submit("beams", WARNING, f"DVL: too few beams, {n_valid} valid")
+            self.limiter.submit("beams", SEVERITY_WARNING, f"DVL: too few beams, {n_valid} valid")
         if self.locked is not False:
-            self.limiter.submit("lock", WARNING, f"DVL: bottom lock lost ({reason.value})")
+            self.limiter.submit("lock", SEVERITY_WARNING, f"DVL: bottom lock lost ({reason.value})")
         self.locked = False
 
     def port(self, up: bool) -> None:
         if up:
-            self.limiter.submit("port", INFO, "DVL: port back")
+            self.limiter.submit("port", SEVERITY_INFO, "DVL: port back")
         else:
-            self.limiter.submit("port", WARNING, "DVL: port lost")
+            self.limiter.submit("port", SEVERITY_WARNING, "DVL: port lost")
 
-    def stage_state(self, name: str, state: str) -> None:
-        """A repair stage became ``disabled`` or ``untrusted``."""
-        self.limiter.submit(f"stage:{name}", WARNING, f"DVL: stage {name} {state}")
+    def stage_state(self, name: str, state: str | None) -> None:
+        """A repair stage is ``disabled`` or ``untrusted`` (None: it answered well)."""
+        if self._stage_states.get(name) == state:
+            return
+        self._stage_states[name] = state if state is not None else ""
+        if state:
+            self.limiter.submit(f"stage:{name}", SEVERITY_WARNING, f"DVL: stage {name} {state}")
+
+    def attempts(self, attempts: Iterable[tuple[str, Outcome]]) -> None:
+        """A repair's attempts: each stage's outcome says whether it can be trusted."""
+        for stage, outcome in attempts:
+            if outcome in DISABLED:
+                self.stage_state(stage, "disabled")
+            elif outcome in UNTRUSTED:
+                self.stage_state(stage, "untrusted")
+            elif outcome is Outcome.OK:
+                self.stage_state(stage, None)
 
     def outage_s(self, now: float) -> float:
         if self.locked:

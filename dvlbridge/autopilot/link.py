@@ -19,12 +19,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from dvlbridge.autopilot.health import INFO, WARNING, StatusLimiter
+from dvlbridge.autopilot.health import StatusLimiter
 from dvlbridge.autopilot.origin import Origin, OriginOutcome, OriginSetter
 from dvlbridge.autopilot.params import Autopilot, ParamCheck, ParamRead, Status, needs
 from dvlbridge.autopilot.timesync import INTERVAL_S, TimesyncEstimator, answer
 from dvlbridge.config import Config
-from dvlbridge.mavlink_out import MSG_ID_GPS_GLOBAL_ORIGIN, MavlinkEncoder
+from dvlbridge.mavlink_out import (
+    MSG_ID_GPS_GLOBAL_ORIGIN,
+    SEVERITY_INFO,
+    SEVERITY_WARNING,
+    MavlinkEncoder,
+)
 
 Event = tuple[str, dict[str, Any]]
 
@@ -113,7 +118,7 @@ class AutopilotLink:
             }
             self.events.append((f"autopilot.param_{status.value}", fields))
             if status is not Status.OK:
-                severity = INFO if status is Status.FIXED else WARNING
+                severity = SEVERITY_INFO if status is Status.FIXED else SEVERITY_WARNING
                 self.limiter.submit(f"param:{result.need.name}", severity, result.text())
         if check.done and not self._params_reported:
             self._params_reported = True
@@ -176,7 +181,7 @@ class AutopilotLink:
             )
         )
         ok = setter.outcome is OriginOutcome.CONFIRMED
-        self.limiter.submit("origin", INFO if ok else WARNING, setter.text())
+        self.limiter.submit("origin", SEVERITY_INFO if ok else SEVERITY_WARNING, setter.text())
 
     def summary(self) -> dict[str, Any]:
         """The autopilot's part of the status page."""

@@ -6,9 +6,11 @@
 (the status page), so that the runtime makes one call per thing that happens:
 
 * :meth:`~PilotSession.message` for each accepted MAVLink message;
-* :meth:`~PilotSession.velocity` / :meth:`~PilotSession.no_velocity` per ensemble;
-* :meth:`~PilotSession.port` when the DVL's port is lost or back;
-* :meth:`~PilotSession.tick` often (10 Hz): what is due, as bytes to send;
+* :meth:`~PilotSession.ensemble` with what the pipeline made of each ensemble;
+* :meth:`~PilotSession.port` when the DVL's port is lost or back, and
+  :meth:`~PilotSession.stages_disabled` for stages whose model did not load;
+* :meth:`~PilotSession.tick` often (10 Hz): what is due, as bytes to send
+  (the event methods return the STATUSTEXT due at once);
 * :meth:`~PilotSession.odometry_time` for ODOMETRY's ``time_usec``;
 * :meth:`~PilotSession.take_events` for the log.
 
@@ -18,6 +20,7 @@ measurement times are in (nanoseconds).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,8 +29,9 @@ from dvlbridge.autopilot.link import AutopilotLink, Event
 from dvlbridge.config import Config
 from dvlbridge.frames import N_BEAMS, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.pipeline import Outputs
 from dvlbridge.status.model import StatusModel
-from dvlbridge.velocity import NoVelocity, VelocityEstimate, bottom_range
+from dvlbridge.velocity import bottom_range
 
 NAMED_VALUE_S = 1.0
 
@@ -53,34 +57,49 @@ class PilotSession:
         self.link = AutopilotLink(self.config, self.encoder, self.health.limiter)
         self._next_values = self.started
 
+    def reconfigure(self, config: Config, encoder: MavlinkEncoder) -> None:
+        """A reload: the new configuration and encoder (what was learnt of the autopilot stays)."""
+        self.config = self.link.config = config
+        self.encoder = self.link.encoder = encoder
+
     def message(self, msg: Any, now: float, wall_ns: int) -> list[bytes]:
         return self.link.handle(msg, now, wall_ns)
 
-    def velocity(
-        self, now: float, wall_ns: int, ensemble: Ensemble, estimate: VelocityEstimate
-    ) -> None:
-        self.health.velocity(now, estimate)
-        self.status.velocity(wall_ns / 1e9, beam_validity(ensemble), estimate)
-
-    def no_velocity(self, now: float, wall_ns: int, ensemble: Ensemble, reason: NoVelocity) -> None:
+    def ensemble(self, now: float, wall_ns: int, ensemble: Ensemble, out: Outputs) -> list[bytes]:
+        """What the pipeline made of ``ensemble``; the STATUSTEXT due now."""
         valid = beam_validity(ensemble)
-        distance = None if ensemble.bottom_track is None else bottom_range(ensemble.bottom_track)
-        self.health.no_velocity(now, reason, sum(valid), distance)
-        self.status.no_velocity(wall_ns / 1e9, valid, reason, distance)
+        if out.repair is not None:
+            self.health.attempts((a.stage, a.outcome) for a in out.repair.attempts)
+        if out.estimate is not None:
+            self.health.velocity(now, out.estimate)
+            self.status.velocity(wall_ns / 1e9, valid, out.estimate)
+        elif out.reason is not None:
+            bt = ensemble.bottom_track
+            distance = None if bt is None else bottom_range(bt)
+            self.health.no_velocity(now, out.reason, sum(valid), distance)
+            self.status.no_velocity(wall_ns / 1e9, valid, out.reason, distance)
+        return self._texts(now)
 
-    def port(self, up: bool) -> None:
+    def port(self, up: bool, now: float) -> list[bytes]:
+        """The DVL's port was lost (``up`` False) or is back."""
         self.health.port(up)
+        return self._texts(now)
 
-    def stage_state(self, name: str, state: str) -> None:
-        self.health.stage_state(name, state)
+    def stages_disabled(self, names: Iterable[str], now: float) -> list[bytes]:
+        """Configured repair stages that could not be loaded."""
+        for name in names:
+            self.health.stage_state(name, "disabled")
+        return self._texts(now)
+
+    def _texts(self, now: float) -> list[bytes]:
+        if not self.config.autopilot.health:
+            return []
+        return [self.encoder.statustext(sev, text) for sev, text in self.health.texts(now)]
 
     def tick(self, now: float, wall_ns: int) -> list[bytes]:
         """Parameter, origin and TIMESYNC requests, STATUSTEXT, and NAMED_VALUE_* at 1 Hz."""
-        out = self.link.poll(now, wall_ns)
-        if not self.config.autopilot.health:
-            return out
-        out += [self.encoder.statustext(sev, text) for sev, text in self.health.texts(now)]
-        if now >= self._next_values:
+        out = self.link.poll(now, wall_ns) + self._texts(now)
+        if self.config.autopilot.health and now >= self._next_values:
             self._next_values = now + NAMED_VALUE_S
             boot_ms = round((now - self.started) * 1000)
             for name, value in self.health.named_values(now).items():

@@ -12,6 +12,9 @@
   so inference never blocks MAVLink;
 * the heartbeat (1 Hz by default), which also keeps the endpoint connected
   and asks the autopilot for ATTITUDE until it streams it;
+* the pilot's side (:class:`~dvlbridge.autopilot.session.PilotSession`, at
+  10 Hz): the parameter check, the EKF origin, time sync, NAMED_VALUE_* and
+  STATUSTEXT, and, when configured, the live status page's server;
 * periodic statistics, and systemd's watchdog pings.
 
 MAVLink input arrives through :class:`~dvlbridge.runtime.link.MavlinkLink`'s
@@ -26,12 +29,14 @@ import asyncio
 import contextlib
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import structlog
 
 from dvlbridge import logs
+from dvlbridge.autopilot.session import PilotSession
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
@@ -39,6 +44,7 @@ from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, MavlinkEnc
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.runtime.link import MavlinkLink
+from dvlbridge.runtime.status_server import StatusServer
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
 from dvlbridge.transport import ByteSource, Endpoint
@@ -52,6 +58,17 @@ QUEUE_SIZE = 8
 #: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
 #: refuses samples older than 500 ms, and navigation is better without a stale one.
 MAX_AGE_US = 300_000
+#: How often the pilot's side is given the time (retries, TIMESYNC, NAMED_VALUE_*).
+PILOT_TICK_S = 0.1
+#: Autopilot log events worth a warning (the rest are info).
+AUTOPILOT_WARNINGS = frozenset(
+    {
+        "autopilot.param_mismatch",
+        "autopilot.param_no_answer",
+        "autopilot.param_fix_failed",
+        "autopilot.origin_failed",
+    }
+)
 
 
 def wall_us() -> int:
@@ -107,7 +124,17 @@ class Bridge:
             boot_s=time.monotonic(),
         )
         self.link = MavlinkLink(
-            self.sources.endpoint(config), MavlinkParser(mav.target_system), self._on_attitude
+            self.sources.endpoint(config),
+            MavlinkParser(mav.target_system),
+            self._on_attitude,
+            self._on_message,
+        )
+        self.pilot = PilotSession(config, self.pipeline.encoder, started=time.monotonic())
+        self.pipeline.autopilot_time = self.pilot.odometry_time
+        self.status_server = (
+            StatusServer(config.status.listen, self._status_snapshot)
+            if config.status.listen
+            else None
         )
 
     def stop(self) -> None:
@@ -138,11 +165,15 @@ class Bridge:
             layout=self.config.dvl.layout,
         )
         try:
+            if self.status_server is not None:
+                await self.status_server.start()
+            self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
             async with asyncio.TaskGroup() as group:
                 self._tasks = [
                     group.create_task(self._read_loop(), name="read"),
                     group.create_task(self._process_loop(), name="process"),
                     group.create_task(self._heartbeat_loop(), name="heartbeat"),
+                    group.create_task(self._pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
                 ]
@@ -159,6 +190,8 @@ class Bridge:
             self._runner.close()
             self.source.close()
             self.link.close()
+            if self.status_server is not None:
+                await self.status_server.close()
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -188,6 +221,8 @@ class Bridge:
             encoder = MavlinkEncoder(mav.system_id, mav.component_id)
         self.pipeline.encoder = encoder
         self.pipeline.reconfigure(config, chain)
+        self.pilot.reconfigure(config, encoder)
+        self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
         self.link.parser = MavlinkParser(mav.target_system)
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
@@ -225,12 +260,14 @@ class Bridge:
             if connected_once:
                 self.stats.reconnects += 1
                 self.pipeline.mark_discontinuity()
+                self._send_all(self.pilot.port(True, time.monotonic()))
             connected_once = True
             log.info("serial.connected", port=self.source.name)
             try:
                 await self._read_until_lost(loop)
             except TransportError as err:
                 log.warning("serial.lost", port=self.source.name, error=str(err))
+                self._send_all(self.pilot.port(False, time.monotonic()))
             self.source.close()
             self._decoder.close()
             if self._reopen_source:
@@ -274,8 +311,9 @@ class Bridge:
                 self.stats.internal_errors += 1
                 log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
                 continue
-            for message in outputs.messages:
-                self.link.send(message)
+            self._send_all(outputs.messages)
+            now, wall = time.monotonic(), time.time_ns()
+            self._send_all(self.pilot.ensemble(now, wall, ensemble, outputs))
 
     async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
@@ -293,8 +331,25 @@ class Bridge:
 
     # -- MAVLink -----------------------------------------------------------
 
+    def _send_all(self, messages: Iterable[bytes]) -> None:
+        for message in messages:
+            self.link.send(message)
+
     def _on_attitude(self, message: AutopilotAttitude) -> None:
         self.pipeline.autopilot_attitude(message.attitude, time.monotonic())
+
+    def _on_message(self, message: Any) -> None:
+        self._send_all(self.pilot.message(message, time.monotonic(), time.time_ns()))
+
+    async def _pilot_loop(self) -> None:
+        while True:
+            self._send_all(self.pilot.tick(time.monotonic(), time.time_ns()))
+            for event, fields in self.pilot.take_events():
+                (log.warning if event in AUTOPILOT_WARNINGS else log.info)(event, **fields)
+            await asyncio.sleep(PILOT_TICK_S)
+
+    def _status_snapshot(self) -> dict[str, Any]:
+        return self.pilot.snapshot(time.time_ns(), self._stats_fields())
 
     async def _heartbeat_loop(self) -> None:
         while True:
@@ -317,9 +372,12 @@ class Bridge:
             self._log_stats("stats")
 
     def _log_stats(self, event: str) -> None:
+        log.info(event, **self._stats_fields())
+
+    def _stats_fields(self) -> dict[str, Any]:
+        """The counters of the ``stats`` event (also on the status page)."""
         d, e, s, p = self._decoder.stats, self.link.endpoint.stats, self.stats, self.pipeline.stats
-        log.info(
-            event,
+        return dict(
             ensembles=p.ensembles,
             velocities_sent=p.velocities_sent,
             stages=dict(p.stages),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Callable
+from typing import Any
 
 from dvlbridge.mavlink_out import AutopilotAttitude, MavlinkParser
 from dvlbridge.transport import Endpoint
@@ -22,10 +23,13 @@ class MavlinkLink:
         endpoint: Endpoint,
         parser: MavlinkParser,
         on_attitude: Callable[[AutopilotAttitude], None],
+        on_message: Callable[[Any], None] = lambda _: None,
     ) -> None:
+        """``on_message`` gets every decoded message (after ``on_attitude`` for its ATTITUDEs)."""
         self.endpoint = endpoint
         self.parser = parser
         self._on_attitude = on_attitude
+        self._on_message = on_message
         self._watched_fd: int | None = None
 
     def send(self, data: bytes) -> None:
@@ -64,6 +68,9 @@ class MavlinkLink:
     def _on_readable(self) -> None:
         data = self.endpoint.receive()
         if data:
-            for message in self.parser.feed(data):
-                self._on_attitude(message)
+            messages = self.parser.messages(data)
+            for attitude in self.parser.attitudes(messages):
+                self._on_attitude(attitude)
+            for message in messages:
+                self._on_message(message)
         self._watch()
