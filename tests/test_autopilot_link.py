@@ -93,9 +93,9 @@ def test_timesync_requests_are_answered_and_ours_estimated() -> None:
     for k in range(40):
         out = [m for d in link.poll(k * 0.5, now_ns) for m in decode(d)]
         request = next(m for m in out if m.get_type() == "TIMESYNC")
-        stamp = request.ts1 + 1_000_000 + offset  # 1 ms each way
+        stamp = request.ts1 + 100_000 + offset  # 0.1 ms each way
         reply = wire(mavlink2.MAVLink_timesync_message(stamp, request.ts1))
-        link.handle(reply, k * 0.5, now_ns + 2_000_000)
+        link.handle(reply, k * 0.5, now_ns + 200_000)
         now_ns += 500_000_000
     assert link.timesync.converged
     assert abs(link.timesync.offset_ns - offset) < 1_000_000  # type: ignore[operator]

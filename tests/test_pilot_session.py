@@ -101,8 +101,8 @@ def test_odometry_time_waits_for_time_sync() -> None:
     for k in range(20):
         out = messages(pilot.tick(k * 0.5, wall))
         request = next(m for m in out if m.get_type() == "TIMESYNC")
-        reply = mavlink2.MAVLink_timesync_message(request.ts1 + 10**6 + offset, request.ts1)
-        pilot.message(wire(reply), k * 0.5, wall + 2 * 10**6)
+        reply = mavlink2.MAVLink_timesync_message(request.ts1 + 10**5 + offset, request.ts1)
+        pilot.message(wire(reply), k * 0.5, wall + 2 * 10**5)
         wall += 5 * 10**8
     usec = wall // 1000
     assert abs(pilot.odometry_time(usec) - (usec + offset // 1000)) <= 1  # type: ignore[operator]

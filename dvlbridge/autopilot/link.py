@@ -96,7 +96,12 @@ class AutopilotLink:
             self.events.append(
                 (
                     "timesync.converged",
-                    {"offset_ns": self.timesync.offset_ns, "drift_ppm": self._drift_ppm()},
+                    {
+                        "offset_ns": self.timesync.offset_ns,
+                        "drift_ppm": self._drift_ppm(),
+                        "half_width_ns": self.timesync.half_width_ns,
+                        "answers": len(self.timesync.samples),
+                    },
                 )
             )
         return []
@@ -117,12 +122,17 @@ class AutopilotLink:
                 "readback": result.readback,
             }
             self.events.append((f"autopilot.param_{status.value}", fields))
-            if status is not Status.OK:
+            if status not in (Status.OK, Status.NO_ANSWER):  # unanswered: one text for all
                 severity = SEVERITY_INFO if status is Status.FIXED else SEVERITY_WARNING
                 self.limiter.submit(f"param:{result.need.name}", severity, result.text())
         if check.done and not self._params_reported:
             self._params_reported = True
             bad = [r.need.name for r in check.mismatches]
+            silent = [r for r in check.results if r.status is Status.NO_ANSWER]
+            if silent:
+                text = silent[0].text() if len(silent) == 1 else None
+                text = text or f"DVL: {len(silent)} parameters unanswered"
+                self.limiter.submit("param:unanswered", SEVERITY_WARNING, text)
             self.events.append(("autopilot.params_checked", {"mismatches": bad}))
 
     def poll(self, now: float, now_ns: int) -> list[bytes]:

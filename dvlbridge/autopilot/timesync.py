@@ -15,7 +15,10 @@ the drift, searched by golden section) and the middle of that intersection as
 the offset. Long delays only loosen a bound, so late answers cannot pull the
 estimate; answers later than :data:`MAX_RTT_NS` or to no request of ours are
 dropped, and a window whose bounds contradict each other (the autopilot's
-clock jumped, e.g. a reboot) is started afresh.
+clock jumped, e.g. a reboot) is started afresh. The estimate counts as
+converged once half the width of the intersection is within
+:data:`CONVERGED_NS` (for the chosen drift that half width bounds the error
+while no delay is negative), or once the window is full.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ import numpy as np
 #: Answers in the sliding window, and the fewest that give an estimate.
 WINDOW = 128
 MIN_SAMPLES = 16
+#: The estimate is used once the offset's bounds are this narrow (half their width, ns),
+#: or once the window is full however wide they are (a slow link).
+CONVERGED_NS = 1_000_000
 #: An answer later than this is not a sample (ns).
 MAX_RTT_NS = 500_000_000
 #: Outstanding requests remembered (answers to older ones are dropped).
@@ -68,7 +74,8 @@ class TimesyncEstimator:
     rejected: int = 0
     restarts: int = 0
     _outstanding: deque[int] = field(default_factory=lambda: deque(maxlen=OUTSTANDING))
-    _fit: tuple[int, int, float] | None = None  # (reference local ns, offset ns there, drift)
+    # (reference local ns, offset ns there, drift, half width of the bounds ns)
+    _fit: tuple[int, int, float, float] | None = None
 
     def request(self, now_ns: int) -> tuple[int, int]:
         """(tc1, ts1) of a new request sent now."""
@@ -121,25 +128,32 @@ class TimesyncEstimator:
             self.samples.append(last)
             self._fit = None
             return
-        self._fit = (reference, base + round((upper + lower) / 2.0), drift / 1e9)
+        offset = base + round((upper + lower) / 2.0)
+        self._fit = (reference, offset, drift / 1e9, (upper - lower) / 2.0)
 
     @property
     def converged(self) -> bool:
-        return self._fit is not None
+        fit = self._fit
+        return fit is not None and (fit[3] <= CONVERGED_NS or len(self.samples) == WINDOW)
+
+    @property
+    def half_width_ns(self) -> float | None:
+        """Half the width of the offset's bounds (for the chosen drift); None before a fit."""
+        return None if self._fit is None else self._fit[3]
 
     @property
     def offset_ns(self) -> int | None:
         """Remote minus local at the latest answer; None until converged."""
-        return None if self._fit is None else self._fit[1]
+        return self._fit[1] if self._fit is not None and self.converged else None
 
     @property
     def drift(self) -> float | None:
         """d(offset)/d(local time), dimensionless (1e-6 is 1 ppm); None until converged."""
-        return None if self._fit is None else self._fit[2]
+        return self._fit[2] if self._fit is not None and self.converged else None
 
     def to_remote_ns(self, local_ns: int) -> int | None:
         """``local_ns`` in the autopilot's clock; None until converged."""
-        if self._fit is None:
+        if self._fit is None or not self.converged:
             return None
-        reference, offset, drift = self._fit
+        reference, offset, drift, _ = self._fit
         return local_ns + offset + round(drift * (local_ns - reference))
