@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
+from dvlbridge.autopilot.origin import TRIES as ORIGIN_TRIES
 from dvlbridge.autopilot.origin import origin_problem
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.registry import DEFAULT_ORDER, order_problems
@@ -135,7 +136,7 @@ class LogConfig:
 @dataclass(frozen=True)
 class AutopilotConfig:
     origin: tuple[float, ...] = _opt((), _origin, "[lat_deg, lon_deg, alt_m]; empty: none sent")
-    origin_tries: int = _opt(6, _between(1, 100))
+    origin_tries: int = _opt(ORIGIN_TRIES, _between(1, 100))
     check_parameters: bool = _opt(True, doc="read and compare the EKF's parameters")
     param_retry_s: float = _opt(1.0, _between(0.05, 60.0))
     param_tries: int = _opt(3, _between(1, 20))

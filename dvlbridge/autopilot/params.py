@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from dvlbridge.config import Config
+from dvlbridge.config import AutopilotConfig, Config
 from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, Array, BeamGeometry
 from dvlbridge.mavlink_out import sigma_quality
 from dvlbridge.velocity import ls_covariance
@@ -32,8 +32,9 @@ MAX_DELAY_MS = 300.0
 EV_CTRL_VELOCITY = 1 << 2
 #: ArduPilot's source value "ExternalNav" for EK3_SRCn_*.
 EXTERNAL_NAV = 6
-RETRY_S = 1.0
-TRIES = 3
+#: The configuration's defaults (``[autopilot] param_retry_s``, ``param_tries``).
+RETRY_S = AutopilotConfig.param_retry_s
+TRIES = AutopilotConfig.param_tries
 _INT_TYPES = {
     mavlink2.MAV_PARAM_TYPE_UINT8: "<B",
     mavlink2.MAV_PARAM_TYPE_INT8: "<b",
