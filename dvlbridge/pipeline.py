@@ -247,8 +247,13 @@ class Pipeline:
         log.debug("velocity.none", ensemble=number, reason=reason.value)
         if self.velocity_ok is not False:
             self.velocity_ok = False
-            log.warning("velocity.lost", reason=reason.value, ensemble=number)
-        self.mark_discontinuity()
+            log.warning(
+                "velocity.lost", reason=reason.value, message=reason.message, ensemble=number
+            )
+        if reason is not NoVelocity.REPAIR_FAILED:
+            # A repair that came too late is one missing sample: the beam history is still the
+            # last complete beams (the solver keeps it), so the rest of the dropout is repaired.
+            self.mark_discontinuity()
         return ()
 
     def _velocity(self, estimate: VelocityEstimate, now_s: float) -> tuple[bytes, ...]:

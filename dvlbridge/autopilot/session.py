@@ -27,7 +27,7 @@ from typing import Any
 from dvlbridge.autopilot.health import NAMED_VALUES, HealthMonitor, Kind
 from dvlbridge.autopilot.link import AutopilotLink, Event
 from dvlbridge.config import Config
-from dvlbridge.frames import N_BEAMS, Ensemble
+from dvlbridge.frames import Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Outputs
 from dvlbridge.status.model import StatusModel
@@ -37,9 +37,8 @@ NAMED_VALUE_S = 1.0
 
 
 def beam_validity(ensemble: Ensemble) -> list[bool]:
-    """Which beams have a bottom-track velocity (all False without bottom track)."""
-    bt = ensemble.bottom_track
-    return [False] * N_BEAMS if bt is None else [not missing for missing in bt.missing]
+    """Which beams the bridge judged valid (all False without bottom track)."""
+    return list(ensemble.bt_valid)
 
 
 @dataclass
@@ -75,7 +74,7 @@ class PilotSession:
             self.status.velocity(wall_ns / 1e9, valid, out.estimate)
         elif out.reason is not None:
             bt = ensemble.bottom_track
-            distance = None if bt is None else bottom_range(bt)
+            distance = None if bt is None else bottom_range(bt, ensemble.bt_valid)
             self.health.no_velocity(now, out.reason, sum(valid), distance)
             self.status.no_velocity(wall_ns / 1e9, valid, out.reason, distance)
         return self._texts(now)
