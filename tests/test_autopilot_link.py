@@ -90,7 +90,7 @@ def test_timesync_requests_are_answered_and_ours_estimated() -> None:
     assert [(m.tc1, m.ts1) for m in decode(answer)] == [(1_000, 555)]
     offset = 10**12
     now_ns = 10**18
-    for k in range(40):
+    for k in range(110):
         out = [m for d in link.poll(k * 0.5, now_ns) for m in decode(d)]
         request = next(m for m in out if m.get_type() == "TIMESYNC")
         stamp = request.ts1 + 100_000 + offset  # 0.1 ms each way

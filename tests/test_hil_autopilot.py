@@ -27,8 +27,8 @@ from dvlbridge_lab.standin import Clock, StandinAutopilot
 pytestmark = pytest.mark.hil
 
 ORIGIN = (32.8201, 34.9551, -12.5)
-#: Long enough for any test here (the simulator is stopped when the test is done).
-SIM = ["--trajectory", "13", "--speed", "10", "--count", "3000"]
+#: Looped: the simulator streams until the test stops it.
+SIM = ["--trajectory", "13", "--speed", "10", "--loop"]
 
 
 def free_tcp_port() -> int:

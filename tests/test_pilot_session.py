@@ -98,7 +98,7 @@ def test_odometry_time_waits_for_time_sync() -> None:
     pilot.message(wire(heartbeat), 0.0, WALL)
     offset = -WALL + 5 * 10**9  # the autopilot counts from its boot
     wall = WALL
-    for k in range(20):
+    for k in range(110):
         out = messages(pilot.tick(k * 0.5, wall))
         request = next(m for m in out if m.get_type() == "TIMESYNC")
         reply = mavlink2.MAVLink_timesync_message(request.ts1 + 10**5 + offset, request.ts1)

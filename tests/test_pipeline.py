@@ -96,14 +96,11 @@ def test_frames_state_changes_and_reset_counter(tmp_path: Path) -> None:
     out = run(pipeline, ensemble(1), ensemble(2, drop=(0, 1, 2)), ensemble(3, drop=(0, 1, 2)))
     out += run(pipeline, ensemble(4))
     frames = [[m.get_type() for m in decode(o)] for o in out]
-    assert frames == [
-        ["VISION_SPEED_ESTIMATE"],
-        ["STATUSTEXT"],  # the state change is said once ...
-        [],  # ... not for every ensemble without velocity
-        ["STATUSTEXT", "VISION_SPEED_ESTIMATE"],
-    ]
-    texts = [m.text for o in out for m in decode(o) if m.get_type() == "STATUSTEXT"]
-    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    # nothing without a velocity; the pilot's texts on state changes are the pilot session's
+    assert frames == [["VISION_SPEED_ESTIMATE"], [], [], ["VISION_SPEED_ESTIMATE"]]
+    too_few = NoVelocity.TOO_FEW_BEAMS
+    assert [o.reason for o in out] == [None, too_few, too_few, None]
+    assert pipeline.velocity_ok is True
     counters = [m.reset_counter for o in out for m in decode(o) if hasattr(m, "reset_counter")]
     assert counters == [0, 1]  # the outage was a discontinuity
     assert pipeline.velocity_ok is True
@@ -125,7 +122,7 @@ def test_a_two_beam_ensemble_waits_for_the_chain(tmp_path: Path) -> None:
     assert step.request.missing == (1, 3)
     failed = pipeline.complete(step, RepairFailure(attempts=(), latency_s=0.02), 4.0)
     assert failed.reason is NoVelocity.REPAIR_FAILED
-    assert [m.get_type() for m in decode(failed)] == ["STATUSTEXT"]
+    assert decode(failed) == []  # no frame for an ensemble without velocity
     # a late repair keeps the history: the next two-beam ensemble is repaired
     again = pipeline.handle(ensemble(5, drop=(1, 3)), arrival_us(5), 5.0)
     assert again.estimate is not None and again.estimate.body.stage == "average"

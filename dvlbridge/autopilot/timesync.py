@@ -9,14 +9,15 @@ its own exchange with that sender has converged, so the bridge answers.
 requests, sent at local time ``t_s`` and back at ``t_a``, bounds the offset
 ``remote - local``: since neither link delay is negative it lies between
 ``tc1 - t_a`` and ``tc1 - t_s``. Over a sliding window of answers the
-offset is a line ``offset + drift * t``; the estimator takes the drift for
-which the intersection of all those bounds is widest (a concave function of
-the drift, searched by golden section) and the middle of that intersection as
-the offset. Long delays only loosen a bound, so late answers cannot pull the
-estimate; answers later than :data:`MAX_RTT_NS` or to no request of ours are
-dropped, and a window whose bounds contradict each other (the autopilot's
-clock jumped, e.g. a reboot) is started afresh. The estimate counts as
-converged once half the width of the intersection is within
+offset is a line ``offset + drift * t``; the drifts for which all those
+bounds intersect form an interval (the intersection's width is concave in the
+drift); the estimator takes its middle as the drift and the middle of the
+intersection for that drift as the offset. Long delays only loosen a bound,
+so late answers cannot pull the estimate; answers later than
+:data:`MAX_RTT_NS` or to no request of ours are dropped, and a window whose
+bounds contradict each other (the autopilot's clock jumped, e.g. a reboot) is
+started afresh. The estimate counts as converged once :data:`MIN_SAMPLES`
+answers are in and half the width of the intersection is within
 :data:`CONVERGED_NS` (for the chosen drift that half width bounds the error
 while no delay is negative), or once the window is full.
 """
@@ -25,14 +26,16 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-#: Answers in the sliding window, and the fewest that give an estimate.
+#: Answers in the sliding window, and the fewest that give an estimate (48 s of answers:
+#: the drift needs that span).
 WINDOW = 128
-MIN_SAMPLES = 16
+MIN_SAMPLES = 96
 #: The estimate is used once the offset's bounds are this narrow (half their width, ns),
 #: or once the window is full however wide they are (a slow link).
 CONVERGED_NS = 1_000_000
@@ -52,6 +55,30 @@ def answer(msg: Any, now_ns: int) -> tuple[int, int] | None:
     if msg.tc1 != 0:
         return None
     return now_ns, int(msg.ts1)
+
+
+def _argmax_concave(f: Callable[[float], float], a: float, b: float) -> float:
+    """Where the concave ``f`` peaks in [a, b] (golden-section search)."""
+    for _ in range(DRIFT_STEPS):
+        c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
+        if f(c) < f(d):
+            a = c
+        else:
+            b = d
+    return (a + b) / 2.0
+
+
+def _edge(f: Callable[[float], float], inside: float, limit: float) -> float:
+    """The last point from ``inside`` (f >= 0) towards ``limit`` where the concave f >= 0."""
+    if f(limit) >= 0:
+        return limit
+    for _ in range(DRIFT_STEPS):
+        middle = (inside + limit) / 2.0
+        if f(middle) >= 0:
+            inside = middle
+        else:
+            limit = middle
+    return inside
 
 
 @dataclass(frozen=True)
@@ -111,23 +138,20 @@ class TimesyncEstimator:
         def width(drift_ns_per_s: float) -> float:
             return float(np.min(high - drift_ns_per_s * x) - np.max(low - drift_ns_per_s * x))
 
-        a, b = -MAX_DRIFT * 1e9, MAX_DRIFT * 1e9
-        for _ in range(DRIFT_STEPS):  # golden section: width is concave in the drift
-            c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
-            if width(c) < width(d):
-                a = c
-            else:
-                b = d
-        drift = (a + b) / 2.0
-        upper = float(np.min(high - drift * x))
-        lower = float(np.max(low - drift * x))
-        if upper < lower:  # contradictory bounds: the remote clock jumped
+        widest = _argmax_concave(width, -MAX_DRIFT * 1e9, MAX_DRIFT * 1e9)
+        if width(widest) < 0:  # contradictory bounds for every drift: the remote clock jumped
             self.restarts += 1
             last = self.samples[-1]
             self.samples.clear()
             self.samples.append(last)
             self._fit = None
             return
+        # the middle of the drifts the bounds allow (steadier than the widest one)
+        left = _edge(width, widest, -MAX_DRIFT * 1e9)
+        right = _edge(width, widest, MAX_DRIFT * 1e9)
+        drift = (left + right) / 2.0
+        upper = float(np.min(high - drift * x))
+        lower = float(np.max(low - drift * x))
         offset = base + round((upper + lower) / 2.0)
         self._fit = (reference, offset, drift / 1e9, (upper - lower) / 2.0)
 
