@@ -5,11 +5,12 @@ from __future__ import annotations
 import dataclasses
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-from support.mavlink_wire import decode, heartbeat, param_value, wire
+from support.mavlink_wire import decode, param_value, wire
 
 from dvlbridge import config as config_module
 from dvlbridge.autopilot.link import AutopilotLink
 from dvlbridge.autopilot.origin import OriginOutcome
+from dvlbridge.autopilot.params import Autopilot
 from dvlbridge.config import Config
 from dvlbridge.mavlink_out import MavlinkEncoder
 
@@ -28,13 +29,13 @@ def sent(link: AutopilotLink, now: float, now_ns: int = 0) -> list[str]:
 
 def test_nothing_happens_before_an_autopilot_is_heard() -> None:
     link = AutopilotLink(cfg(ORIGIN), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_INVALID, 1, 190), 0.0, 0)  # a companion
+    link.identify((1, 190), mavlink2.MAV_AUTOPILOT_INVALID)  # not a flight stack we know
     assert link.kind is None and sent(link, 0.0) == []
 
 
 def test_heard_autopilot_gets_the_parameter_reads_and_the_origin() -> None:
     link = AutopilotLink(cfg(ORIGIN), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 7, 1), 0.0, 0)
+    link.identify((7, 1), mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     types = sent(link, 0.0, 5_000)
     assert types.count("PARAM_REQUEST_READ") == 8
     assert types.count("SET_GPS_GLOBAL_ORIGIN") == 1 and "COMMAND_LONG" in types
@@ -54,14 +55,14 @@ def test_heard_autopilot_gets_the_parameter_reads_and_the_origin() -> None:
 
 def test_no_origin_when_none_is_configured() -> None:
     link = AutopilotLink(cfg(), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA), 0.0, 0)
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     for t in range(60):
         assert "SET_GPS_GLOBAL_ORIGIN" not in sent(link, float(t))
 
 
 def test_a_mismatch_is_logged_and_warned() -> None:
     link = AutopilotLink(cfg(), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA), 0.0, 0)
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     link.poll(0.0, 0)
     link.handle(param_value("VISO_QUAL_MIN", 10, mavlink2.MAV_PARAM_TYPE_INT8), 0.1, 0)
     assert (
@@ -75,7 +76,7 @@ def test_a_mismatch_is_logged_and_warned() -> None:
 
 def test_messages_from_another_system_are_ignored() -> None:
     link = AutopilotLink(cfg(), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_PX4, 1, 1), 0.0, 0)
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_PX4)
     link.poll(0.0, 0)
     link.handle(
         wire(mavlink2.MAVLink_param_value_message(b"EKF2_EV_DELAY", 0.0, 9, 3, 0), 2, 1), 0, 0
@@ -85,7 +86,7 @@ def test_messages_from_another_system_are_ignored() -> None:
 
 def test_timesync_requests_are_answered_and_ours_estimated() -> None:
     link = AutopilotLink(cfg(), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_PX4), 0.0, 0)
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_PX4)
     [answer] = link.handle(wire(mavlink2.MAVLink_timesync_message(0, 555)), 0.0, 1_000)
     assert [(m.tc1, m.ts1) for m in decode(answer)] == [(1_000, 555)]
     offset = 10**12
@@ -104,6 +105,14 @@ def test_timesync_requests_are_answered_and_ours_estimated() -> None:
 
 def test_timesync_off_answers_nothing() -> None:
     link = AutopilotLink(cfg(timesync=False), MavlinkEncoder(1, 197))
-    link.handle(heartbeat(mavlink2.MAV_AUTOPILOT_PX4), 0.0, 0)
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_PX4)
     assert link.handle(wire(mavlink2.MAVLink_timesync_message(0, 555)), 0.0, 1_000) == []
     assert "TIMESYNC" not in sent(link, 0.0)
+
+
+def test_identified_only_once() -> None:
+    link = AutopilotLink(cfg(), MavlinkEncoder(1, 197))
+    link.identify((1, 1), mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    link.identify((2, 1), mavlink2.MAV_AUTOPILOT_PX4)  # the parser's autopilot stays the first
+    assert (link.system, link.kind) == (1, Autopilot.ARDUPILOT)
+    assert [e for e, _ in link.events].count("autopilot.heard") == 1

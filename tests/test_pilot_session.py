@@ -92,10 +92,7 @@ def test_health_off_sends_no_values_or_texts() -> None:
 def test_odometry_time_waits_for_time_sync() -> None:
     pilot = session()
     assert pilot.odometry_time(1_000_000) is None
-    heartbeat = mavlink2.MAVLink_heartbeat_message(
-        mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 0, 3
-    )
-    pilot.message(wire(heartbeat), 0.0, WALL)
+    pilot.identify((1, 1), mavlink2.MAV_AUTOPILOT_PX4)
     offset = -WALL + 5 * 10**9  # the autopilot counts from its boot
     wall = WALL
     for k in range(110):

@@ -1,10 +1,11 @@
 """The bridge's exchanges with its autopilot, as one sans-IO object.
 
-:class:`AutopilotLink` is fed already-accepted, decoded pymavlink messages
-(:meth:`~AutopilotLink.handle`) and the time (:meth:`~AutopilotLink.poll`),
-and returns the bytes to send. On the first HEARTBEAT of an ArduPilot or PX4
-autopilot it starts the parameter check and, when an origin is configured, the
-origin exchange with that system; it answers TIMESYNC requests and runs the
+:class:`AutopilotLink` is told which autopilot the MAVLink parser identified
+(:meth:`~AutopilotLink.identify`), fed the messages the parser accepted from it
+(:meth:`~AutopilotLink.handle`, decoded pymavlink messages) and the time
+(:meth:`~AutopilotLink.poll`), and returns the bytes to send. For an ArduPilot
+or PX4 autopilot it starts the parameter check and, when an origin is
+configured, the origin exchange with that system; it answers TIMESYNC requests and runs the
 time-sync estimate. What happened is queued in :attr:`~AutopilotLink.events`
 as (event, fields) for the runtime to log, and the pilot's warnings go to the
 :class:`~dvlbridge.autopilot.health.StatusLimiter` it was given.
@@ -54,9 +55,6 @@ class AutopilotLink:
     def handle(self, msg: Any, now: float, now_ns: int) -> list[bytes]:
         """One accepted message; the immediate replies (a TIMESYNC answer)."""
         kind = msg.get_type()
-        if kind == "HEARTBEAT" and self.kind is None:
-            self._heard(msg)
-            return []
         if self.kind is None or (msg.get_srcSystem(), msg.get_srcComponent()) != (
             self.system,
             self.component,
@@ -71,11 +69,13 @@ class AutopilotLink:
             self._report_origin()
         return []
 
-    def _heard(self, msg: Any) -> None:
-        kind = Autopilot.of(msg.autopilot)
-        if kind is None:
+    def identify(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
+        """The autopilot the parser identified, and its HEARTBEAT ``autopilot`` type: an
+        ArduPilot or PX4 one starts the exchanges (once); any other flight stack none."""
+        kind = Autopilot.of(heartbeat_autopilot)
+        if self.kind is not None or kind is None:
             return
-        self.kind, self.system, self.component = kind, msg.get_srcSystem(), msg.get_srcComponent()
+        self.kind, (self.system, self.component) = kind, source
         self.events.append(("autopilot.heard", {"autopilot": kind.value, "system": self.system}))
         ap = self.config.autopilot
         check = ap.check_parameters if self.check_parameters is None else self.check_parameters

@@ -5,7 +5,8 @@
 (NAMED_VALUE_* and STATUSTEXT) and the :class:`~dvlbridge.status.model.StatusModel`
 (the status page), so that the runtime makes one call per thing that happens:
 
-* :meth:`~PilotSession.message` for each accepted MAVLink message;
+* :meth:`~PilotSession.identify` once the MAVLink parser knows the autopilot, and
+  :meth:`~PilotSession.message` for each message it accepted from it;
 * :meth:`~PilotSession.ensemble` with what the pipeline made of each ensemble;
 * :meth:`~PilotSession.port` when the DVL's port is lost or back, and
   :meth:`~PilotSession.stages_disabled` for stages whose model did not load;
@@ -60,6 +61,10 @@ class PilotSession:
         """A reload: the new configuration and encoder (what was learnt of the autopilot stays)."""
         self.config = self.link.config = config
         self.encoder = self.link.encoder = encoder
+
+    def identify(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
+        """The autopilot the MAVLink parser identified (see AutopilotLink.identify)."""
+        self.link.identify(source, heartbeat_autopilot)
 
     def message(self, msg: Any, now: float, wall_ns: int) -> list[bytes]:
         return self.link.handle(msg, now, wall_ns)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 from dvlbridge import config as config_module
@@ -25,7 +26,7 @@ from dvlbridge.autopilot.params import (
 )
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError
-from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.mavlink_out import build_link
 from dvlbridge.runtime.autopilot_check import drive
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
 
@@ -48,16 +49,14 @@ def run(args: argparse.Namespace) -> int:
         config = config_module.load(
             {"mavlink": args.mavlink}, os.environ, args.config, require_port=False
         )
+        encoder, parser = build_link(config.mavlink, time.time)
         endpoint = open_endpoint(config.mavlink.url)
     except ConfigError as err:
         print(f"dvlbridge check-autopilot: {err}", file=sys.stderr)
         return EXIT_CONFIG
-    mav = config.mavlink
-    link = AutopilotLink(
-        config, MavlinkEncoder(mav.system_id, mav.component_id), fix=args.fix, check_parameters=True
-    )
+    link = AutopilotLink(config, encoder, fix=args.fix, check_parameters=True)
     try:
-        drive(link, endpoint, args.timeout)
+        drive(link, parser, endpoint, args.timeout)
     finally:
         endpoint.close()
     check = link.params

@@ -1,9 +1,10 @@
 """``check-autopilot``'s I/O: a blocking loop driving the sans-IO autopilot link.
 
 It announces the bridge with a HEARTBEAT once a second (so that a ``udpout``
-peer learns where to answer), waits for the autopilot's HEARTBEAT, then feeds
-every decoded message to the link and sends what the link asks for, until the
-parameter check is done or ``timeout_s`` has passed.
+peer learns where to answer); the bridge's own parser (the same trust rules and
+signing) identifies the autopilot, and every message it accepts goes to the
+link; what the link asks for is sent, until the parameter check is done or
+``timeout_s`` has passed.
 """
 
 from __future__ import annotations
@@ -11,11 +12,9 @@ from __future__ import annotations
 import select
 import time
 from collections.abc import Callable
-from typing import Any
-
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.autopilot.link import AutopilotLink
+from dvlbridge.mavlink_out import MavlinkParser
 from dvlbridge.transport import Endpoint
 
 HEARTBEAT_S = 1.0
@@ -24,14 +23,14 @@ POLL_S = 0.05
 
 def drive(
     link: AutopilotLink,
+    parser: MavlinkParser,
     endpoint: Endpoint,
     timeout_s: float,
+    *,
     clock: Callable[[], float] = time.monotonic,
     wall_ns: Callable[[], int] = time.time_ns,
 ) -> bool:
     """Run until the check is done; False when it did not finish within ``timeout_s``."""
-    parser: Any = mavlink2.MAVLink(None)
-    parser.robust_parsing = True
     deadline = clock() + timeout_s
     next_heartbeat = clock()
     while clock() < deadline:
@@ -51,9 +50,10 @@ def drive(
         ready, _, _ = select.select([fd], [], [], POLL_S)
         if not ready:
             continue
-        for msg in parser.parse_buffer(endpoint.receive()) or ():
-            if msg.get_type() == "BAD_DATA":
-                continue
+        messages = parser.receive(endpoint.receive())
+        if parser.autopilot is not None and parser.autopilot_type is not None:
+            link.identify(parser.autopilot, parser.autopilot_type)
+        for msg in messages:
             for reply in link.handle(msg, clock(), wall_ns()):
                 endpoint.send(reply)
     return link.params is not None and link.params.done

@@ -40,7 +40,7 @@ from dvlbridge.autopilot.session import PilotSession
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, MavlinkEncoder, MavlinkParser
+from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, build_link
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.runtime.link import MavlinkLink
@@ -116,18 +116,16 @@ class Bridge:
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.source = self.sources.source(config)
-        mav = config.mavlink
+        encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
-            config,
-            configured_chain(config, self._runner),
-            MavlinkEncoder(mav.system_id, mav.component_id),
-            boot_s=time.monotonic(),
+            config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
         self.link = MavlinkLink(
             self.sources.endpoint(config),
-            MavlinkParser(mav.target_system),
+            parser,
             self._on_attitude,
             self._on_message,
+            self._on_autopilot,
         )
         self.pilot = PilotSession(config, self.pipeline.encoder, started=time.monotonic())
         self.pipeline.autopilot_time = self.pilot.odometry_time
@@ -210,20 +208,23 @@ class Bridge:
             chain = await loop.run_in_executor(
                 self._inference, configured_chain, config, self._runner
             )
+            # new ids, trust rules or key: a new signing state and a new identification
+            link = (
+                build_link(config.mavlink, time.time)
+                if config.mavlink != self.config.mavlink
+                else None
+            )
         except ConfigError as err:
             log.error("config.reload_failed", problems=err.problems)
             return
         old, self.config = self.config, config
         logs.configure(config.log.format, config.log.level)
         mav = config.mavlink
-        encoder = self.pipeline.encoder
-        if (mav.system_id, mav.component_id) != (encoder.system_id, encoder.component_id):
-            encoder = MavlinkEncoder(mav.system_id, mav.component_id)
-        self.pipeline.encoder = encoder
+        if link is not None:
+            self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
-        self.pilot.reconfigure(config, encoder)
+        self.pilot.reconfigure(config, self.pipeline.encoder)
         self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
-        self.link.parser = MavlinkParser(mav.target_system)
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
         if mav.url != old.mavlink.url:
@@ -338,6 +339,9 @@ class Bridge:
     def _on_attitude(self, message: AutopilotAttitude) -> None:
         self.pipeline.autopilot_attitude(message.attitude, time.monotonic())
 
+    def _on_autopilot(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
+        self.pilot.identify(source, heartbeat_autopilot)
+
     def _on_message(self, message: Any) -> None:
         self._send_all(self.pilot.message(message, time.monotonic(), time.time_ns()))
 
@@ -395,6 +399,10 @@ class Bridge:
             mavlink_dropped=e.dropped,
             mavlink_errors=e.errors,
             mavlink_bad_frames=self.link.parser.bad_frames,
+            mavlink_accepted=self.link.parser.stats.accepted,
+            mavlink_ignored=self.link.parser.stats.ignored,
+            mavlink_rejected=dict(self.link.parser.stats.rejected),
+            autopilot=self.link.parser.autopilot,
         )
 
     async def _watchdog_loop(self) -> None:

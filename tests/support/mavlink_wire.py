@@ -22,13 +22,3 @@ def decode(data: bytes) -> list[Any]:
 
 def param_value(name: str, value: float, kind: int = mavlink2.MAV_PARAM_TYPE_REAL32) -> Any:
     return wire(mavlink2.MAVLink_param_value_message(name.encode(), value, kind, 10, 0))
-
-
-def heartbeat(autopilot: int, system: int = 1, component: int = 1) -> Any:
-    return wire(
-        mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_SUBMARINE, autopilot, 0, 0, mavlink2.MAV_STATE_STANDBY, 3
-        ),
-        system,
-        component,
-    )
