@@ -428,7 +428,9 @@ class MavlinkParser:
                 return Rejection(verdict.value)
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
-            self._identify(source, msg.autopilot)
+            self._identify(source)
+            if source == self.autopilot and self.autopilot_type is None:
+                self.autopilot_type = msg.autopilot
         elif kind not in ACTED_ON:
             return None
         if self.autopilot is None:
@@ -441,15 +443,12 @@ class MavlinkParser:
             return Rejection.NOT_FINITE
         return None
 
-    def _identify(self, source: tuple[int, int], autopilot_type: int) -> None:
+    def _identify(self, source: tuple[int, int]) -> None:
         """Take the first autopilot HEARTBEAT from the expected system as the autopilot."""
-        if source == self.autopilot and self.autopilot_type is None:
-            self.autopilot_type = autopilot_type  # a fixed autopilot's first HEARTBEAT
         if self.autopilot is not None or source[0] != self.autopilot_system:
             return
         if self.autopilot_component in (0, source[1]):
             self.autopilot = source
-            self.autopilot_type = autopilot_type
 
 
 def build_link(

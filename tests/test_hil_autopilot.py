@@ -150,12 +150,21 @@ def test_health_reaches_the_ground_station(tmp_path: Path) -> None:
         )
         autopilot.wait(lambda: any("regained" in t for _, t in autopilot.statustexts), 30)
         values = autopilot.named_values
-        autopilot.wait(lambda: 4 in values["DVL_BEAMS"] and 1 in values["DVL_STAGE"], 30)
+        # a whole set (the floats follow the ints) after four beams were seen again
+        autopilot.wait(
+            lambda: (
+                4 in values["DVL_BEAMS"]
+                and len(values["DVL_OUTAGE"]) == len(values["DVL_BEAMS"])
+                and any(0 < r < 20 for r in values["DVL_RANGE"])
+            ),
+            30,
+        )
     assert lost, autopilot.statustexts
     assert (6, "DVL: bottom lock regained") in autopilot.statustexts  # MAV_SEVERITY_INFO
     assert 4 in values["DVL_BEAMS"] and 1 in values["DVL_STAGE"]  # four beams, measured
     assert set(values) == {"DVL_BEAMS", "DVL_STAGE", "DVL_SIGH", "DVL_RANGE", "DVL_OUTAGE"}
-    assert any(0 < r < 20 for r in values["DVL_RANGE"])  # the simulator's 10 m altitude
+    assert any(0 < r < 20 for r in values["DVL_RANGE"]), dict(values)  # 10 m altitude
+    assert any(0 < s < 0.1 for s in values["DVL_SIGH"])
     assert len(autopilot.statustexts) < 20
 
 

@@ -204,3 +204,19 @@ def test_vision_speed_covariance_is_what_ardupilot_master_reads() -> None:
     error = ardupilot_velocity_error(msg.covariance)
     assert error == pytest.approx(math.sqrt(3.0) * est.sigma, rel=1e-5)
     assert ardupilot_velocity_error([math.nan] + [0.0] * 8) is None
+
+
+def test_the_parser_keeps_the_autopilots_heartbeat_type() -> None:
+    parser = MavlinkParser(1)
+    ardupilot = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    companion = mavlink2.MAVLink(None, srcSystem=1, srcComponent=190)
+    beat = mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0, 3
+    )
+    other = mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 0, 3
+    )
+    parser.receive(beat.pack(ardupilot))
+    parser.receive(other.pack(companion))  # a later one does not change the autopilot
+    assert parser.autopilot == (1, 1)
+    assert parser.autopilot_type == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
