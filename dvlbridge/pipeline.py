@@ -12,13 +12,22 @@ steps so that the caller decides where the repair runs::
 
     step = pipeline.receive(ensemble, arrival_us, now_s)
     if isinstance(step, RepairNeeded):
-        step = pipeline.complete(step, pipeline.chain.repair(step.request), now_s)
+        result = pipeline.chain.repair(step.request, step.time_s)
+        step = pipeline.complete(step, result, now_s)
+    # send step.messages; then, while no ensemble waits: step.shadow.step()
 
 :meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
 runs the ``chain.repair`` call on its inference thread instead (the chain's
 stages keep their own deadline). ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
 monotonic clock, for the attitude's age and the distance sensor's boot time.
+
+With shadow scoring (``[repair] shadow``), each measured ensemble's outputs
+carry a :class:`~dvlbridge.repair.shadow.ShadowRound`: the caller runs it
+after the messages are sent, one stage call per ``step()``, and abandons it
+when the next ensemble arrives, so it never delays a real repair. The shadow
+clock is the ensemble's own time (the DVL's RTC, in seconds), the same
+``time_s`` the chain gets with a repair.
 """
 
 from __future__ import annotations
@@ -35,7 +44,9 @@ from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.repair.base import RepairRequest, StageRunner
 from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, build_chain
+from dvlbridge.repair.shadow import ShadowRound, ShadowSettings
 from dvlbridge.velocity import (
+    MEASURED,
     Attitude,
     BodyVelocity,
     MeasurementClock,
@@ -62,7 +73,12 @@ def configured_chain(config: Config, runner: StageRunner) -> RepairChain:
         dvl.layout, dvl.beam_angle_deg or PAPER_BEAM_ANGLE_DEG, dvl.convex is not False
     )
     return build_chain(
-        config.repair.order, config.budget_s, runner, config.models_path, geometry=geometry
+        config.repair.order,
+        config.budget_s,
+        runner,
+        config.models_path,
+        geometry=geometry,
+        shadow=ShadowSettings() if config.repair.shadow else None,
     )
 
 
@@ -89,6 +105,16 @@ class RepairNeeded:
     def request(self) -> RepairRequest:
         return self.pending.request
 
+    @property
+    def time_s(self) -> float:
+        """The ensemble's time (s): the chain's clock for outage ages."""
+        return ensemble_time_s(self.pending.ensemble)
+
+
+def ensemble_time_s(ensemble: Ensemble) -> float:
+    """The ensemble's RTC time in seconds: the clock of the chain's shadow scoring."""
+    return ensemble.variable.time.timestamp()
+
 
 @dataclass(frozen=True, eq=False)
 class Outputs:
@@ -101,6 +127,8 @@ class Outputs:
     #: For a two-beam ensemble: what the chain was asked, and what it answered.
     request: RepairRequest | None = None
     repair: RepairResult | RepairFailure | None = None
+    #: For a measured ensemble, with shadow scoring: the work to run after sending.
+    shadow: ShadowRound | None = None
 
 
 class Pipeline:
@@ -141,6 +169,8 @@ class Pipeline:
         self._discontinuity = True
         self.solver.reset()
         self._clock.reset()
+        if self.chain.shadow is not None:
+            self.chain.shadow.interrupt()
 
     # -- attitude ------------------------------------------------------------------
 
@@ -180,7 +210,7 @@ class Pipeline:
         """The whole sequence in the calling thread (the repair included)."""
         step = self.receive(ensemble, arrival_us, now_s)
         if isinstance(step, RepairNeeded):
-            return self.complete(step, self.chain.repair(step.pending.request), now_s)
+            return self.complete(step, self.chain.repair(step.request, step.time_s), now_s)
         return step
 
     def receive(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs | RepairNeeded:
@@ -240,7 +270,20 @@ class Pipeline:
             self.mark_discontinuity()
         estimate = to_ned(step, self._choose_attitude(step, now_s), usec)
         messages = self._velocity(estimate, now_s)
-        return Outputs(number, messages, estimate=estimate, request=request, repair=repair)
+        return Outputs(
+            number,
+            messages,
+            estimate=estimate,
+            request=request,
+            repair=repair,
+            shadow=self._shadow(ensemble, step),
+        )
+
+    def _shadow(self, ensemble: Ensemble, body: BodyVelocity) -> ShadowRound | None:
+        """The shadow work a measured (four-beam) ensemble brings."""
+        if self.chain.shadow is None or body.stage != MEASURED:
+            return None
+        return self.chain.shadow.observe(ensemble_time_s(ensemble), body.beams)
 
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
         self.stats.no_velocity[reason.value] += 1

@@ -13,10 +13,16 @@ Stages whose ``inline`` is true (the model-based ``constrained`` and
 inline, bypassing the runner, even when a slower stage before them overran the
 budget. A thread hand-off on a loaded machine can take longer than the
 reserve; the fallback must not depend on the scheduler.
+
+With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage whose shadow
+error for the request's pair and outage age is demonstrably worse than a
+later stage's is skipped (``untrusted``), and the answer's ``beam_sigma`` is
+its shadow RMSE there.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -41,6 +47,7 @@ from dvlbridge.repair.base import (
 )
 from dvlbridge.repair.manifest import MANIFEST, Manifest, read_manifest
 from dvlbridge.repair.registry import REGISTRY, Kind, LoadContext, order_problems
+from dvlbridge.repair.shadow import ShadowScorer, ShadowSettings
 from dvlbridge.resources import models_dir as shipped_models_dir
 
 log = structlog.get_logger(__name__)
@@ -101,6 +108,7 @@ class RepairChain:
         clock: Callable[[], float] = time.perf_counter,
         max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
         reserve_s: float = DEFAULT_RESERVE_S,
+        shadow: ShadowSettings | None = None,
     ) -> None:
         if not stages:
             raise ConfigError(["the repair chain needs at least one stage"])
@@ -119,6 +127,35 @@ class RepairChain:
         self._reserve_s = reserve_s
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
+        #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
+        #: trusted and its covariance comes from the manifest).
+        self.shadow = (
+            None
+            if shadow is None
+            else ShadowScorer(
+                [s for s in self._stages if not isinstance(s, UnavailableStage)],
+                shadow,
+                call=self._shadow_call,
+            )
+        )
+
+    def with_shadow(self, settings: ShadowSettings) -> RepairChain:
+        """The same stages and settings, with shadow scoring (fresh scores)."""
+        return RepairChain(
+            self._stages,
+            self._budget_s,
+            self._runner,
+            clock=self._clock,
+            max_beam_speed=self._max_beam_speed,
+            reserve_s=self._reserve_s,
+            shadow=settings,
+        )
+
+    def _shadow_call(self, stage: Estimator, request: RepairRequest) -> Array:
+        """A shadow request, given the whole budget (it is never on a real repair's path)."""
+        if stage.inline:
+            return stage.estimate(request)
+        return self._runner(stage, request, self._budget_s)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -170,8 +207,33 @@ class RepairChain:
             "repair.stage_failed", stage=stage, outcome=outcome.value, **details
         )
 
-    def repair(self, request: RepairRequest) -> RepairResult | RepairFailure:
+    def _trust(self, request: RepairRequest, time_s: float | None) -> tuple[frozenset[str], float]:
+        """(stages untrusted for this request, its outage age in s; NaN without shadow)."""
+        if self.shadow is None or time_s is None:
+            return frozenset(), math.nan
+        age = self.shadow.age(time_s)
+        return self.shadow.untrusted(request.missing, age), age
+
+    def _sigma(self, stage: Estimator, request: RepairRequest, age_s: float) -> float:
+        if self.shadow is None or math.isnan(age_s):
+            return stage.beam_sigma
+        return self.shadow.rmse(stage.name, request.missing, age_s)
+
+    def _note_untrusted(self, stage: str, request: RepairRequest, age_s: float) -> None:
+        """Log the first skip of each stage at info, later ones at debug."""
+        first = self.counts[(stage, Outcome.UNTRUSTED)] == 0
+        (log.info if first else log.debug)(
+            "repair.stage_untrusted", stage=stage, missing=request.missing, age_s=round(age_s, 2)
+        )
+
+    def repair(
+        self, request: RepairRequest, time_s: float | None = None
+    ) -> RepairResult | RepairFailure:
+        """The first acceptable answer. With shadow scoring and the ensemble's ``time_s``
+        (the clock of :meth:`ShadowScorer.observe`), untrusted stages are skipped and the
+        answer's ``beam_sigma`` is its shadow RMSE for this pair and outage age."""
         start = self._clock()
+        untrusted, age_s = self._trust(request, time_s)
         attempts: list[Attempt] = []
         available_after = [
             sum(not isinstance(s, UnavailableStage) for s in self._stages[i + 1 :])
@@ -180,6 +242,9 @@ class RepairChain:
         for stage, later in zip(self._stages, available_after, strict=True):
             if isinstance(stage, UnavailableStage):
                 outcome, latency = Outcome.UNAVAILABLE, 0.0
+            elif stage.name in untrusted:
+                outcome, latency = Outcome.UNTRUSTED, 0.0
+                self._note_untrusted(stage.name, request, age_s)
             else:
                 began = self._clock()
                 timeout = self._budget_s - (began - start) - self._reserve_s * later
@@ -188,7 +253,7 @@ class RepairChain:
                 else:
                     outcome, beams = self._run(stage, request, timeout)
                     latency = self._clock() - began
-            if outcome not in (Outcome.OK, Outcome.UNAVAILABLE, Outcome.ERROR):
+            if outcome not in (Outcome.OK, Outcome.UNAVAILABLE, Outcome.ERROR, Outcome.UNTRUSTED):
                 self._note(stage.name, outcome)
             self.counts[(stage.name, outcome)] += 1
             attempts.append(Attempt(stage.name, outcome, latency))
@@ -197,7 +262,7 @@ class RepairChain:
                     beams=beams,
                     stage=stage.name,
                     latency_s=self._clock() - start,
-                    beam_sigma=stage.beam_sigma,
+                    beam_sigma=self._sigma(stage, request, age_s),
                     attempts=tuple(attempts),
                 )
         return RepairFailure(attempts=tuple(attempts), latency_s=self._clock() - start)
@@ -269,6 +334,7 @@ def build_chain(
     clock: Callable[[], float] = time.perf_counter,
     max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
     reserve_s: float = DEFAULT_RESERVE_S,
+    shadow: ShadowSettings | None = None,
 ) -> RepairChain:
     """The chain of the stages named in ``order`` (see :func:`load_stages`)."""
     return RepairChain(
@@ -278,4 +344,5 @@ def build_chain(
         clock=clock,
         max_beam_speed=max_beam_speed,
         reserve_s=reserve_s,
+        shadow=shadow,
     )
