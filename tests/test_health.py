@@ -68,6 +68,7 @@ def test_each_state_change_gives_its_text() -> None:
     monitor.velocity(20.0, estimate())
     monitor.stage_state("libeamsnet", "disabled")  # no change: no text
     monitor.attempts([("missbeamnet", Outcome.NONFINITE), ("average", Outcome.OK)])
+    monitor.attempts([("missbeamnet", Outcome.UNTRUSTED)])  # still untrusted: no new text
     texts = monitor.texts(20.0)
     assert texts == [
         (SEVERITY_INFO, "DVL: bottom lock regained"),

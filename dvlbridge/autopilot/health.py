@@ -29,7 +29,7 @@ SLOT_BURST = 2
 RATE_HZ = 0.5
 BURST = 5
 #: Repair outcomes that make a stage's answers untrustworthy, or show it disabled.
-UNTRUSTED = frozenset({Outcome.ERROR, Outcome.NONFINITE, Outcome.IMPLAUSIBLE})
+UNTRUSTED = frozenset({Outcome.ERROR, Outcome.NONFINITE, Outcome.IMPLAUSIBLE, Outcome.UNTRUSTED})
 DISABLED = frozenset({Outcome.UNAVAILABLE})
 
 #: The answering stage as NAMED_VALUE_INT DVL_STAGE. 0: no velocity.
