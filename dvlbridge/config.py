@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
+from dvlbridge.autopilot.origin import TRIES as ORIGIN_TRIES
+from dvlbridge.autopilot.origin import origin_problem
 from dvlbridge.dvl_setup import DEFAULT_COMMANDS, DEFAULT_TIMEOUT_S, check_commands
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.registry import DEFAULT_ORDER, order_problems
@@ -52,6 +54,28 @@ def _one_of(*choices: str) -> Check:
 
 def _not_empty(value: Any) -> str | None:
     return None if value else "must not be empty"
+
+
+def _origin(value: Any) -> str | None:
+    return origin_problem(value) if value else None
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """(host, port) of ``HOST:PORT``, port 0 meaning any free one; ValueError says why not."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65_536:
+        raise ValueError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def _listen(value: Any) -> str | None:
+    if not value:
+        return None
+    try:
+        parse_listen(value)
+    except ValueError as err:
+        return str(err)
+    return None
 
 
 def _opt(default: Any, check: Check | None = None, doc: str = "") -> Any:
@@ -129,6 +153,22 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class AutopilotConfig:
+    origin: tuple[float, ...] = _opt((), _origin, "[lat_deg, lon_deg, alt_m]; empty: none sent")
+    origin_tries: int = _opt(ORIGIN_TRIES, _between(1, 100))
+    check_parameters: bool = _opt(True, doc="read and compare the EKF's parameters")
+    param_retry_s: float = _opt(1.0, _between(0.05, 60.0))
+    param_tries: int = _opt(3, _between(1, 20))
+    timesync: bool = _opt(True, doc="answer TIMESYNC and estimate the autopilot's clock")
+    health: bool = _opt(True, doc="NAMED_VALUE_* at 1 Hz and STATUSTEXT on state changes")
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    listen: str = _opt("", _listen, 'HOST:PORT of the status page ("127.0.0.1:8088"); "": off')
+
+
+@dataclass(frozen=True)
 class Config:
     serial: SerialConfig = field(default_factory=SerialConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
@@ -137,6 +177,8 @@ class Config:
     repair: RepairConfig = field(default_factory=RepairConfig)
     log: LogConfig = field(default_factory=LogConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    status: StatusConfig = field(default_factory=StatusConfig)
     #: The file the configuration came from (kept for SIGHUP reloads).
     source_file: Path | None = None
 
@@ -189,6 +231,19 @@ def _to_strings(value: Any, from_text: bool, optional: bool) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _to_floats(value: Any, from_text: bool, optional: bool) -> tuple[float, ...]:
+    if from_text and isinstance(value, str):
+        try:
+            value = [float(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError("must be a list of numbers") from None
+    if not isinstance(value, list | tuple) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        raise ValueError("must be a list of numbers")
+    return tuple(float(v) for v in value)
+
+
 def _to_float(value: Any, from_text: bool, optional: bool) -> float:
     auto = " or auto" if optional else ""
     if isinstance(value, bool):
@@ -223,6 +278,7 @@ def _to_str(value: Any, from_text: bool, optional: bool) -> str:
 #: Converters by the first type named in a field's annotation (checked in this order).
 _CONVERTERS: tuple[tuple[str, Callable[[Any, bool, bool], Any]], ...] = (
     ("bool", _to_bool),
+    ("tuple[float", _to_floats),
     ("tuple", _to_strings),
     ("float", _to_float),
     ("int", _to_int),
@@ -280,12 +336,14 @@ def load(
     cli: Mapping[str, Any] | None = None,
     env: Mapping[str, str] | None = None,
     config_file: Path | None = None,
+    require_port: bool = True,
 ) -> Config:
     """Merge defaults, the file, the environment and the command line; validate once.
 
     ``cli`` maps argparse destinations (see :data:`CLI_KEYS`) to values, None
     meaning "not given". ``env`` defaults to :data:`os.environ`. The file is
-    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none.
+    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none. Tools that never open
+    the DVL pass ``require_port=False``.
     """
     env = os.environ if env is None else env
     cli = cli or {}
@@ -302,7 +360,7 @@ def load(
 
     sections = {s: _section(s, cls, raw[s], problems) for s, cls in SECTIONS.items()}
     config = Config(**sections, source_file=config_file)
-    problems += _cross_checks(config)
+    problems += _cross_checks(config, require_port)
     if problems:
         raise ConfigError(problems)
     return config
@@ -334,9 +392,9 @@ def _section(
     return cls(**values)
 
 
-def _cross_checks(config: Config) -> list[str]:
+def _cross_checks(config: Config, require_port: bool) -> list[str]:
     problems = []
-    if not config.serial.port:
+    if require_port and not config.serial.port:
         problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
     problems += [f"repair.order: {p}" for p in order_problems(config.repair.order)]
     if config.record.budget_bytes < 2 * config.record.file_bytes:

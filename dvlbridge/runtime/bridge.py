@@ -14,6 +14,9 @@
   so inference never blocks MAVLink;
 * the heartbeat (1 Hz by default), which also keeps the endpoint connected
   and asks the autopilot for ATTITUDE until it streams it;
+* the pilot's side (:class:`~dvlbridge.autopilot.session.PilotSession`, at
+  10 Hz): the parameter check, the EKF origin, time sync, NAMED_VALUE_* and
+  STATUSTEXT, and, when configured, the live status page's server;
 * periodic statistics, and systemd's watchdog pings.
 
 MAVLink input arrives through :class:`~dvlbridge.runtime.link.MavlinkLink`'s
@@ -29,14 +32,16 @@ import contextlib
 import functools
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import structlog
 
 from dvlbridge import logs
+from dvlbridge.autopilot.session import PilotSession
 from dvlbridge.config import Config, RecordConfig
 from dvlbridge.dvl_setup import failure_text
 from dvlbridge.errors import ConfigError, TransportError
@@ -52,6 +57,7 @@ from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.repair.shadow import ShadowRound
 from dvlbridge.runtime.configure import configure
 from dvlbridge.runtime.link import MavlinkLink
+from dvlbridge.runtime.status_server import StatusServer
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
 from dvlbridge.transport import ByteSource, CommandPort, Endpoint
@@ -66,6 +72,17 @@ QUEUE_SIZE = 8
 #: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
 #: refuses samples older than 500 ms, and navigation is better without a stale one.
 MAX_AGE_US = 300_000
+#: How often the pilot's side is given the time (retries, TIMESYNC, NAMED_VALUE_*).
+PILOT_TICK_S = 0.1
+#: Autopilot log events worth a warning (the rest are info).
+AUTOPILOT_WARNINGS = frozenset(
+    {
+        "autopilot.param_mismatch",
+        "autopilot.param_no_answer",
+        "autopilot.param_fix_failed",
+        "autopilot.origin_failed",
+    }
+)
 
 
 def wall_us() -> int:
@@ -138,7 +155,20 @@ class Bridge:
         self.pipeline = Pipeline(
             config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
-        self.link = MavlinkLink(self.sources.endpoint(config), parser, self._on_attitude)
+        self.link = MavlinkLink(
+            self.sources.endpoint(config),
+            parser,
+            self._on_attitude,
+            self._on_message,
+            self._on_autopilot,
+        )
+        self.pilot = PilotSession(config, self.pipeline.encoder, started=time.monotonic())
+        self.pipeline.autopilot_time = self.pilot.odometry_time
+        self.status_server = (
+            StatusServer(config.status.listen, self._status_snapshot)
+            if config.status.listen
+            else None
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -168,11 +198,15 @@ class Bridge:
             layout=self.config.dvl.layout,
         )
         try:
+            if self.status_server is not None:
+                await self.status_server.start()
+            self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
             async with asyncio.TaskGroup() as group:
                 self._tasks = [
                     group.create_task(self._read_loop(), name="read"),
                     group.create_task(self._process_loop(), name="process"),
                     group.create_task(self._heartbeat_loop(), name="heartbeat"),
+                    group.create_task(self._pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
                 ]
@@ -192,6 +226,8 @@ class Bridge:
             self._runner.close()
             self.source.close()
             self.link.close()
+            if self.status_server is not None:
+                await self.status_server.close()
             if self.recorder is not None:
                 self.recorder.close()
             self._log_stats("stats.final")
@@ -227,6 +263,8 @@ class Bridge:
         if link is not None:
             self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
+        self.pilot.reconfigure(config, self.pipeline.encoder)
+        self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
         if mav.url != old.mavlink.url:
@@ -267,6 +305,7 @@ class Bridge:
             if connected_once:
                 self.stats.reconnects += 1
                 self.pipeline.mark_discontinuity()
+                self._send_all(self.pilot.port(True, time.monotonic()))
             connected_once = True
             log.info("serial.connected", port=self.source.name)
             try:
@@ -274,6 +313,7 @@ class Bridge:
                 await self._read_until_lost(loop)
             except TransportError as err:
                 log.warning("serial.lost", port=self.source.name, error=str(err))
+                self._send_all(self.pilot.port(False, time.monotonic()))
             self.source.close()
             self._decoder.close()
             if self._reopen_source:
@@ -354,8 +394,9 @@ class Bridge:
                 self.stats.internal_errors += 1
                 log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
                 continue
-            for message in outputs.messages:
-                self.link.send(message)
+            self._send_all(outputs.messages)
+            now, wall = time.monotonic(), time.time_ns()
+            self._send_all(self.pilot.ensemble(now, wall, ensemble, outputs))
             if outputs.shadow is not None:
                 await self._shadow(outputs.shadow)
 
@@ -385,8 +426,28 @@ class Bridge:
 
     # -- MAVLink -----------------------------------------------------------
 
+    def _send_all(self, messages: Iterable[bytes]) -> None:
+        for message in messages:
+            self.link.send(message)
+
     def _on_attitude(self, message: AutopilotAttitude) -> None:
         self.pipeline.autopilot_attitude(message.attitude, time.monotonic())
+
+    def _on_autopilot(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
+        self.pilot.identify(source, heartbeat_autopilot)
+
+    def _on_message(self, message: Any) -> None:
+        self._send_all(self.pilot.message(message, time.monotonic(), time.time_ns()))
+
+    async def _pilot_loop(self) -> None:
+        while True:
+            self._send_all(self.pilot.tick(time.monotonic(), time.time_ns()))
+            for event, fields in self.pilot.take_events():
+                (log.warning if event in AUTOPILOT_WARNINGS else log.info)(event, **fields)
+            await asyncio.sleep(PILOT_TICK_S)
+
+    def _status_snapshot(self) -> dict[str, Any]:
+        return self.pilot.snapshot(time.time_ns(), self._stats_fields())
 
     async def _heartbeat_loop(self) -> None:
         while True:
@@ -409,9 +470,12 @@ class Bridge:
             self._log_stats("stats")
 
     def _log_stats(self, event: str) -> None:
+        log.info(event, **self._stats_fields())
+
+    def _stats_fields(self) -> dict[str, Any]:
+        """The counters of the ``stats`` event (also on the status page)."""
         d, e, s, p = self._decoder.stats, self.link.endpoint.stats, self.stats, self.pipeline.stats
-        log.info(
-            event,
+        return dict(
             ensembles=p.ensembles,
             velocities_sent=p.velocities_sent,
             stages=dict(p.stages),
