@@ -156,9 +156,15 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     lost = window(trajectory, NO_VELOCITY)
     one = window(trajectory, ONE_BEAM)
     by_ensemble = {e["ensemble"]: (e, m) for m in vse for e in [sent[m.usec]]}
+    repairs = {e["ensemble"]: e["attempts"] for e in run.logged("repair.done")}
     for n in two:
         e, m = by_ensemble[n]
-        assert e["n_valid"] == 2 and e["stage"] == available[0], e
+        # the first available stage answers, unless shadow scoring showed it worse than a
+        # later one for this pair and outage age: then it is skipped as untrusted, nothing else
+        *skipped, (answered, outcome, _) = repairs[n]
+        assert repairs[n][0][0] == available[0] and outcome == "ok", repairs[n]
+        assert all(o == "untrusted" for _, o, _ in skipped) and answered == e["stage"], repairs[n]
+        assert e["n_valid"] == 2, e
         var = m.covariance[0] + m.covariance[4] + m.covariance[8]
         assert var > 3 * max(measured_var)  # the covariance grows with the repair
         k = n - 1
