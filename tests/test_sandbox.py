@@ -185,8 +185,8 @@ REPAIRS = 20
 
 
 def _network_repairs(log: Path) -> int:
-    text = log.read_text(errors="replace")
-    return text.count('"stage": "missbeamnet"') // 2  # repair.done and velocity.sent
+    lines = log.read_text(errors="replace").splitlines()
+    return sum('"velocity.sent"' in line and '"stage": "missbeamnet"' in line for line in lines)
 
 
 @needs_root
