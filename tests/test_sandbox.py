@@ -20,6 +20,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -80,7 +81,7 @@ def _entered(stderr: str) -> dict[str, Any]:
             if record["mdwe"] != "on":
                 pytest.skip(f"MemoryDenyWriteExecute: {record['mdwe']}")
             return record
-    if "no private mount namespace" in stderr or "seccomp" in stderr.lower():
+    if "no private mount namespace" in stderr:  # a kernel feature; a missing module is a failure
         pytest.skip(stderr.strip().splitlines()[-1])
     raise AssertionError(f"the sandbox was not entered: {stderr}")
 
@@ -168,6 +169,18 @@ def notify_socket() -> Iterator[tuple[socket.socket, str]]:
     sock.close()
 
 
+def _ready(sock: socket.socket, bridge: BridgeProcess) -> str:
+    """The first notification of the sandboxed daemon; its log if it exits before one."""
+    sock.settimeout(0.5)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        try:
+            return sock.recv(4096).decode()
+        except TimeoutError:
+            assert bridge.running(), bridge.log_path.read_text(errors="replace")
+    raise AssertionError(f"no READY=1 in 60 s: {bridge.log_path.read_text(errors='replace')}")
+
+
 def _pty_as_serial_port(link: Path) -> str:
     """The simulator's pty, owned and moded as udev leaves a USB serial adapter."""
     path = os.path.realpath(link)
@@ -215,7 +228,7 @@ def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
             env={"NOTIFY_SOCKET": address},
             wrapper=["sandbox-run", *dirs.args(), "--"],
         )
-        ready = sock.recv(4096).decode()
+        ready = _ready(sock, bridge)
         log = bridge.log_path
         got = listener.wait(lambda: _network_repairs(log) >= REPAIRS, timeout=120.0)
         code, _ = bridge.terminate()
