@@ -34,14 +34,14 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     manifest = read_manifest(out)
     assert manifest["training"]["trajectories"] == [1, 2]
     assert manifest["history"] == 3
-    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
+    for name in NETWORKS:
         entry = manifest["stages"][name]
         assert entry["steps"] == 3
         assert entry["sha256"] == sha256_file(out / entry["file"])
         assert [i["name"] for i in entry["inputs"]] == ["history", "current", "pair"]
         assert entry["beam_sigma"] > 0
         assert set(entry["validation"]["mean"]) == {"rmse", "mae", "r2", "vaf", "vector_rmse"}
-    for name in ("missbeamnet_seeds", "libeamsnet_seeds", "constrainednet_seeds"):
+    for name in SEED_AVERAGED_STAGES:
         entry = manifest["stages"][name]
         assert entry["seeds"] == 2
         assert entry["steps"] == [3, 3]
@@ -54,7 +54,7 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     json.dumps(manifest)  # plain JSON all the way down
 
     chain = build_chain(
-        ["missbeamnet", "libeamsnet", "constrainednet", *SEED_AVERAGED_STAGES],
+        [*NETWORKS, *SEED_AVERAGED_STAGES],
         1.0,  # loading is under test, not speed: a generous budget on a busy machine
         InlineStageRunner(),
         out,

@@ -53,7 +53,7 @@ from dvlbridge.resources import models_dir as shipped_models_dir
 log = structlog.get_logger(__name__)
 
 #: The networks training makes, each one model file.
-NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet")
+NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet", "outagenet")
 #: Each network averaged over several training seeds, one model file too.
 SEED_AVERAGED_STAGES = {f"{name}_seeds": name for name in NETWORKS}
 #: Stages that need an ONNX model, and the model-based ones.

@@ -8,11 +8,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dvlbridge.repair.chain import NETWORKS as TRAINED_NETWORKS
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import TRAIN_TRAJECTORIES
+
+if TYPE_CHECKING:
+    from dvlbridge_lab.training.rollout import RolloutConfig
+    from dvlbridge_lab.training.trainer import TrainConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +47,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=",".join(TRAINED_NETWORKS),
         help=f"comma-separated networks to train (default: all, {','.join(TRAINED_NETWORKS)})",
     )
+    parser.add_argument(
+        "--rollout-networks",
+        default=None,
+        help="comma-separated networks to train on rollouts, their own repairs feeding the "
+        "history, instead of one step at a time (default: outagenet; '' for none)",
+    )
+    parser.add_argument(
+        "--rollout-epochs",
+        type=int,
+        default=None,
+        help="epochs of rollout training (default: as shipped)",
+    )
+    parser.add_argument(
+        "--loro",
+        type=Path,
+        default=None,
+        help="instead of training the models to ship, validate leave-one-recording-out: train "
+        "without each recording in turn, score every stage on it, write the scores (JSON) here",
+    )
+    parser.add_argument(
+        "--no-augmentation",
+        action="store_true",
+        help="train on rollouts of the recordings as they are: no resampled, scaled, rotated "
+        "or noisier copies",
+    )
 
 
 def _trajectories(text: str) -> tuple[int, ...]:
@@ -53,19 +84,34 @@ def _trajectories(text: str) -> tuple[int, ...]:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        from dvlbridge_lab.training.trainer import NETWORKS, TrainConfig, train  # noqa: PLC0415
+        from dvlbridge_lab.training.rollout import RolloutConfig  # noqa: PLC0415
+        from dvlbridge_lab.training.trainer import (  # noqa: PLC0415
+            NETWORKS,
+            ROLLOUT_NETWORKS,
+            TrainConfig,
+            train,
+        )
     except ImportError as err:
         sys.stderr.write(
             f"dvlbridge train needs the 'train' extra (pip install 'dvlbridge[train]'): {err}\n"
         )
         return 2
     networks = tuple(n for n in args.networks.split(",") if n)
-    unknown = [n for n in networks if n not in NETWORKS]
+    rollout_networks = (
+        ROLLOUT_NETWORKS
+        if args.rollout_networks is None
+        else tuple(n for n in args.rollout_networks.split(",") if n)
+    )
+    unknown = [n for n in (*networks, *rollout_networks) if n not in NETWORKS]
     if unknown or not networks:
         sys.stderr.write(f"unknown networks {unknown}; choose from {', '.join(NETWORKS)}\n")
         return 2
-    if args.epochs < 1 or args.seeds < 1 or (args.max_steps is not None and args.max_steps < 1):
-        sys.stderr.write("--epochs, --seeds and --max-steps must be positive\n")
+    if (
+        args.epochs < 1
+        or args.seeds < 1
+        or any(v is not None and v < 1 for v in (args.max_steps, args.rollout_epochs))
+    ):
+        sys.stderr.write("--epochs, --seeds, --max-steps and --rollout-epochs must be positive\n")
         return 2
     try:
         trajectories = _trajectories(args.trajectories)
@@ -84,7 +130,11 @@ def run(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         networks=networks,
         trajectories=trajectories,
+        rollout=_rollout_config(RolloutConfig(), args),
+        rollout_networks=rollout_networks,
     )
+    if args.loro is not None:
+        return _leave_one_out(config, args.loro)
     manifest = train(config)
     summary = {
         name: {"beam_sigma": round(entry["beam_sigma"], 6), **entry["validation"]["mean"]}
@@ -93,6 +143,27 @@ def run(args: argparse.Namespace) -> int:
     sys.stderr.write(
         f"wrote {out} in {manifest['wall_time_s']} s; validation (mean over pairs):\n"
         + json.dumps(summary, indent=2)
+        + "\n"
+    )
+    return 0
+
+
+def _rollout_config(default: RolloutConfig, args: argparse.Namespace) -> RolloutConfig:
+    out = default if args.rollout_epochs is None else replace(default, epochs=args.rollout_epochs)
+    return replace(out, augmentation=None) if args.no_augmentation else out
+
+
+def _leave_one_out(config: TrainConfig, path: Path) -> int:
+    from dvlbridge_lab.training.loro import leave_one_out  # noqa: PLC0415 (needs torch)
+
+    if len(config.trajectories) < 3:
+        sys.stderr.write("--loro needs at least three trajectories\n")
+        return 2
+    result = leave_one_out(config)
+    path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    sys.stderr.write(
+        f"wrote {path}; vector RMSE relative to constrained, mean over held-out recordings:\n"
+        + json.dumps(result["relative_to_constrained"], indent=1)
         + "\n"
     )
     return 0

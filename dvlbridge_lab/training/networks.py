@@ -195,6 +195,9 @@ class ConstrainedNet(RepairNet):
     frame: Tensor
     matrix: Tensor
     pinv: Tensor
+    #: Features besides the pair's one-hot, and outputs of the MLP.
+    FEATURES = 8
+    OUTPUTS = 1
 
     def __init__(self, norm: Normalisation, matrix: Array, hidden: int = 64) -> None:
         super().__init__(norm)
@@ -217,11 +220,11 @@ class ConstrainedNet(RepairNet):
         # A beam change of step_std is a velocity change of about this much.
         self.velocity_step = norm.step_std * float(np.linalg.norm(np.linalg.pinv(matrix), 2))
         self.mlp = nn.Sequential(
-            nn.Linear(8 + len(PAIRS), hidden),
+            nn.Linear(self.FEATURES + len(PAIRS), hidden),
             nn.Tanh(),
             nn.Linear(hidden, hidden),
             nn.Tanh(),
-            nn.Linear(hidden, 1),
+            nn.Linear(hidden, self.OUTPUTS),
         )
         last = self.mlp[-1]
         assert isinstance(last, nn.Linear)
@@ -243,24 +246,86 @@ class ConstrainedNet(RepairNet):
         v_p = torch.einsum("bp,pij,bj->bi", pair, self.solve, current)
         last = velocity[:, -1, :]
         t0 = (n * last).sum(dim=1, keepdim=True)
-        scale = self.velocity_step
         frame = torch.einsum("bp,pij->bij", pair, self.frame)
 
-        def local(x: Tensor) -> Tensor:
-            return torch.einsum("bij,bj->bi", frame, x) / scale
+        features = torch.cat([self.features(frame, velocity, v_p + t0 * n), pair], dim=1)
+        t = self.free_component(pair, v_p, t0, features)
+        beams = (v_p + t * n) @ self.matrix.T
+        return torch.einsum("bi,bij->bj", beams, sel)
 
-        features = torch.cat(
+    def free_component(self, pair: Tensor, v_p: Tensor, t0: Tensor, features: Tensor) -> Tensor:
+        """``t0`` plus the MLP's correction, in units of ``velocity_step``."""
+        out: Tensor = t0 + self.mlp(features) * self.velocity_step
+        return out
+
+    def features(self, frame: Tensor, velocity: Tensor, held: Tensor) -> Tensor:
+        """The measured change of the in-plane components and the two recent velocity
+        changes, in the pair's frame, in units of ``velocity_step``; ``held`` is the
+        constrained estimate."""
+
+        def local(x: Tensor) -> Tensor:
+            return torch.einsum("bij,bj->bi", frame, x) / self.velocity_step
+
+        last = velocity[:, -1, :]
+        return torch.cat(
             [
-                local(v_p + t0 * n - last)[:, :2],
+                local(held - last)[:, :2],
                 local(last - velocity[:, -2, :]),
                 local(velocity[:, -2, :] - velocity[:, -3, :]),
-                pair,
             ],
             dim=1,
         )
-        t = t0 + self.mlp(features) * scale
-        beams = (v_p + t * n) @ self.matrix.T
-        return torch.einsum("bi,bij->bj", beams, sel)
+
+
+#: The gain of the heave prior before training: on the 1 s recordings 1-11 a fixed gain of
+#: 0.1 per sample is about the best single value for outages of 5-30 samples.
+HEAVE_GAIN = 0.1
+
+
+class OutageNet(ConstrainedNet):
+    """The constrained net with a heave prior, trained for sustained outages.
+
+    A vehicle that flies level hardly moves along the DVL's vertical axis.
+    When the pair's constraint line is not horizontal, the line holds one
+    velocity without heave, at ``t_z = -v_p,z / n_z``. The answer's free
+    component is ``t0 + g (t_z - t0) + dt``: the constrained estimate pulled
+    towards the heave-free one by a learned gain ``g`` in (0, 1), plus a
+    learned correction ``dt``. Within an outage the pull repeats every
+    sample, so the estimate settles on the heave-free velocity instead of
+    drifting with the last measured one. Both ``g`` and ``dt`` come from one
+    MLP over the constrained net's features, the constrained estimate and
+    the heave of the last velocity, in the pair's frame; its last layer starts
+    at zero (``g`` then is :data:`HEAVE_GAIN`). It is trained on rollouts in
+    which its own repairs fill the history
+    (:mod:`dvlbridge_lab.training.rollout`), and its answer honours the
+    measured beams by construction.
+    """
+
+    inverse_heave: Tensor
+    OUTPUTS = 2
+    FEATURES = ConstrainedNet.FEATURES + 5
+
+    def __init__(self, norm: Normalisation, matrix: Array, hidden: int = 64) -> None:
+        super().__init__(norm, matrix, hidden)
+        self.level_scale = norm.beam_std * float(np.linalg.norm(np.linalg.pinv(matrix), 2))
+        heave = self.direction[:, 2]
+        # 0 where the line is (nearly) horizontal: no heave-free velocity to pull towards.
+        self.register_buffer(
+            "inverse_heave", torch.where(heave.abs() > 0.05, 1.0 / heave, torch.zeros_like(heave))
+        )
+        self.gain_logit = float(np.log(HEAVE_GAIN / (1.0 - HEAVE_GAIN)))
+
+    def free_component(self, pair: Tensor, v_p: Tensor, t0: Tensor, features: Tensor) -> Tensor:
+        inverse = (pair @ self.inverse_heave)[:, None]
+        pull = -v_p[:, 2:3] * inverse - t0 * (inverse != 0)
+        out: Tensor = self.mlp(torch.cat([features, pull / self.velocity_step], dim=1))
+        gain = torch.sigmoid(self.gain_logit + out[:, 1:2])
+        return t0 + gain * pull + out[:, :1] * self.velocity_step
+
+    def features(self, frame: Tensor, velocity: Tensor, held: Tensor) -> Tensor:
+        level = torch.einsum("bij,bj->bi", frame, held) / self.level_scale
+        heave = velocity[:, -1, 2:3] / self.velocity_step
+        return torch.cat([super().features(frame, velocity, held), level, heave], dim=1)
 
 
 class SeedAverage(nn.Module):

@@ -7,7 +7,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -49,17 +49,23 @@ from dvlbridge_lab.training.dataset import (
 from dvlbridge_lab.training.networks import (
     ConstrainedNet,
     Normalisation,
+    OutageNet,
     RepairNet,
     SeedAverage,
     libeamsnet,
     missbeamnet,
 )
+from dvlbridge_lab.training.rollout import RolloutConfig, fit_rollout
 
 NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "missbeamnet": lambda norm, geometry, n: missbeamnet(norm, n),
     "libeamsnet": lambda norm, geometry, n: libeamsnet(norm, n),
     "constrainednet": lambda norm, geometry, n: ConstrainedNet(norm, geometry.matrix),
+    "outagenet": lambda norm, geometry, n: OutageNet(norm, geometry.matrix),
 }
+#: Networks trained on rollouts (:mod:`dvlbridge_lab.training.rollout`); the others as in
+#: the paper, one step at a time.
+ROLLOUT_NETWORKS = ("outagenet",)
 OPSET = 17
 BLEND_SELECTION = (
     "weights: least-squares combination of the projected networks' velocities with the "
@@ -87,6 +93,8 @@ class TrainConfig:
     validation_fraction: float = VALIDATION_FRACTION
     history: int = HISTORY
     beam_model: BeamModel = field(default_factory=BeamModel)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    rollout_networks: tuple[str, ...] = ROLLOUT_NETWORKS
 
 
 @dataclass(frozen=True, eq=False)
@@ -294,6 +302,69 @@ def _blend(
     }
 
 
+def fit_network_on(
+    name: str,
+    label: str,
+    *,
+    norm: Normalisation,
+    geometry: BeamGeometry,
+    data: tuple[Sequence[Recording], Sequence[Recording]],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    progress: TextIO,
+) -> FitResult:
+    """Network ``name`` trained on ``data``'s (training, validation) recordings: on
+    rollouts if it is one of ``config.rollout_networks``, else one step at a time."""
+    train_recs, val_recs = data
+    net = NETWORKS[name](norm, geometry, config.history)
+    if name in config.rollout_networks:
+        done = fit_rollout(
+            label,
+            net,
+            train=train_recs,
+            val=val_recs,
+            config=config.rollout,
+            geometry=geometry,
+            model=config.beam_model,
+            rng=rng,
+            progress=progress,
+            baseline=ConstrainedNet(norm, geometry.matrix),
+            max_steps=config.max_steps,
+        )
+        return FitResult(done.net, done.best_epoch, done.best_score, done.steps, done.time_s)
+    return fit(
+        label,
+        net,
+        train=windows(train_recs, config.history),
+        val=[every_pair(windows([rec], config.history)) for rec in val_recs],
+        config=config,
+        rng=rng,
+        progress=progress,
+    )
+
+
+def rollout_description(config: TrainConfig) -> dict[str, Any]:
+    """The manifest's record of how the rollout-trained networks learnt."""
+    roll = config.rollout
+    return {
+        "networks": list(config.rollout_networks),
+        "epochs": roll.epochs,
+        "lr": roll.lr,
+        "lr_decay": "cosine",
+        "batch": roll.batch,
+        "steps": roll.steps,
+        "stride": roll.stride,
+        "own_repairs_ramp": roll.ramp,
+        "loss": "mean over outage lengths 1, 5, 10, 30 of the mean squared velocity error of "
+        "their first steps, each relative to the constrained stage's on the training data",
+        "selection": "weights of the epoch with the lowest geometric mean over validation "
+        "recordings of the mean vector RMSE over the paper protocol and outages 1, 5, 10, 30",
+        "augmentation": None
+        if roll.augmentation is None
+        else {"copies": roll.copies, **asdict(roll.augmentation)},
+    }
+
+
 def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
     """Train, export and validate every network; write ``manifest.json``; return it."""
     started = time.perf_counter()
@@ -308,7 +379,6 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
     train_recs = [head for head, _ in parts]
     val_recs = [tail for _, tail in parts]
     train_windows = windows(train_recs, config.history)
-    val_batches = [every_pair(windows([rec], config.history)) for rec in val_recs]
     norm = Normalisation.fit(train_windows.history, train_windows.current)
     config.out.mkdir(parents=True, exist_ok=True)
     shapes = expected_shapes(config.history)
@@ -342,11 +412,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
         return report.beam_rmse, {**_report_json(report), "score": score}
 
     def fit_network(name: str, label: str, fit_rng: np.random.Generator) -> FitResult:
-        return fit(
+        return fit_network_on(
+            name,
             label,
-            NETWORKS[name](norm, geometry, config.history),
-            train=train_windows,
-            val=val_batches,
+            norm=norm,
+            geometry=geometry,
+            data=(train_recs, val_recs),
             config=config,
             rng=fit_rng,
             progress=progress,
@@ -454,6 +525,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
             "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
             "pairs": "one model per network, told the pair; a random pair per window each epoch",
             "seeds": config.seeds,
+            "rollout": rollout_description(config),
         },
         "seed": config.seed,
         "torch_version": torch.__version__,
