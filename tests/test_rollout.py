@@ -7,6 +7,7 @@ import pytest
 
 from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import PAIRS
+from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator, constraint_line
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.protocols import evaluate_stage
@@ -24,7 +25,6 @@ torch = pytest.importorskip("torch")
 from dvlbridge_lab.training.networks import (  # noqa: E402 (needs torch)
     HEAVE_GAIN,
     ConstrainedNet,
-    Normalisation,
     OutageNet,
 )
 from dvlbridge_lab.training.rollout import protocol_rmse, rollout  # noqa: E402

@@ -12,7 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dvlbridge.repair.chain import NETWORKS as TRAINED_NETWORKS
+from dvlbridge.repair.registry import NETWORKS as TRAINED_NETWORKS
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import TRAIN_TRAJECTORIES
 
@@ -137,11 +137,12 @@ def run(args: argparse.Namespace) -> int:
         return _leave_one_out(config, args.loro)
     manifest = train(config)
     summary = {
-        name: {"beam_sigma": round(entry["beam_sigma"], 6), **entry["validation"]["mean"]}
-        for name, entry in manifest["stages"].items()
+        name: {"beam_sigma": round(entry.beam_sigma, 6), **entry.validation["mean"]}
+        for name in manifest.stages
+        for entry in (manifest.stage(name),)
     }
     sys.stderr.write(
-        f"wrote {out} in {manifest['wall_time_s']} s; validation (mean over pairs):\n"
+        f"wrote {out} in {manifest.provenance['wall_time_s']} s; validation (mean over pairs):\n"
         + json.dumps(summary, indent=2)
         + "\n"
     )

@@ -21,12 +21,12 @@ import torch
 
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
+from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.protocols import evaluate_stage
 from dvlbridge_lab.training.dataset import Recording, resample, snapir_recordings, split, windows
-from dvlbridge_lab.training.networks import Normalisation
 from dvlbridge_lab.training.rollout import PROTOCOLS, protocol_rmse
 from dvlbridge_lab.training.trainer import TrainConfig, fit_network_on
 
