@@ -107,3 +107,18 @@ def test_seed_average_is_the_mean_of_its_members() -> None:
         mean = SeedAverage(members).eval()(history, current, pair)
     assert not torch.allclose(outputs[0], outputs[1])
     assert torch.allclose(mean, sum(outputs) / 3, atol=1e-6)
+
+
+def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Path) -> None:
+    out = tmp_path / "models"
+    assert main(["train", "--update", "--out", str(out)]) == 2  # nothing to update yet
+    assert _smoke(out, "--seeds", "1", "--networks", "libeamsnet") == 0
+    before = read_manifest(out)
+    assert _smoke(out, "--seeds", "1", "--networks", "outagenet", "--update") == 0
+    after = read_manifest(out)
+    assert after.stage("libeamsnet") == before.stage("libeamsnet")
+    assert after.stage("outagenet").details["steps"] == 3
+    assert after.training["updated_networks"] == ["outagenet"]
+    assert "update" in after.provenance
+    chain = build_chain(["libeamsnet", "outagenet"], 1.0, InlineStageRunner(), out)
+    assert chain.unavailable == ()

@@ -12,6 +12,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from dvlbridge.errors import ModelError
+from dvlbridge.repair.manifest import read_manifest
 from dvlbridge.repair.registry import NETWORKS as TRAINED_NETWORKS
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import TRAIN_TRAJECTORIES
@@ -65,6 +67,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="instead of training the models to ship, validate leave-one-recording-out: train "
         "without each recording in turn, score every stage on it, write the scores (JSON) here",
+    )
+    parser.add_argument(
+        "--update",
+        action="store_true",
+        help="train only --networks and update their entries and the blend in the manifest "
+        "already in --out; the other stages stay as trained there",
     )
     parser.add_argument(
         "--no-augmentation",
@@ -132,9 +140,16 @@ def run(args: argparse.Namespace) -> int:
         trajectories=trajectories,
         rollout=_rollout_config(RolloutConfig(), args),
         rollout_networks=rollout_networks,
+        update=args.update,
     )
     if args.loro is not None:
         return _leave_one_out(config, args.loro)
+    if args.update:
+        try:
+            read_manifest(out)
+        except ModelError as err:
+            sys.stderr.write(f"--update needs the manifest of an earlier run in {out}: {err}\n")
+            return 2
     manifest = train(config)
     summary = {
         name: {"beam_sigma": round(entry.beam_sigma, 6), **entry.validation["mean"]}

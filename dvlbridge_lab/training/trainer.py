@@ -6,8 +6,8 @@ import copy
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -25,6 +25,7 @@ from dvlbridge.repair.manifest import (
     Normalisation,
     StageEntry,
     TensorSpec,
+    read_manifest,
     sha256_file,
     write_manifest,
 )
@@ -105,6 +106,9 @@ class TrainConfig:
     beam_model: BeamModel = field(default_factory=BeamModel)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     rollout_networks: tuple[str, ...] = ROLLOUT_NETWORKS
+    #: Train only ``networks`` and update their entries (and the blend's) in the manifest
+    #: already in ``out``; every other stage stays as it was trained there.
+    update: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -352,6 +356,27 @@ def fit_network_on(
     )
 
 
+def _load_kept(
+    names: Iterable[str], kept: Mapping[str, object], directory: Path, manifest: Manifest
+) -> dict[str, OnnxEstimator]:
+    """The networks of ``names`` that an update keeps, loaded from their files."""
+    return {n: OnnxEstimator.load(n, directory, manifest) for n in names if n in kept}
+
+
+def _updated(previous: Manifest, manifest: Manifest, config: TrainConfig) -> Manifest:
+    """``manifest`` of an update run: the kept stages' training and provenance records stay,
+    and the update's are added."""
+    return replace(
+        manifest,
+        training={
+            **previous.training,
+            "rollout": manifest.training["rollout"],
+            "updated_networks": list(config.networks),
+        },
+        provenance={**previous.provenance, "update": dict(manifest.provenance)},
+    )
+
+
 def rollout_description(config: TrainConfig) -> dict[str, Any]:
     """The manifest's record of how the rollout-trained networks learnt."""
     roll = config.rollout
@@ -395,6 +420,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     val_recs = [tail for _, tail in parts]
     train_windows = windows(train_recs, config.history)
     norm = Normalisation.fit(train_windows.history, train_windows.current)
+    previous = read_manifest(config.out) if config.update else None
     config.out.mkdir(parents=True, exist_ok=True)
     shapes = expected_shapes(config.history)
 
@@ -503,6 +529,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
                 averaged[stage_name], stages[stage_name] = export_stage(
                     stage_name, SeedAverage([r.net for r in results]).eval(), results
                 )
+    kept: dict[str, StageEntry | ModelError] = {}
+    if previous is not None:
+        kept = {n: e for n, e in previous.stages.items() if n not in stages and n != BLEND_STAGE}
+        networks = {**_load_kept(NETWORKS, kept, config.out, previous), **networks}
+        if averaged:
+            averaged = {**_load_kept(SEED_AVERAGED_STAGES, kept, config.out, previous), **averaged}
     if networks:
         stages |= _blend(
             constrained,
@@ -520,7 +552,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             geometry.beam_angle_deg,
             tuple(tuple(float(x) for x in row) for row in geometry.matrix),
         ),
-        stages=stages,
+        stages=kept | stages,
         training={
             "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
             "beam_model": {
@@ -552,5 +584,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             "wall_time_s": round(time.perf_counter() - started, 1),
         },
     )
+    if previous is not None:
+        manifest = _updated(previous, manifest, config)
     write_manifest(config.out, manifest)
     return manifest
