@@ -22,7 +22,7 @@ import copy
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 import torch
@@ -97,6 +97,40 @@ def squared_errors(
     truth = torch.tensor(data.velocity[:, n:], dtype=torch.float32)
     velocity = rollout(net, beams, pair, feed, n) @ pinv.T
     return torch.sum(torch.square(velocity - truth), dim=2)
+
+
+@dataclass
+class BestWeights:
+    """The weights of the epoch with the lowest validation score so far."""
+
+    epoch: int
+    score: float
+    state: dict[str, Any]
+
+    @classmethod
+    def initial(cls, net: torch.nn.Module, score: float) -> BestWeights:
+        return cls(0, score, copy.deepcopy(net.state_dict()))
+
+    def offer(self, epoch: int, score: float, net: torch.nn.Module) -> float:
+        """Keep ``net``'s weights if ``score`` is the lowest yet; returns ``score``."""
+        if score < self.score:
+            self.epoch, self.score, self.state = epoch, score, copy.deepcopy(net.state_dict())
+        return score
+
+    def restore(self, net: torch.nn.Module) -> None:
+        net.load_state_dict(self.state)
+        net.eval()
+
+
+def descend(optimiser: torch.optim.Optimizer, loss: Tensor, clip: float | None = None) -> float:
+    """One gradient step on ``loss`` (its gradient norm clipped at ``clip``); the loss."""
+    optimiser.zero_grad()
+    loss.backward()  # type: ignore[no-untyped-call]
+    if clip is not None:
+        for group in optimiser.param_groups:
+            torch.nn.utils.clip_grad_norm_(group["params"], clip)
+    optimiser.step()
+    return float(loss.item())
 
 
 def balance(part: Sequences, typical: float) -> Tensor:
@@ -207,8 +241,8 @@ def fit_rollout(
         progress.write(f"{name}: validation vector RMSE, mean over recordings: {means}\n")
         return selection_score(scores)
 
-    best = (0, score(), copy.deepcopy(net.state_dict()))
-    progress.write(f"{name}: rollouts of {config.steps} steps, validation score {best[1]:.5f}\n")
+    best = BestWeights.initial(net, score())
+    progress.write(f"{name}: rollouts of {config.steps} steps, validation score {best.score:.5f}\n")
     steps = 0
     for epoch in range(1, config.epochs + 1):
         began = time.perf_counter()
@@ -227,26 +261,18 @@ def fit_rollout(
                 (rng.random((len(rows), config.steps)) < own).astype(np.float32)
             )
             errors = squared_errors(net, part, pair, feed, pinv=pinv) * balance(part, typical)
-            loss = outage_loss(errors, reference)
-            optimiser.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
-            optimiser.step()
+            total += descend(optimiser, outage_loss(errors, reference), clip=1.0) * len(rows)
             steps += 1
-            total += loss.item() * len(rows)
             count += len(rows)
         schedule.step()
-        value = score()
-        if value < best[1]:
-            best = (epoch, value, copy.deepcopy(net.state_dict()))
+        value = best.offer(epoch, score(), net)
         progress.write(
             f"{name}: epoch {epoch}/{config.epochs} steps {steps} own {own:.2f} "
             f"train loss {total / max(count, 1):.4f} val score {value:.5f} "
-            f"(best {best[1]:.5f} @ {best[0]}) {time.perf_counter() - began:.1f} s\n"
+            f"(best {best.score:.5f} @ {best.epoch}) {time.perf_counter() - began:.1f} s\n"
         )
         progress.flush()
         if max_steps is not None and steps >= max_steps:
             break
-    net.load_state_dict(best[2])
-    net.eval()
-    return RolloutFit(net, best[0], best[1], steps, time.perf_counter() - started)
+    best.restore(net)
+    return RolloutFit(net, best.epoch, best.score, steps, time.perf_counter() - started)

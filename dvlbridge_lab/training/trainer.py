@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import platform
 import sys
 import time
@@ -66,7 +65,7 @@ from dvlbridge_lab.training.networks import (
     libeamsnet,
     missbeamnet,
 )
-from dvlbridge_lab.training.rollout import RolloutConfig, fit_rollout
+from dvlbridge_lab.training.rollout import BestWeights, RolloutConfig, descend, fit_rollout
 
 NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "missbeamnet": lambda norm, geometry, n: missbeamnet(norm, n),
@@ -193,8 +192,8 @@ def fit(
         net.train()
         return value
 
-    best = (0, val_rmse(), copy.deepcopy(net.state_dict()))
-    progress.write(f"{name}: {len(train)} windows, validation score {best[1]:.5f} m/s\n")
+    best = BestWeights.initial(net, val_rmse())
+    progress.write(f"{name}: {len(train)} windows, validation score {best.score:.5f} m/s\n")
     steps = 0
     for epoch in range(1, config.epochs + 1):
         started = time.perf_counter()
@@ -205,32 +204,28 @@ def fit(
         for start in range(0, len(order), config.batch):
             if config.max_steps is not None and steps >= config.max_steps:
                 break
-            loss = _loss(net, batch.rows(order[start : start + config.batch]), scale)
-            optimiser.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimiser.step()
+            total += descend(
+                optimiser, _loss(net, batch.rows(order[start : start + config.batch]), scale)
+            )
             steps += 1
-            total += loss.item()
             count += 1
         schedule.step()
         rmse = val_rmse()
-        if rmse < best[1]:
-            best = (epoch, rmse, copy.deepcopy(net.state_dict()))
+        best.offer(epoch, rmse, net)
         progress.write(
             f"{name}: epoch {epoch}/{config.epochs} steps {steps} "
             f"train loss {total / max(count, 1):.4f} val score {rmse:.5f} m/s "
-            f"(best {best[1]:.5f} @ {best[0]}) lr {optimiser.param_groups[0]['lr']:.0e} "
+            f"(best {best.score:.5f} @ {best.epoch}) lr {optimiser.param_groups[0]['lr']:.0e} "
             f"{time.perf_counter() - started:.1f} s\n"
         )
         progress.flush()
         if config.max_steps is not None and steps >= config.max_steps:
             break
-    net.load_state_dict(best[2])
-    net.eval()
+    best.restore(net)
     return FitResult(
         net=net,
-        best_epoch=best[0],
-        best_val_rmse=best[1],
+        best_epoch=best.epoch,
+        best_val_rmse=best.score,
         steps=steps,
         time_s=time.perf_counter() - fit_started,
     )
