@@ -157,9 +157,8 @@ def run(args: argparse.Namespace) -> int:
         for entry in (manifest.stage(name),)
     }
     sys.stderr.write(
-        f"wrote {out} in {manifest.provenance['wall_time_s']} s; validation (mean over pairs):\n"
-        + json.dumps(summary, indent=2)
-        + "\n"
+        f"wrote {out} in {manifest.provenance.get('update', manifest.provenance)['wall_time_s']} "
+        "s; validation (mean over pairs):\n" + json.dumps(summary, indent=2) + "\n"
     )
     return 0
 
