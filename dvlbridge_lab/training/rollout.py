@@ -6,9 +6,9 @@ errors compound. Here a network repairs ``steps`` consecutive samples of a
 stretch, its repairs pushed into the history it reads next (scheduled
 sampling: with a probability that grows over the epochs, else the measured
 beams). The loss is the mean, over the outage lengths the evaluation uses
-(1 s, the paper's one step, and 5, 10, 30 samples), of the mean squared
-velocity error over that many first steps: the training objective is the
-evaluation's.
+(1, 5, 10 and 30 samples; the first step has a measured history, as in the
+paper's protocol), of the mean squared velocity error over that many first
+steps: the training objective is the evaluation's.
 
 The same batched rollout scores a network in both evaluation protocols
 (:mod:`dvlbridge_lab.evaluation.protocols`) with torch, much faster than
