@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_type_hints
 
+from dvlbridge.autopilot.origin import TRIES as ORIGIN_TRIES
+from dvlbridge.autopilot.origin import origin_problem
+from dvlbridge.dvl_setup import DEFAULT_COMMANDS, DEFAULT_TIMEOUT_S, check_commands
 from dvlbridge.errors import ConfigError
 from dvlbridge.repair.registry import DEFAULT_ORDER, order_problems
 from dvlbridge.signing import key_file_problem
@@ -51,6 +54,28 @@ def _one_of(*choices: str) -> Check:
 
 def _not_empty(value: Any) -> str | None:
     return None if value else "must not be empty"
+
+
+def _origin(value: Any) -> str | None:
+    return origin_problem(value) if value else None
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """(host, port) of ``HOST:PORT``, port 0 meaning any free one; ValueError says why not."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65_536:
+        raise ValueError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def _listen(value: Any) -> str | None:
+    if not value:
+        return None
+    try:
+        parse_listen(value)
+    except ValueError as err:
+        return str(err)
+    return None
 
 
 def _opt(default: Any, check: Check | None = None, doc: str = "") -> Any:
@@ -97,6 +122,17 @@ class DvlConfig:
     mounting_yaw_deg: float = _opt(0.0, _between(-360.0, 360.0))
     beam_sigma_m_s: float = _opt(0.002, _between(1e-5, 1.0), "1-sigma noise of a measured beam")
     max_history_gap_s: float = _opt(3.0, _between(0.1, 600.0), "older beam history is dropped")
+    configure: bool = _opt(False, doc="send the command set at start-up and after each reconnect")
+    commands: tuple[str, ...] = _opt(DEFAULT_COMMANDS, check_commands)
+    command_timeout_s: float = _opt(DEFAULT_TIMEOUT_S, _between(0.1, 60.0), "per command")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    dir: str = _opt("", doc="empty: no recording")
+    file_bytes: int = _opt(16 * 1024 * 1024, _between(4096, 2**40), "rotate at this size")
+    file_age_s: float = _opt(3600.0, _between(1.0, 7 * 86_400.0), "rotate at this age")
+    budget_bytes: int = _opt(1024**3, _between(8192, 2**50), "oldest files deleted beyond")
 
 
 @dataclass(frozen=True)
@@ -104,6 +140,9 @@ class RepairConfig:
     order: tuple[str, ...] = _opt(DEFAULT_ORDER)
     budget_ms: float = _opt(10.0, _between(0.1, 1000.0))
     models_dir: str = _opt("", doc="empty: the models shipped with dvlbridge")
+    shadow: bool = _opt(
+        True, doc="score the stages on measured ensembles; skip those shown worse (untrusted)"
+    )
 
 
 @dataclass(frozen=True)
@@ -114,6 +153,22 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class AutopilotConfig:
+    origin: tuple[float, ...] = _opt((), _origin, "[lat_deg, lon_deg, alt_m]; empty: none sent")
+    origin_tries: int = _opt(ORIGIN_TRIES, _between(1, 100))
+    check_parameters: bool = _opt(True, doc="read and compare the EKF's parameters")
+    param_retry_s: float = _opt(1.0, _between(0.05, 60.0))
+    param_tries: int = _opt(3, _between(1, 20))
+    timesync: bool = _opt(True, doc="answer TIMESYNC and estimate the autopilot's clock")
+    health: bool = _opt(True, doc="NAMED_VALUE_* at 1 Hz and STATUSTEXT on state changes")
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    listen: str = _opt("", _listen, 'HOST:PORT of the status page ("127.0.0.1:8088"); "": off')
+
+
+@dataclass(frozen=True)
 class Config:
     serial: SerialConfig = field(default_factory=SerialConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
@@ -121,6 +176,9 @@ class Config:
     dvl: DvlConfig = field(default_factory=DvlConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    status: StatusConfig = field(default_factory=StatusConfig)
     #: The file the configuration came from (kept for SIGHUP reloads).
     source_file: Path | None = None
 
@@ -148,6 +206,7 @@ CLI_KEYS: dict[str, tuple[str, str]] = {
     "attitude": ("attitude", "source"),
     "log_format": ("log", "format"),
     "log_level": ("log", "level"),
+    "record": ("record", "dir"),
 }
 
 #: section -> key -> (value, where it came from, whether it is text to parse)
@@ -170,6 +229,19 @@ def _to_strings(value: Any, from_text: bool, optional: bool) -> tuple[str, ...]:
     if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
         raise ValueError("must be a list of strings")
     return tuple(value)
+
+
+def _to_floats(value: Any, from_text: bool, optional: bool) -> tuple[float, ...]:
+    if from_text and isinstance(value, str):
+        try:
+            value = [float(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError("must be a list of numbers") from None
+    if not isinstance(value, list | tuple) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        raise ValueError("must be a list of numbers")
+    return tuple(float(v) for v in value)
 
 
 def _to_float(value: Any, from_text: bool, optional: bool) -> float:
@@ -206,6 +278,7 @@ def _to_str(value: Any, from_text: bool, optional: bool) -> str:
 #: Converters by the first type named in a field's annotation (checked in this order).
 _CONVERTERS: tuple[tuple[str, Callable[[Any, bool, bool], Any]], ...] = (
     ("bool", _to_bool),
+    ("tuple[float", _to_floats),
     ("tuple", _to_strings),
     ("float", _to_float),
     ("int", _to_int),
@@ -263,12 +336,14 @@ def load(
     cli: Mapping[str, Any] | None = None,
     env: Mapping[str, str] | None = None,
     config_file: Path | None = None,
+    require_port: bool = True,
 ) -> Config:
     """Merge defaults, the file, the environment and the command line; validate once.
 
     ``cli`` maps argparse destinations (see :data:`CLI_KEYS`) to values, None
     meaning "not given". ``env`` defaults to :data:`os.environ`. The file is
-    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none.
+    ``config_file``, else ``$DVLBRIDGE_CONFIG``, else none. Tools that never open
+    the DVL pass ``require_port=False``.
     """
     env = os.environ if env is None else env
     cli = cli or {}
@@ -285,7 +360,7 @@ def load(
 
     sections = {s: _section(s, cls, raw[s], problems) for s, cls in SECTIONS.items()}
     config = Config(**sections, source_file=config_file)
-    problems += _cross_checks(config)
+    problems += _cross_checks(config, require_port)
     if problems:
         raise ConfigError(problems)
     return config
@@ -317,11 +392,13 @@ def _section(
     return cls(**values)
 
 
-def _cross_checks(config: Config) -> list[str]:
+def _cross_checks(config: Config, require_port: bool) -> list[str]:
     problems = []
-    if not config.serial.port:
+    if require_port and not config.serial.port:
         problems.append("serial.port is required (--port, DVLBRIDGE_SERIAL_PORT or [serial] port)")
     problems += [f"repair.order: {p}" for p in order_problems(config.repair.order)]
+    if config.record.budget_bytes < 2 * config.record.file_bytes:
+        problems.append("record.budget_bytes must hold at least two files of record.file_bytes")
     try:
         parse_url(config.mavlink.url)
     except ValueError as err:

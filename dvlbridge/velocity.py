@@ -303,7 +303,7 @@ class VelocitySolver:
             stage=stage,
             n_valid=sum(judged),
             beam_sigma=beam_sigma,
-            altitude_m=_altitude(bt, judged),
+            altitude_m=bottom_range(bt, judged),
             dvl_attitude=dvl_attitude(ensemble),
         )
 
@@ -336,7 +336,7 @@ class VelocitySolver:
             stage=DVL,
             n_valid=sum(seen),
             beam_sigma=beam_sigma,
-            altitude_m=_altitude(bt, seen),
+            altitude_m=bottom_range(bt, seen),
             dvl_attitude=dvl_attitude(ensemble),
             dvl_ned=dvl_ned,
         )
@@ -384,7 +384,7 @@ class VelocitySolver:
         return sigma, ls_covariance(matrix, used, np.full(4, sigma))
 
 
-def _altitude(bt: BottomTrack, use: tuple[bool, ...]) -> float | None:
+def bottom_range(bt: BottomTrack, use: tuple[bool, ...]) -> float | None:
     """Mean bottom-track range over the ``use`` beams that detected the bottom."""
     ranges = bt.range_m()[np.array(use)]
     ranges = ranges[np.isfinite(ranges)]

@@ -182,8 +182,14 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert var[3] < var[5] < var[4]  # 3 beams: a little larger than 4
     assert [m.reset_counter for m in vse] == [0] * 6 + [1]  # the outage is a discontinuity
     texts = [m.text for m in h.of_type("STATUSTEXT")]
-    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    assert texts == [
+        "DVL: repair starting, stage average",
+        "DVL: too few beams, 1 valid",
+        "DVL: bottom lock lost (too_few_beams)",
+        "DVL: bottom lock regained",
+    ]
     assert h.of_type("HEARTBEAT")
+    assert {m.name for m in h.of_type("NAMED_VALUE_INT")} == {"DVL_BEAMS", "DVL_STAGE"}
     stats = h.bridge.pipeline.stats
     assert stats.ensembles == 9 and stats.velocities_sent == 7
     assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
@@ -244,11 +250,12 @@ class SlowChain:
 
     names = ("slow",)
     unavailable = ()
+    shadow = None
 
     def __init__(self) -> None:
         self.counts: Counter[tuple[str, Outcome]] = Counter()
 
-    def repair(self, request: Any) -> RepairResult | RepairFailure:
+    def repair(self, request: Any, time_s: float | None = None) -> RepairResult | RepairFailure:
         time.sleep(0.3)
         beams = request.beams.copy()
         beams[list(request.missing)] = PAPER.beams(V)[list(request.missing)]
@@ -432,6 +439,17 @@ def test_optional_messages_off_by_default(tmp_path: Path) -> None:
 
     run_with(h, script)
     types = {m.get_type() for m in h.collect()}
+    assert types == {"HEARTBEAT", "VISION_SPEED_ESTIMATE", "NAMED_VALUE_INT", "NAMED_VALUE_FLOAT"}
+
+
+def test_health_off_sends_neither_named_values_nor_texts(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path, DVLBRIDGE_AUTOPILOT_HEALTH="false"))
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1), pd0(2, drop=(0, 1, 2)), pd0(3))
+
+    run_with(h, script)
+    types = {m.get_type() for m in h.collect()}
     assert types == {"HEARTBEAT", "VISION_SPEED_ESTIMATE"}
 
 
@@ -591,6 +609,29 @@ def test_serial_source_on_a_pty_and_its_hangup() -> None:
     source.close()
     with pytest.raises(TransportError):
         SerialSource("/dev/does-not-exist", 115_200).open()
+
+
+def test_serial_source_writes_and_breaks_only_where_a_line_can() -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    source = SerialSource(os.ttyname(slave), 115_200)
+    with pytest.raises(TransportError):
+        source.write(b"EX00000\r")  # not open
+    assert not source.send_break()
+    source.open()
+    source.write(b"EX00000\r")
+    assert os.read(master, 64) == b"EX00000\r"
+    assert source.send_break(0.01)  # a device opened as a serial port
+    source.close()
+    os.close(slave)
+    os.close(master)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        url = SerialSource(f"socket://127.0.0.1:{server.getsockname()[1]}", 115_200)
+        url.open()
+        assert not url.send_break()  # a socket carries no break
+        url.close()
 
 
 def test_backoff_is_capped() -> None:

@@ -77,7 +77,21 @@ def run_bridge_and_sim(
     sim_args: list[str],
     extra: list[str] | None = None,
 ) -> Run:
-    """Start the bridge, then the simulator; listen until the simulator is done; SIGTERM."""
+    """Start the bridge, then the simulator on the test trajectory; listen; SIGTERM."""
+    stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
+    return run_bridge(tmp_path, env, port_arg, [*stream, "--seed", "3", *sim_args], extra)
+
+
+def run_bridge(
+    tmp_path: Path,
+    env: dict[str, str],
+    port_arg: str,
+    sim_args: list[str],
+    extra: list[str] | None = None,
+    *,
+    timeout: float = 30.0,
+) -> Run:
+    """Start the bridge, then ``firmware-sim SIM_ARGS``; listen until the simulator is done."""
     listener = MavlinkListener(keep_messages=True)
     args = ["--attitude", "dvl", "--budget-ms", "200", "--log-level", "debug", *(extra or [])]
     bridge = BridgeProcess(port_arg, listener.url, tmp_path / "bridge.log", args, env=env)
@@ -85,9 +99,8 @@ def run_bridge_and_sim(
     run = Run()
     try:
         assert bridge.wait_for_event("bridge.starting", timeout=60), bridge.log_path.read_text()
-        stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
-        sim = SimProcess(None, [*stream, "--seed", "3", *sim_args], tmp_path / "sim.log")
-        deadline = time.monotonic() + 30
+        sim = SimProcess(None, sim_args, tmp_path / "sim.log")
+        deadline = time.monotonic() + timeout
         while sim.running():
             assert time.monotonic() < deadline, "the simulator did not finish"
             listener.poll(0.1)
@@ -143,9 +156,15 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     lost = window(trajectory, NO_VELOCITY)
     one = window(trajectory, ONE_BEAM)
     by_ensemble = {e["ensemble"]: (e, m) for m in vse for e in [sent[m.usec]]}
+    repairs = {e["ensemble"]: e["attempts"] for e in run.logged("repair.done")}
     for n in two:
         e, m = by_ensemble[n]
-        assert e["n_valid"] == 2 and e["stage"] == available[0], e
+        # the first available stage answers, unless shadow scoring showed it worse than a
+        # later one for this pair and outage age: then it is skipped as untrusted, nothing else
+        *skipped, (answered, outcome, _) = repairs[n]
+        assert repairs[n][0][0] == available[0] and outcome == "ok", repairs[n]
+        assert all(o == "untrusted" for _, o, _ in skipped) and answered == e["stage"], repairs[n]
+        assert e["n_valid"] == 2, e
         var = m.covariance[0] + m.covariance[4] + m.covariance[8]
         assert var > 3 * max(measured_var)  # the covariance grows with the repair
         k = n - 1
@@ -159,7 +178,15 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     assert {e["ensemble"] for e in none} == lost
     assert {e["reason"] for e in none} == {"too_few_beams"}
     texts = [m.text for m in run.of_type("STATUSTEXT")]
-    assert texts == ["DVL: no velocity (too_few_beams)", "DVL: velocity restored"]
+    expected = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
+    expected += [
+        f"DVL: repair starting, stage {available[0]}",
+        "DVL: too few beams, 1 valid",
+        "DVL: bottom lock lost (too_few_beams)",
+        "DVL: bottom lock regained",
+    ]
+    assert texts[: len(expected)] == expected
+    assert set(texts[len(expected) :]) <= {"DVL: port lost"}  # the simulator hangs up
     after = by_ensemble[max(lost) + 1][1]
     assert after.reset_counter == vse[0].reset_counter + 1  # the outage is a discontinuity
 

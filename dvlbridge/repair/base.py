@@ -82,6 +82,7 @@ class Outcome(enum.StrEnum):
     IMPLAUSIBLE = "implausible"  # it answered a beam faster than any vehicle moves
     NO_HISTORY = "no_history"  # the request holds fewer past beams than it needs
     UNAVAILABLE = "unavailable"  # its model did not load
+    UNTRUSTED = "untrusted"  # its shadow error here is demonstrably worse than a later stage's
 
     @property
     def budget_miss(self) -> bool:

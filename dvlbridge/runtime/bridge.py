@@ -3,15 +3,20 @@
 :class:`Bridge` wires, in one :class:`asyncio.TaskGroup`:
 
 * the reader: the DVL port is read on a dedicated thread (a blocking read
-  with a short timeout), bytes go through the sans-IO PD0 decoder, ensembles
-  into a bounded queue that drops the oldest (a stale velocity is worse than
-  none); a vanished port is reopened with capped exponential backoff;
+  with a short timeout), bytes go to the recorder (``[record] dir``) and
+  through the sans-IO PD0 decoder, ensembles into a bounded queue that drops
+  the oldest (a stale velocity is worse than none); a vanished port is
+  reopened with capped exponential backoff, and with ``[dvl] configure`` the
+  DVL is set up (:mod:`dvlbridge.runtime.configure`) after every (re)connect;
 * the processor: each ensemble through :class:`~dvlbridge.pipeline.Pipeline`;
   a two-beam ensemble's repair runs on the inference thread (its network
   stages on :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads),
   so inference never blocks MAVLink;
 * the heartbeat (1 Hz by default), which also keeps the endpoint connected
   and asks the autopilot for ATTITUDE until it streams it;
+* the pilot's side (:class:`~dvlbridge.autopilot.session.PilotSession`, at
+  10 Hz): the parameter check, the EKF origin, time sync, NAMED_VALUE_* and
+  STATUSTEXT, and, when configured, the live status page's server;
 * periodic statistics, and systemd's watchdog pings.
 
 MAVLink input arrives through :class:`~dvlbridge.runtime.link.MavlinkLink`'s
@@ -24,25 +29,40 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
 
 import structlog
 
 from dvlbridge import logs
-from dvlbridge.config import Config
+from dvlbridge.autopilot.session import PilotSession
+from dvlbridge.config import Config, RecordConfig
+from dvlbridge.dvl_setup import failure_text
 from dvlbridge.errors import ConfigError, TransportError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import MSG_ID_ATTITUDE, AutopilotAttitude, build_link
+from dvlbridge.mavlink_out import (
+    MSG_ID_ATTITUDE,
+    SEVERITY_WARNING,
+    AutopilotAttitude,
+    build_link,
+)
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
+from dvlbridge.repair.shadow import ShadowRound
+from dvlbridge.runtime.configure import configure
 from dvlbridge.runtime.link import MavlinkLink
+from dvlbridge.runtime.status_server import StatusServer
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
-from dvlbridge.transport import ByteSource, Endpoint
+from dvlbridge.transport import ByteSource, CommandPort, Endpoint
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
+from dvlbridge.transport.recorder import Recorder
 from dvlbridge.transport.serial_source import Backoff, SerialSource
 
 log = structlog.get_logger("dvlbridge")
@@ -52,6 +72,17 @@ QUEUE_SIZE = 8
 #: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
 #: refuses samples older than 500 ms, and navigation is better without a stale one.
 MAX_AGE_US = 300_000
+#: How often the pilot's side is given the time (retries, TIMESYNC, NAMED_VALUE_*).
+PILOT_TICK_S = 0.1
+#: Autopilot log events worth a warning (the rest are info).
+AUTOPILOT_WARNINGS = frozenset(
+    {
+        "autopilot.param_mismatch",
+        "autopilot.param_no_answer",
+        "autopilot.param_fix_failed",
+        "autopilot.origin_failed",
+    }
+)
 
 
 def wall_us() -> int:
@@ -66,6 +97,8 @@ class BridgeStats:
     queue_dropped: int = 0
     reconnects: int = 0
     internal_errors: int = 0
+    setups: int = 0
+    setup_failures: int = 0
 
 
 @dataclass(frozen=True)
@@ -74,6 +107,24 @@ class Sources:
 
     source: Callable[[Config], ByteSource] = lambda c: SerialSource(c.serial.port, c.serial.baud)
     endpoint: Callable[[Config], Endpoint] = lambda c: open_endpoint(c.mavlink.url)
+
+
+#: How long a stopping bridge waits for the stage call in progress on its inference thread.
+INFERENCE_DRAIN_S = 0.5
+
+
+def make_recorder(config: RecordConfig) -> Recorder | None:
+    """The raw-capture recorder a configuration asks for (None: recording off)."""
+    if not config.dir:
+        return None
+    return Recorder(
+        Path(config.dir),
+        file_bytes=config.file_bytes,
+        file_age_s=config.file_age_s,
+        budget_bytes=config.budget_bytes,
+        clock=time.monotonic,
+        wall_clock=lambda: datetime.now(UTC),
+    )
 
 
 class Bridge:
@@ -99,11 +150,25 @@ class Bridge:
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.source = self.sources.source(config)
+        self.recorder = make_recorder(config.record)
         encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
             config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
-        self.link = MavlinkLink(self.sources.endpoint(config), parser, self._on_attitude)
+        self.link = MavlinkLink(
+            self.sources.endpoint(config),
+            parser,
+            self._on_attitude,
+            self._on_message,
+            self._on_autopilot,
+        )
+        self.pilot = PilotSession(config, self.pipeline.encoder, started=time.monotonic())
+        self.pipeline.autopilot_time = self.pilot.odometry_time
+        self.status_server = (
+            StatusServer(config.status.listen, self._status_snapshot)
+            if config.status.listen
+            else None
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -133,11 +198,15 @@ class Bridge:
             layout=self.config.dvl.layout,
         )
         try:
+            if self.status_server is not None:
+                await self.status_server.start()
+            self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
             async with asyncio.TaskGroup() as group:
                 self._tasks = [
                     group.create_task(self._read_loop(), name="read"),
                     group.create_task(self._process_loop(), name="process"),
                     group.create_task(self._heartbeat_loop(), name="heartbeat"),
+                    group.create_task(self._pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
                 ]
@@ -151,9 +220,16 @@ class Bridge:
                 loop.remove_signal_handler(sig)
             self._io.shutdown(wait=False)
             self._inference.shutdown(wait=False)
+            # a shadow stage call may be in progress: a process exiting under a running
+            # onnxruntime session aborts
+            self._inference.join(INFERENCE_DRAIN_S)
             self._runner.close()
             self.source.close()
             self.link.close()
+            if self.status_server is not None:
+                await self.status_server.close()
+            if self.recorder is not None:
+                self.recorder.close()
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -187,10 +263,16 @@ class Bridge:
         if link is not None:
             self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
+        self.pilot.reconfigure(config, self.pipeline.encoder)
+        self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
         if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
             self._reopen_source = True
         if mav.url != old.mavlink.url:
             self.link.replace(self.sources.endpoint(config))
+        if config.record != old.record:
+            if self.recorder is not None:
+                self.recorder.close()
+            self.recorder = make_recorder(config.record)
         log.info(
             "config.reloaded",
             stages=list(chain.names),
@@ -223,21 +305,61 @@ class Bridge:
             if connected_once:
                 self.stats.reconnects += 1
                 self.pipeline.mark_discontinuity()
+                self._send_all(self.pilot.port(True, time.monotonic()))
             connected_once = True
             log.info("serial.connected", port=self.source.name)
             try:
+                await self._set_up_dvl(loop)
                 await self._read_until_lost(loop)
             except TransportError as err:
                 log.warning("serial.lost", port=self.source.name, error=str(err))
+                self._send_all(self.pilot.port(False, time.monotonic()))
             self.source.close()
             self._decoder.close()
             if self._reopen_source:
                 self._reopen_source = False
                 self.source = self.sources.source(self.config)
 
+    async def _set_up_dvl(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Send ``[dvl] commands`` when asked to; log each result, report a failure."""
+        dvl = self.config.dvl
+        if not dvl.configure:
+            return
+        port = self.source
+        if not isinstance(port, CommandPort):
+            log.warning("dvl.setup_unsupported", port=port.name)
+            return
+        seen = bytearray()
+        run = functools.partial(
+            configure, port, dvl.commands, dvl.command_timeout_s, on_bytes=seen.extend
+        )
+        results = await loop.run_in_executor(self._io, run)
+        self._record(bytes(seen))
+        self.stats.setups += 1
+        for r in results:
+            log.info(
+                "dvl.command",
+                command=r.command,
+                outcome=r.outcome.value,
+                response=r.response,
+                elapsed_ms=round(r.elapsed_s * 1e3, 1),
+            )
+        text = failure_text(results)
+        if text is None:
+            log.info("dvl.configured", commands=len(results))
+            return
+        self.stats.setup_failures += 1
+        log.warning("dvl.setup_failed", reason=text, sent=[r.command for r in results])
+        self.link.send(self.pipeline.encoder.statustext(SEVERITY_WARNING, text))
+
+    def _record(self, data: bytes) -> None:
+        if self.recorder is not None:
+            self.recorder.write(data)
+
     async def _read_until_lost(self, loop: asyncio.AbstractEventLoop) -> None:
         while not self._reopen_source:
             data = await loop.run_in_executor(self._io, self.source.read)
+            self._record(data)  # an empty read still lets the recorder flush on time
             if not data:
                 continue
             arrival_us = wall_us()
@@ -272,18 +394,31 @@ class Bridge:
                 self.stats.internal_errors += 1
                 log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
                 continue
-            for message in outputs.messages:
-                self.link.send(message)
+            self._send_all(outputs.messages)
+            now, wall = time.monotonic(), time.time_ns()
+            self._send_all(self.pilot.ensemble(now, wall, ensemble, outputs))
+            if outputs.shadow is not None:
+                await self._shadow(outputs.shadow)
 
     async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
         if isinstance(step, RepairNeeded):
             chain = self.pipeline.chain
             result = await asyncio.get_running_loop().run_in_executor(
-                self._inference, chain.repair, step.request
+                self._inference, chain.repair, step.request, step.time_s
             )
             return self.pipeline.complete(step, result, time.monotonic())
         return step
+
+    async def _shadow(self, work: ShadowRound) -> None:
+        """Shadow scoring after the messages are sent: one stage call at a time on the
+        inference thread, given up as soon as an ensemble is waiting."""
+        loop = asyncio.get_running_loop()
+        while work.pending:
+            if not self._queue.empty():
+                work.abandon()
+                return
+            await loop.run_in_executor(self._inference, work.step)
 
     def _drop_stale(self, ensemble: Ensemble, why: str) -> None:
         self.stats.queue_dropped += 1
@@ -291,8 +426,28 @@ class Bridge:
 
     # -- MAVLink -----------------------------------------------------------
 
+    def _send_all(self, messages: Iterable[bytes]) -> None:
+        for message in messages:
+            self.link.send(message)
+
     def _on_attitude(self, message: AutopilotAttitude) -> None:
         self.pipeline.autopilot_attitude(message.attitude, time.monotonic())
+
+    def _on_autopilot(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
+        self.pilot.identify(source, heartbeat_autopilot)
+
+    def _on_message(self, message: Any) -> None:
+        self._send_all(self.pilot.message(message, time.monotonic(), time.time_ns()))
+
+    async def _pilot_loop(self) -> None:
+        while True:
+            self._send_all(self.pilot.tick(time.monotonic(), time.time_ns()))
+            for event, fields in self.pilot.take_events():
+                (log.warning if event in AUTOPILOT_WARNINGS else log.info)(event, **fields)
+            await asyncio.sleep(PILOT_TICK_S)
+
+    def _status_snapshot(self) -> dict[str, Any]:
+        return self.pilot.snapshot(time.time_ns(), self._stats_fields())
 
     async def _heartbeat_loop(self) -> None:
         while True:
@@ -315,9 +470,12 @@ class Bridge:
             self._log_stats("stats")
 
     def _log_stats(self, event: str) -> None:
+        log.info(event, **self._stats_fields())
+
+    def _stats_fields(self) -> dict[str, Any]:
+        """The counters of the ``stats`` event (also on the status page)."""
         d, e, s, p = self._decoder.stats, self.link.endpoint.stats, self.stats, self.pipeline.stats
-        log.info(
-            event,
+        return dict(
             ensembles=p.ensembles,
             velocities_sent=p.velocities_sent,
             stages=dict(p.stages),
@@ -329,6 +487,8 @@ class Bridge:
             decode_errors=d.header_errors + d.length_errors + d.malformed + d.truncated,
             bytes_skipped=d.bytes_skipped,
             reconnects=s.reconnects,
+            dvl_setups=s.setups,
+            dvl_setup_failures=s.setup_failures,
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,
             mavlink_sent=e.sent,
@@ -339,7 +499,19 @@ class Bridge:
             mavlink_ignored=self.link.parser.stats.ignored,
             mavlink_rejected=dict(self.link.parser.stats.rejected),
             autopilot=self.link.parser.autopilot,
+            **self._record_stats(),
         )
+
+    def _record_stats(self) -> dict[str, int]:
+        if self.recorder is None:
+            return {}
+        r = self.recorder.stats
+        return {
+            "record_bytes": r.bytes_written,
+            "record_bytes_lost": r.bytes_lost,
+            "record_files": r.files_opened,
+            "record_errors": r.errors,
+        }
 
     async def _watchdog_loop(self) -> None:
         interval = watchdog_interval()

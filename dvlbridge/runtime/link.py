@@ -5,10 +5,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Callable
+from typing import Any
 
 import structlog
 
-from dvlbridge.mavlink_out import AutopilotAttitude, MavlinkParser
+from dvlbridge.mavlink_out import AutopilotAttitude, MavlinkParser, autopilot_attitude
 from dvlbridge.transport import Endpoint
 
 log = structlog.get_logger("dvlbridge")
@@ -26,10 +27,17 @@ class MavlinkLink:
         endpoint: Endpoint,
         parser: MavlinkParser,
         on_attitude: Callable[[AutopilotAttitude], None],
+        on_message: Callable[[Any], None] = lambda _: None,
+        on_autopilot: Callable[[tuple[int, int], int], None] = lambda _source, _kind: None,
     ) -> None:
+        """``on_autopilot`` is told the autopilot (system, component) and its HEARTBEAT type
+        once the parser identified it; ``on_message`` then gets every accepted message
+        (after ``on_attitude`` for its ATTITUDEs)."""
         self.endpoint = endpoint
         self.parser = parser
         self._on_attitude = on_attitude
+        self._on_message = on_message
+        self._on_autopilot = on_autopilot
         self._watched_fd: int | None = None
 
     def send(self, data: bytes) -> None:
@@ -69,8 +77,14 @@ class MavlinkLink:
         data = self.endpoint.receive()
         if data:
             known = self.parser.autopilot
-            for message in self.parser.feed(data):
-                self._on_attitude(message)
-            if self.parser.autopilot != known:
-                log.info("mavlink.autopilot_identified", autopilot=self.parser.autopilot)
+            messages = self.parser.receive(data)
+            found, kind = self.parser.autopilot, self.parser.autopilot_type
+            if found != known and found is not None:
+                log.info("mavlink.autopilot_identified", autopilot=found)
+            if found is not None and kind is not None:
+                self._on_autopilot(found, kind)
+            for message in messages:
+                if (attitude := autopilot_attitude(message)) is not None:
+                    self._on_attitude(attitude)
+                self._on_message(message)
         self._watch()
