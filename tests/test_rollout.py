@@ -49,6 +49,7 @@ def test_batched_rollouts_score_as_the_evaluation_protocols() -> None:
     slow = evaluate_stage(ConstrainedEstimator(GEOMETRY, 1.0), [rec], GEOMETRY)
     assert fast["paper"] == pytest.approx(slow.mean.vector_rmse, rel=1e-3)
     for duration, metrics in slow.outage.items():
+        assert metrics is not None
         assert fast[duration] == pytest.approx(metrics.vector_rmse, rel=1e-3)
 
 

@@ -53,9 +53,11 @@ def variants(
 
 
 def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Scores:
-    """A stage's vector RMSE in each protocol, by the evaluation's own code."""
+    """A stage's vector RMSE in each protocol, by the evaluation's own code (an outage
+    longer than the recording allows is left out)."""
     report = evaluate_stage(stage, [rec], geometry)
-    return {"paper": report.mean.vector_rmse} | {k: m.vector_rmse for k, m in report.outage.items()}
+    outage = {k: m.vector_rmse for k, m in report.outage.items() if m is not None}
+    return {"paper": report.mean.vector_rmse} | outage
 
 
 def _fold(
