@@ -46,6 +46,8 @@ STAGE_CODES: dict[str, int] = {
     "constrainednet_seeds": 15,
     "missbeamnet_projected": 16,
     "blend": 17,
+    "outagenet": 18,
+    "outagenet_seeds": 19,
     "constrained": 20,
     "average": 21,
 }
