@@ -29,14 +29,14 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     manifest = read_manifest(out)
     assert manifest.training["trajectories"] == [1, 2]
     assert manifest.history == 3
-    for name in ("missbeamnet", "libeamsnet", "constrainednet"):
+    for name in NETWORKS:
         entry = manifest.stage(name)
         assert entry.details["steps"] == 3
         assert entry.file is not None and entry.sha256 == sha256_file(out / entry.file)
         assert [i.name for i in entry.inputs] == ["history", "current", "pair"]
         assert entry.beam_sigma > 0
         assert set(entry.validation["mean"]) == {"rmse", "mae", "r2", "vaf", "vector_rmse"}
-    for name in ("missbeamnet_seeds", "libeamsnet_seeds", "constrainednet_seeds"):
+    for name in SEED_AVERAGED_STAGES:
         entry = manifest.stage(name)
         assert entry.details["seeds"] == 2
         assert entry.details["steps"] == [3, 3]
@@ -49,7 +49,7 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     assert read_manifest(out) == manifest  # the writer and the parser agree
 
     chain = build_chain(
-        ["missbeamnet", "libeamsnet", "constrainednet", *SEED_AVERAGED_STAGES],
+        [*NETWORKS, *SEED_AVERAGED_STAGES],
         1.0,  # loading is under test, not speed: a generous budget on a busy machine
         InlineStageRunner(),
         out,
@@ -107,3 +107,18 @@ def test_seed_average_is_the_mean_of_its_members() -> None:
         mean = SeedAverage(members).eval()(history, current, pair)
     assert not torch.allclose(outputs[0], outputs[1])
     assert torch.allclose(mean, sum(outputs) / 3, atol=1e-6)
+
+
+def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Path) -> None:
+    out = tmp_path / "models"
+    assert main(["train", "--update", "--out", str(out)]) == 2  # nothing to update yet
+    assert _smoke(out, "--seeds", "1", "--networks", "libeamsnet") == 0
+    before = read_manifest(out)
+    assert _smoke(out, "--seeds", "1", "--networks", "outagenet", "--update") == 0
+    after = read_manifest(out)
+    assert after.stage("libeamsnet") == before.stage("libeamsnet")
+    assert after.stage("outagenet").details["steps"] == 3
+    assert after.training["updated_networks"] == ["outagenet"]
+    assert "update" in after.provenance
+    chain = build_chain(["libeamsnet", "outagenet"], 1.0, InlineStageRunner(), out)
+    assert chain.unavailable == ()

@@ -30,7 +30,7 @@ from dvlbridge.repair.manifest import MANIFEST, Manifest
 log = structlog.get_logger(__name__)
 
 #: The networks training makes, each one model file.
-NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet")
+NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet", "outagenet")
 #: Each network averaged over several training seeds: one model file too.
 SEED_AVERAGED = {f"{name}_seeds": name for name in NETWORKS}
 #: A network's estimate projected onto the measured beams' constraint line.

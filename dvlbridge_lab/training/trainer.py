@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import copy
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -25,6 +24,7 @@ from dvlbridge.repair.manifest import (
     Normalisation,
     StageEntry,
     TensorSpec,
+    read_manifest,
     sha256_file,
     write_manifest,
 )
@@ -59,17 +59,23 @@ from dvlbridge_lab.training.dataset import (
 )
 from dvlbridge_lab.training.networks import (
     ConstrainedNet,
+    OutageNet,
     RepairNet,
     SeedAverage,
     libeamsnet,
     missbeamnet,
 )
+from dvlbridge_lab.training.rollout import BestWeights, RolloutConfig, descend, fit_rollout
 
 NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "missbeamnet": lambda norm, geometry, n: missbeamnet(norm, n),
     "libeamsnet": lambda norm, geometry, n: libeamsnet(norm, n),
     "constrainednet": lambda norm, geometry, n: ConstrainedNet(norm, geometry.matrix),
+    "outagenet": lambda norm, geometry, n: OutageNet(norm, geometry.matrix),
 }
+#: Networks trained on rollouts (:mod:`dvlbridge_lab.training.rollout`); the others as in
+#: the paper, one step at a time.
+ROLLOUT_NETWORKS = ("outagenet",)
 OPSET = 17
 BLEND_SELECTION = (
     "weights: least-squares combination of the projected networks' velocities with the "
@@ -97,6 +103,11 @@ class TrainConfig:
     validation_fraction: float = VALIDATION_FRACTION
     history: int = HISTORY
     beam_model: BeamModel = field(default_factory=BeamModel)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    rollout_networks: tuple[str, ...] = ROLLOUT_NETWORKS
+    #: Train only ``networks`` and update their entries (and the blend's) in the manifest
+    #: already in ``out``; every other stage stays as it was trained there.
+    update: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,8 +192,8 @@ def fit(
         net.train()
         return value
 
-    best = (0, val_rmse(), copy.deepcopy(net.state_dict()))
-    progress.write(f"{name}: {len(train)} windows, validation score {best[1]:.5f} m/s\n")
+    best = BestWeights.initial(net, val_rmse())
+    progress.write(f"{name}: {len(train)} windows, validation score {best.score:.5f} m/s\n")
     steps = 0
     for epoch in range(1, config.epochs + 1):
         started = time.perf_counter()
@@ -193,32 +204,28 @@ def fit(
         for start in range(0, len(order), config.batch):
             if config.max_steps is not None and steps >= config.max_steps:
                 break
-            loss = _loss(net, batch.rows(order[start : start + config.batch]), scale)
-            optimiser.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimiser.step()
+            total += descend(
+                optimiser, _loss(net, batch.rows(order[start : start + config.batch]), scale)
+            )
             steps += 1
-            total += loss.item()
             count += 1
         schedule.step()
         rmse = val_rmse()
-        if rmse < best[1]:
-            best = (epoch, rmse, copy.deepcopy(net.state_dict()))
+        best.offer(epoch, rmse, net)
         progress.write(
             f"{name}: epoch {epoch}/{config.epochs} steps {steps} "
             f"train loss {total / max(count, 1):.4f} val score {rmse:.5f} m/s "
-            f"(best {best[1]:.5f} @ {best[0]}) lr {optimiser.param_groups[0]['lr']:.0e} "
+            f"(best {best.score:.5f} @ {best.epoch}) lr {optimiser.param_groups[0]['lr']:.0e} "
             f"{time.perf_counter() - started:.1f} s\n"
         )
         progress.flush()
         if config.max_steps is not None and steps >= config.max_steps:
             break
-    net.load_state_dict(best[2])
-    net.eval()
+    best.restore(net)
     return FitResult(
         net=net,
-        best_epoch=best[0],
-        best_val_rmse=best[1],
+        best_epoch=best.epoch,
+        best_val_rmse=best.score,
         steps=steps,
         time_s=time.perf_counter() - fit_started,
     )
@@ -303,6 +310,96 @@ def _blend(
     }
 
 
+def fit_network_on(
+    name: str,
+    label: str,
+    *,
+    norm: Normalisation,
+    geometry: BeamGeometry,
+    data: tuple[Sequence[Recording], Sequence[Recording]],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    progress: TextIO,
+) -> FitResult:
+    """Network ``name`` trained on ``data``'s (training, validation) recordings: on
+    rollouts if it is one of ``config.rollout_networks``, else one step at a time."""
+    train_recs, val_recs = data
+    net = NETWORKS[name](norm, geometry, config.history)
+    if name in config.rollout_networks:
+        done = fit_rollout(
+            label,
+            net,
+            train=train_recs,
+            val=val_recs,
+            config=config.rollout,
+            geometry=geometry,
+            model=config.beam_model,
+            rng=rng,
+            progress=progress,
+            baseline=ConstrainedNet(norm, geometry.matrix),
+            max_steps=config.max_steps,
+        )
+        return FitResult(done.net, done.best_epoch, done.best_score, done.steps, done.time_s)
+    return fit(
+        label,
+        net,
+        train=windows(train_recs, config.history),
+        val=[every_pair(windows([rec], config.history)) for rec in val_recs],
+        config=config,
+        rng=rng,
+        progress=progress,
+    )
+
+
+def _load_kept(
+    names: Iterable[str], kept: Mapping[str, object], directory: Path, manifest: Manifest
+) -> dict[str, OnnxEstimator]:
+    """The networks of ``names`` that an update keeps, loaded from their files."""
+    return {n: OnnxEstimator.load(n, directory, manifest) for n in names if n in kept}
+
+
+def _updated(previous: Manifest, manifest: Manifest, config: TrainConfig) -> Manifest:
+    """``manifest`` of an update run: the kept stages' training and provenance records stay,
+    and the update's are added."""
+    return replace(
+        manifest,
+        training={
+            **previous.training,
+            "rollout": manifest.training["rollout"],
+            "updated_networks": list(config.networks),
+        },
+        provenance={**previous.provenance, "update": dict(manifest.provenance)},
+    )
+
+
+def rollout_description(config: TrainConfig) -> dict[str, Any]:
+    """The manifest's record of how the rollout-trained networks learnt."""
+    roll = config.rollout
+    return {
+        "networks": list(config.rollout_networks),
+        "epochs": roll.epochs,
+        "lr": roll.lr,
+        "lr_decay": "cosine",
+        "batch": roll.batch,
+        "steps": roll.steps,
+        "stride": roll.stride,
+        "own_repairs_ramp": roll.ramp,
+        "loss": "mean over outage lengths 1, 5, 10, 30 of the mean squared velocity error of "
+        "their first steps, each relative to the constrained stage's on the training data",
+        "selection": "weights of the epoch with the lowest geometric mean over validation "
+        "recordings of the mean vector RMSE over the paper protocol and outages 1, 5, 10, 30",
+        "augmentation": None
+        if roll.augmentation is None
+        else {
+            "copies": roll.copies,
+            **{
+                k: list(v) if isinstance(v, tuple) else v
+                for k, v in asdict(roll.augmentation).items()
+            },
+        },
+    }
+
+
 def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     """Train, export and validate every network; write ``manifest.json``; return it."""
     started = time.perf_counter()
@@ -317,8 +414,8 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     train_recs = [head for head, _ in parts]
     val_recs = [tail for _, tail in parts]
     train_windows = windows(train_recs, config.history)
-    val_batches = [every_pair(windows([rec], config.history)) for rec in val_recs]
     norm = Normalisation.fit(train_windows.history, train_windows.current)
+    previous = read_manifest(config.out) if config.update else None
     config.out.mkdir(parents=True, exist_ok=True)
     shapes = expected_shapes(config.history)
 
@@ -351,11 +448,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
         return report.beam_rmse, {**_report_json(report), "score": score}
 
     def fit_network(name: str, label: str, fit_rng: np.random.Generator) -> FitResult:
-        return fit(
+        return fit_network_on(
+            name,
             label,
-            NETWORKS[name](norm, geometry, config.history),
-            train=train_windows,
-            val=val_batches,
+            norm=norm,
+            geometry=geometry,
+            data=(train_recs, val_recs),
             config=config,
             rng=fit_rng,
             progress=progress,
@@ -426,6 +524,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
                 averaged[stage_name], stages[stage_name] = export_stage(
                     stage_name, SeedAverage([r.net for r in results]).eval(), results
                 )
+    kept: dict[str, StageEntry | ModelError] = {}
+    if previous is not None:
+        kept = {n: e for n, e in previous.stages.items() if n not in stages and n != BLEND_STAGE}
+        networks = {**_load_kept(NETWORKS, kept, config.out, previous), **networks}
+        if averaged:
+            averaged = {**_load_kept(SEED_AVERAGED_STAGES, kept, config.out, previous), **averaged}
     if networks:
         stages |= _blend(
             constrained,
@@ -443,7 +547,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             geometry.beam_angle_deg,
             tuple(tuple(float(x) for x in row) for row in geometry.matrix),
         ),
-        stages=stages,
+        stages=kept | stages,
         training={
             "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
             "beam_model": {
@@ -465,6 +569,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
             "pairs": "one model per network, told the pair; a random pair per window each epoch",
             "seeds": config.seeds,
+            "rollout": rollout_description(config),
         },
         provenance={
             "seed": config.seed,
@@ -474,5 +579,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             "wall_time_s": round(time.perf_counter() - started, 1),
         },
     )
+    if previous is not None:
+        manifest = _updated(previous, manifest, config)
     write_manifest(config.out, manifest)
     return manifest
