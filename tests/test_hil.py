@@ -178,6 +178,11 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     assert {e["ensemble"] for e in none} == lost
     assert {e["reason"] for e in none} == {"too_few_beams"}
     texts = [m.text for m in run.of_type("STATUSTEXT")]
+    # shadow scoring may hand the dropout to a later stage: each such hand-over is said too
+    answering = {e["stage"] for n in two for e in [by_ensemble[n][0]]}
+    handovers = {f"DVL: repair starting, stage {s}" for s in answering - {available[0]}}
+    handovers |= {f"DVL: stage {s} untrusted" for s in available}
+    texts = [text for text in texts if text not in handovers]
     expected = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
     expected += [
         f"DVL: repair starting, stage {available[0]}",

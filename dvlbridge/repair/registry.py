@@ -38,8 +38,11 @@ PROJECTED = {"missbeamnet_projected": "missbeamnet"}
 #: Projected networks blended with the constrained stage; training chooses the members
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
-#: The paper's chain: MissBeamNet, then LiBeamsNet, then the average of the last N beams.
-DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "average")
+#: The paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) with the
+#: model-based constrained stage before the average: by leave-one-recording-out validation on
+#: trajectories 1-11 it beats the average one step ahead and in outages up to 10 s, and the
+#: average is ahead only at 30 s, by 4 % (docs/networks.md).
+DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "constrained", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
 FALLBACK_BEAM_SIGMA = 0.2
