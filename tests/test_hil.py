@@ -149,7 +149,15 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     if not with_faults:
         assert {e["stage"] for e in sent.values()} == {"measured"}
         return
+    check_dropouts(run, trajectory, sent, max(measured_var))
 
+
+def check_dropouts(
+    run: Run, trajectory: Trajectory, sent: dict[int, dict[str, Any]], measured_var: float
+) -> None:
+    """The two-beam dropout repaired, the one-beam loss solved, the outage said and counted."""
+    none = run.logged("velocity.none")
+    vse = run.of_type("VISION_SPEED_ESTIMATE")
     starting = run.logged("bridge.starting")[0]
     available = [s for s in starting["stages"] if s not in starting["unavailable"]]
     two = window(trajectory, TWO_BEAM)
@@ -166,7 +174,7 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
         assert all(o == "untrusted" for _, o, _ in skipped) and answered == e["stage"], repairs[n]
         assert e["n_valid"] == 2, e
         var = m.covariance[0] + m.covariance[4] + m.covariance[8]
-        assert var > 3 * max(measured_var)  # the covariance grows with the repair
+        assert var > 3 * measured_var  # the covariance grows with the repair
         k = n - 1
         ref = body_to_ned(
             trajectory.velocity[k], trajectory.roll[k], trajectory.pitch[k], trajectory.yaw[k]

@@ -400,6 +400,64 @@ def rollout_description(config: TrainConfig) -> dict[str, Any]:
     }
 
 
+def _beam_rms(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> float:
+    """RMS of the estimated beams' errors on one recording, every pair (paper protocol)."""
+    errors = [paper_protocol(stage, [rec], geometry, p).beam_error for p in PAIRS]
+    return float(np.sqrt(np.mean(np.square(np.concatenate(errors)))))
+
+
+def _validate(
+    stage: Estimator, val_recs: Sequence[Recording], geometry: BeamGeometry, progress: TextIO
+) -> tuple[float, dict[str, Any]]:
+    """(estimated-beam RMSE, validation metrics with the epoch-selection score) of ``stage``."""
+    report = evaluate_stage(stage, val_recs, geometry)
+    score = geometric_mean([_beam_rms(stage, rec, geometry) for rec in val_recs])
+    progress.write(
+        f"{stage.name}: validation RMSE {report.mean.rmse:.5f} m/s, "
+        f"vector RMSE {report.mean.vector_rmse:.5f} m/s, beam RMSE {report.beam_rmse:.5f}, "
+        f"score {score:.5f}\n"
+    )
+    return report.beam_rmse, {**_report_json(report), "score": score}
+
+
+def _training_record(config: TrainConfig, windows: int) -> dict[str, Any]:
+    """The manifest's ``training`` table: the data and settings the networks were trained with."""
+    return {
+        "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
+        "beam_model": {
+            "scale": config.beam_model.scale,
+            "bias": config.beam_model.bias,
+            "noise_std": config.beam_model.noise_std,
+        },
+        "trajectories": list(config.trajectories),
+        "validation": f"the last {config.validation_fraction:.0%} of each trajectory",
+        "windows": windows,
+        "epochs": config.epochs,
+        "max_steps": config.max_steps,
+        "optimiser": "Adam",
+        "lr": config.lr,
+        "lr_decay": {"every_epochs": config.lr_step_epochs, "gamma": config.lr_gamma},
+        "batch": config.batch,
+        "selection": "weights of the epoch with the lowest geometric mean over validation "
+        "recordings of the estimated-beam RMSE (score)",
+        "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
+        "pairs": "one model per network, told the pair; a random pair per window each epoch",
+        "seeds": config.seeds,
+        "rollout": rollout_description(config),
+    }
+
+
+def _split_recordings(
+    config: TrainConfig, geometry: BeamGeometry
+) -> tuple[list[Recording], list[Recording]]:
+    """(training parts, validation parts) of the training recordings."""
+    parts = [
+        split(rec, config.validation_fraction)
+        for rec in snapir_recordings(config.trajectories, geometry, config.beam_model, config.seed)
+    ]
+    return [head for head, _ in parts], [tail for _, tail in parts]
+
+
 def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     """Train, export and validate every network; write ``manifest.json``; return it."""
     started = time.perf_counter()
@@ -407,12 +465,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     geometry = paper_geometry()
-    parts = [
-        split(rec, config.validation_fraction)
-        for rec in snapir_recordings(config.trajectories, geometry, config.beam_model, config.seed)
-    ]
-    train_recs = [head for head, _ in parts]
-    val_recs = [tail for _, tail in parts]
+    train_recs, val_recs = _split_recordings(config, geometry)
     train_windows = windows(train_recs, config.history)
     norm = Normalisation.fit(train_windows.history, train_windows.current)
     previous = read_manifest(config.out) if config.update else None
@@ -420,32 +473,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     shapes = expected_shapes(config.history)
 
     def validate(stage: Estimator) -> tuple[float, dict[str, Any]]:
-        report = evaluate_stage(stage, val_recs, geometry)
-        score = geometric_mean(
-            [
-                float(
-                    np.sqrt(
-                        np.mean(
-                            np.square(
-                                np.concatenate(
-                                    [
-                                        paper_protocol(stage, [rec], geometry, p).beam_error
-                                        for p in PAIRS
-                                    ]
-                                )
-                            )
-                        )
-                    )
-                )
-                for rec in val_recs
-            ]
-        )
-        progress.write(
-            f"{stage.name}: validation RMSE {report.mean.rmse:.5f} m/s, "
-            f"vector RMSE {report.mean.vector_rmse:.5f} m/s, beam RMSE {report.beam_rmse:.5f}, "
-            f"score {score:.5f}\n"
-        )
-        return report.beam_rmse, {**_report_json(report), "score": score}
+        return _validate(stage, val_recs, geometry, progress)
 
     def fit_network(name: str, label: str, fit_rng: np.random.Generator) -> FitResult:
         return fit_network_on(
@@ -489,17 +517,12 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             },
         )
 
-    stages: dict[str, StageEntry | ModelError] = {}
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)
     networks: dict[str, OnnxEstimator] = {}
-    for name in ("average", "constrained"):
-        probe: Estimator = (
-            AverageEstimator(beam_sigma=1.0, history=config.history)
-            if name == "average"
-            else constrained
-        )
-        sigma, metrics = validate(probe)
-        stages[name] = StageEntry(beam_sigma=sigma, validation=metrics)
+    stages: dict[str, StageEntry | ModelError] = {
+        probe.name: StageEntry(*validate(probe))
+        for probe in (AverageEstimator(beam_sigma=1.0, history=config.history), constrained)
+    }
     trained: dict[str, list[FitResult]] = {}
     for name in config.networks:
         result = fit_network(name, name, rng)
@@ -548,29 +571,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             tuple(tuple(float(x) for x in row) for row in geometry.matrix),
         ),
         stages=kept | stages,
-        training={
-            "data": "Snapir AUV (A-KIT), beams synthesised with Cohen & Klein eq. 3",
-            "beam_model": {
-                "scale": config.beam_model.scale,
-                "bias": config.beam_model.bias,
-                "noise_std": config.beam_model.noise_std,
-            },
-            "trajectories": list(config.trajectories),
-            "validation": f"the last {config.validation_fraction:.0%} of each trajectory",
-            "windows": len(train_windows),
-            "epochs": config.epochs,
-            "max_steps": config.max_steps,
-            "optimiser": "Adam",
-            "lr": config.lr,
-            "lr_decay": {"every_epochs": config.lr_step_epochs, "gamma": config.lr_gamma},
-            "batch": config.batch,
-            "selection": "weights of the epoch with the lowest geometric mean over validation "
-            "recordings of the estimated-beam RMSE (score)",
-            "beam_sigma": "RMSE of the estimated beams against the true ones, all validation data",
-            "pairs": "one model per network, told the pair; a random pair per window each epoch",
-            "seeds": config.seeds,
-            "rollout": rollout_description(config),
-        },
+        training=_training_record(config, len(train_windows)),
         provenance={
             "seed": config.seed,
             "torch_version": torch.__version__,
