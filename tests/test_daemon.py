@@ -127,7 +127,11 @@ class Harness:
         """Every byte pushed was read and decoded, and every ensemble came to an outcome."""
         b, p = self.bridge, self.bridge.pipeline.stats
         done = p.velocities_sent + sum(p.no_velocity.values()) + b.stats.internal_errors
-        return b._decoder.stats.bytes_in >= self.pushed and b._queue.empty() and done == p.ensembles
+        return (
+            b.port.decoder.stats.bytes_in >= self.pushed
+            and b._queue.empty()
+            and done == p.ensembles
+        )
 
     async def settle(self) -> None:
         await until(self.idle)
@@ -242,7 +246,7 @@ def test_dropped_and_corrupt_bytes_are_counted_not_fatal(tmp_path: Path) -> None
 
     run_with(h, script)
     assert [m.usec > 0 for m in h.of_type("VISION_SPEED_ESTIMATE")] == [True] * 3
-    assert h.bridge._decoder.stats.checksum_errors >= 1
+    assert h.bridge.port.decoder.stats.checksum_errors >= 1
 
 
 class SlowChain:
@@ -293,7 +297,7 @@ def test_port_vanishes_and_returns(tmp_path: Path) -> None:
     vse = h.of_type("VISION_SPEED_ESTIMATE")
     assert len(vse) == 4
     assert [m.reset_counter for m in vse] == [0, 0, 1, 1]
-    assert h.bridge.stats.reconnects == 1 and h.source.opens == 2
+    assert h.bridge.port.stats.reconnects == 1 and h.source.opens == 2
 
 
 def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None:

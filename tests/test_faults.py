@@ -28,6 +28,7 @@ from support.stages import HungStage
 from dvlbridge.repair.base import PAIRS, Array, Outcome, RepairRequest
 from dvlbridge.repair.chain import RepairChain, RepairResult, load_stages
 from dvlbridge.repair.manifest import FORMAT, Manifest, sha256_file, write_manifest
+from dvlbridge.repair.registry import DEFAULT_ORDER, REGISTRY, Kind
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
@@ -347,7 +348,9 @@ def test_daemon_runs_on_with_broken_models(tmp_path: Path) -> None:
     disabled = _events(r.bridge, "repair.stage_disabled")
     assert sorted(e["stage"] for e in disabled) == ["libeamsnet", "missbeamnet"]
     final = _events(r.bridge, "stats.final")[0]
-    assert final["stages"].get("average", 0) >= 20  # the dropout was repaired by the next stage
+    # the dropout was repaired by the first model-based stage of the default order
+    first_model_based = next(n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.MODEL)
+    assert final["stages"].get(first_model_based, 0) >= 20
     assert listener.speeds == final["velocities_sent"]
 
 

@@ -2,12 +2,10 @@
 
 :class:`Bridge` wires, in one :class:`asyncio.TaskGroup`:
 
-* the reader: the DVL port is read on a dedicated thread (a blocking read
-  with a short timeout), bytes go to the recorder (``[record] dir``) and
-  through the sans-IO PD0 decoder, ensembles into a bounded queue that drops
-  the oldest (a stale velocity is worse than none); a vanished port is
-  reopened with capped exponential backoff, and with ``[dvl] configure`` the
-  DVL is set up (:mod:`dvlbridge.runtime.configure`) after every (re)connect;
+* the reader, :class:`~dvlbridge.runtime.dvl_port.DvlPort`: the DVL port read
+  on its own thread, recorded, set up and reopened as needed, and decoded;
+  ensembles go into a bounded queue that drops the oldest (a stale velocity is
+  worse than none);
 * the processor: each ensemble through :class:`~dvlbridge.pipeline.Pipeline`;
   a two-beam ensemble's repair runs on the inference thread (its network
   stages on :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads),
@@ -29,22 +27,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import signal
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any
 
 import structlog
 
 from dvlbridge import logs
 from dvlbridge.autopilot.session import PilotSession
-from dvlbridge.config import Config, RecordConfig
-from dvlbridge.dvl_setup import failure_text
-from dvlbridge.errors import ConfigError, TransportError
+from dvlbridge.config import Config
+from dvlbridge.errors import ConfigError
 from dvlbridge.frames import Ensemble
 from dvlbridge.mavlink_out import (
     MSG_ID_ATTITUDE,
@@ -52,18 +46,16 @@ from dvlbridge.mavlink_out import (
     AutopilotAttitude,
     build_link,
 )
-from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.repair.shadow import ShadowRound
-from dvlbridge.runtime.configure import configure
+from dvlbridge.runtime.dvl_port import DvlPort, wall_us
 from dvlbridge.runtime.link import MavlinkLink
 from dvlbridge.runtime.status_server import StatusServer
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
-from dvlbridge.transport import ByteSource, CommandPort, Endpoint
+from dvlbridge.transport import ByteSource, Endpoint
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
-from dvlbridge.transport.recorder import Recorder
-from dvlbridge.transport.serial_source import Backoff, SerialSource
+from dvlbridge.transport.serial_source import SerialSource
 
 log = structlog.get_logger("dvlbridge")
 
@@ -85,20 +77,12 @@ AUTOPILOT_WARNINGS = frozenset(
 )
 
 
-def wall_us() -> int:
-    """The vehicle's system clock (CLOCK_REALTIME) in microseconds: arrival times."""
-    return time.time_ns() // 1000
-
-
 @dataclass
 class BridgeStats:
     """What the runtime counts (the pipeline counts the rest)."""
 
     queue_dropped: int = 0
-    reconnects: int = 0
     internal_errors: int = 0
-    setups: int = 0
-    setup_failures: int = 0
 
 
 @dataclass(frozen=True)
@@ -111,20 +95,6 @@ class Sources:
 
 #: How long a stopping bridge waits for the stage call in progress on its inference thread.
 INFERENCE_DRAIN_S = 0.5
-
-
-def make_recorder(config: RecordConfig) -> Recorder | None:
-    """The raw-capture recorder a configuration asks for (None: recording off)."""
-    if not config.dir:
-        return None
-    return Recorder(
-        Path(config.dir),
-        file_bytes=config.file_bytes,
-        file_age_s=config.file_age_s,
-        budget_bytes=config.budget_bytes,
-        clock=time.monotonic,
-        wall_clock=lambda: datetime.now(UTC),
-    )
 
 
 class Bridge:
@@ -141,16 +111,12 @@ class Bridge:
         self._reload = reload
         self.stats = BridgeStats()
         self._runner = ThreadedStageRunner()
-        self._io = DaemonExecutor("dvl-read")
         self._inference = DaemonExecutor("repair")
         self._queue: asyncio.Queue[tuple[Ensemble, int]] = asyncio.Queue(QUEUE_SIZE)
-        self._decoder = Pd0Decoder()
         self._stop = asyncio.Event()
-        self._reopen_source = False
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
-        self.source = self.sources.source(config)
-        self.recorder = make_recorder(config.record)
+        self.port = DvlPort(config, self.sources.source, self)
         encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
             config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
@@ -190,7 +156,7 @@ class Bridge:
         chain = self.pipeline.chain
         log.info(
             "bridge.starting",
-            port=self.source.name,
+            port=self.port.source.name,
             mavlink=self.link.endpoint.name,
             stages=list(chain.names),
             unavailable=list(chain.unavailable),
@@ -203,7 +169,7 @@ class Bridge:
             self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
             async with asyncio.TaskGroup() as group:
                 self._tasks = [
-                    group.create_task(self._read_loop(), name="read"),
+                    group.create_task(self.port.run(), name="read"),
                     group.create_task(self._process_loop(), name="process"),
                     group.create_task(self._heartbeat_loop(), name="heartbeat"),
                     group.create_task(self._pilot_loop(), name="pilot"),
@@ -218,18 +184,15 @@ class Bridge:
         finally:
             for sig in handled:
                 loop.remove_signal_handler(sig)
-            self._io.shutdown(wait=False)
             self._inference.shutdown(wait=False)
             # a shadow stage call may be in progress: a process exiting under a running
             # onnxruntime session aborts
             self._inference.join(INFERENCE_DRAIN_S)
             self._runner.close()
-            self.source.close()
+            self.port.close()
             self.link.close()
             if self.status_server is not None:
                 await self.status_server.close()
-            if self.recorder is not None:
-                self.recorder.close()
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -265,14 +228,9 @@ class Bridge:
         self.pipeline.reconfigure(config, chain)
         self.pilot.reconfigure(config, self.pipeline.encoder)
         self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
-        if (config.serial.port, config.serial.baud) != (old.serial.port, old.serial.baud):
-            self._reopen_source = True
+        self.port.reconfigure(config)
         if mav.url != old.mavlink.url:
             self.link.replace(self.sources.endpoint(config))
-        if config.record != old.record:
-            if self.recorder is not None:
-                self.recorder.close()
-            self.recorder = make_recorder(config.record)
         log.info(
             "config.reloaded",
             stages=list(chain.names),
@@ -281,102 +239,24 @@ class Bridge:
             mavlink=mav.url,
         )
 
-    # -- DVL input ---------------------------------------------------------
+    # -- DVL input (the port's events) -------------------------------------
 
-    async def _read_loop(self) -> None:
-        loop = asyncio.get_running_loop()
-        backoff = Backoff()
-        connected_once = failing = False
-        while True:
-            try:
-                await loop.run_in_executor(self._io, self.source.open)
-            except TransportError as err:
-                backoff.cap = self.config.serial.reconnect_max_s  # a reload may change it
-                delay = backoff.next_delay()
-                # the first failure of a series is a warning, the retries are debug
-                (log.debug if failing else log.warning)(
-                    "serial.open_failed", port=self.source.name, error=str(err), retry_s=delay
-                )
-                failing = True
-                await asyncio.sleep(delay)
-                continue
-            failing = False
-            backoff.reset()
-            if connected_once:
-                self.stats.reconnects += 1
-                self.pipeline.mark_discontinuity()
-                self._send_all(self.pilot.port(True, time.monotonic()))
-            connected_once = True
-            log.info("serial.connected", port=self.source.name)
-            try:
-                await self._set_up_dvl(loop)
-                await self._read_until_lost(loop)
-            except TransportError as err:
-                log.warning("serial.lost", port=self.source.name, error=str(err))
-                self._send_all(self.pilot.port(False, time.monotonic()))
-            self.source.close()
-            self._decoder.close()
-            if self._reopen_source:
-                self._reopen_source = False
-                self.source = self.sources.source(self.config)
+    def ensemble(self, ensemble: Ensemble, arrival_us: int) -> None:
+        if self._queue.full():
+            oldest, _ = self._queue.get_nowait()
+            self._drop_stale(oldest, "queue_full")
+        self._queue.put_nowait((ensemble, arrival_us))
 
-    async def _set_up_dvl(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Send ``[dvl] commands`` when asked to; log each result, report a failure."""
-        dvl = self.config.dvl
-        if not dvl.configure:
-            return
-        port = self.source
-        if not isinstance(port, CommandPort):
-            log.warning("dvl.setup_unsupported", port=port.name)
-            return
-        seen = bytearray()
-        run = functools.partial(
-            configure, port, dvl.commands, dvl.command_timeout_s, on_bytes=seen.extend
-        )
-        results = await loop.run_in_executor(self._io, run)
-        self._record(bytes(seen))
-        self.stats.setups += 1
-        for r in results:
-            log.info(
-                "dvl.command",
-                command=r.command,
-                outcome=r.outcome.value,
-                response=r.response,
-                elapsed_ms=round(r.elapsed_s * 1e3, 1),
-            )
-        text = failure_text(results)
-        if text is None:
-            log.info("dvl.configured", commands=len(results))
-            return
-        self.stats.setup_failures += 1
-        log.warning("dvl.setup_failed", reason=text, sent=[r.command for r in results])
+    def connected(self, reconnect: bool) -> None:
+        if reconnect:
+            self.pipeline.mark_discontinuity()
+            self._send_all(self.pilot.port(True, time.monotonic()))
+
+    def lost(self) -> None:
+        self._send_all(self.pilot.port(False, time.monotonic()))
+
+    def setup_failed(self, text: str) -> None:
         self.link.send(self.pipeline.encoder.statustext(SEVERITY_WARNING, text))
-
-    def _record(self, data: bytes) -> None:
-        if self.recorder is not None:
-            self.recorder.write(data)
-
-    async def _read_until_lost(self, loop: asyncio.AbstractEventLoop) -> None:
-        while not self._reopen_source:
-            data = await loop.run_in_executor(self._io, self.source.read)
-            self._record(data)  # an empty read still lets the recorder flush on time
-            if not data:
-                continue
-            arrival_us = wall_us()
-            self._decoder.feed(data)
-            for event in self._decoder.events():
-                if isinstance(event, DecodeError):
-                    log.debug(
-                        "frame.decode_error",
-                        kind=event.kind.value,
-                        offset=event.offset,
-                        skipped=event.skipped,
-                    )
-                    continue
-                if self._queue.full():
-                    oldest, _ = self._queue.get_nowait()
-                    self._drop_stale(oldest, "queue_full")
-                self._queue.put_nowait((event, arrival_us))
 
     # -- processing --------------------------------------------------------
 
@@ -474,7 +354,7 @@ class Bridge:
 
     def _stats_fields(self) -> dict[str, Any]:
         """The counters of the ``stats`` event (also on the status page)."""
-        d, e, s, p = self._decoder.stats, self.link.endpoint.stats, self.stats, self.pipeline.stats
+        e, s, p = self.link.endpoint.stats, self.stats, self.pipeline.stats
         return dict(
             ensembles=p.ensembles,
             velocities_sent=p.velocities_sent,
@@ -483,12 +363,6 @@ class Bridge:
             budget_misses=p.budget_misses,
             repair_outcomes={f"{s}:{o}": n for (s, o), n in self.pipeline.chain.counts.items()},
             queue_dropped=s.queue_dropped,
-            checksum_errors=d.checksum_errors,
-            decode_errors=d.header_errors + d.length_errors + d.malformed + d.truncated,
-            bytes_skipped=d.bytes_skipped,
-            reconnects=s.reconnects,
-            dvl_setups=s.setups,
-            dvl_setup_failures=s.setup_failures,
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,
             mavlink_sent=e.sent,
@@ -499,19 +373,8 @@ class Bridge:
             mavlink_ignored=self.link.parser.stats.ignored,
             mavlink_rejected=dict(self.link.parser.stats.rejected),
             autopilot=self.link.parser.autopilot,
-            **self._record_stats(),
+            **self.port.stats_fields(),
         )
-
-    def _record_stats(self) -> dict[str, int]:
-        if self.recorder is None:
-            return {}
-        r = self.recorder.stats
-        return {
-            "record_bytes": r.bytes_written,
-            "record_bytes_lost": r.bytes_lost,
-            "record_files": r.files_opened,
-            "record_errors": r.errors,
-        }
 
     async def _watchdog_loop(self) -> None:
         interval = watchdog_interval()
