@@ -238,7 +238,22 @@ class Paths:
 
     configuration: dict[str, Path] = field(default_factory=dict)  # /etc/NAME <- dir
     state: dict[str, Path] = field(default_factory=dict)  # /var/lib/NAME <- dir
-    keep_visible: tuple[str, ...] = ()  # read-only inside ProtectHome= (the interpreter)
+    #: Read-only inside ProtectHome= and PrivateTmp= (the interpreter, its venv, the code).
+    keep_visible: tuple[str, ...] = ()
+
+
+def _cover(path: str, keep: Iterable[str], options: str) -> list[str]:
+    """A fresh tmpfs over ``path``, with the ``keep`` directories under it bound back read-only."""
+    inside = [k for k in keep if _under(k, [path])]
+    fds = [os.open(k, os.O_PATH | os.O_DIRECTORY) for k in inside]
+    mount("tmpfs", path, "tmpfs", MS_NOSUID | MS_NODEV, options)
+    notes = []
+    for kept, fd in zip(inside, fds, strict=True):
+        os.makedirs(kept, exist_ok=True)
+        _bind(fd, kept, read_only=True)
+        os.close(fd)
+        notes.append(f"{kept} bound back read-only inside {path}")
+    return notes
 
 
 def _mount_home(unit: ServiceUnit, keep: Iterable[str]) -> list[str]:
@@ -249,14 +264,8 @@ def _mount_home(unit: ServiceUnit, keep: Iterable[str]) -> list[str]:
     for home in HOME_PATHS:
         if not os.path.isdir(home):
             continue
-        inside = [k for k in keep if _under(k, [home])]
-        fds = [os.open(k, os.O_PATH | os.O_DIRECTORY) for k in inside]
-        mount("tmpfs", home, "tmpfs", MS_NOSUID | MS_NODEV, "mode=0755" if inside else "mode=0")
-        for path, fd in zip(inside, fds, strict=True):
-            os.makedirs(path, exist_ok=True)
-            _bind(fd, path, read_only=True)
-            os.close(fd)
-            notes.append(f"{path} bound back read-only inside {home}")
+        visible = any(_under(k, [home]) for k in keep)
+        notes += _cover(home, keep, "mode=0755" if visible else "mode=0")
         _remount_read_only(home)
     return notes
 
@@ -291,9 +300,9 @@ def file_system_view(unit: ServiceUnit, paths: Paths, ids: Identity) -> list[str
             if not _under(point, API_FILE_SYSTEMS) and not _under(point, writable):
                 _remount_read_only(point)
     notes = _mount_home(unit, paths.keep_visible)
-    if unit.private_tmp:
+    if unit.private_tmp:  # a venv or checkout under /tmp stays readable, as under a home
         for tmp in PRIVATE_TMP_PATHS:
-            mount("tmpfs", tmp, "tmpfs", MS_NOSUID | MS_NODEV, "mode=1777")
+            notes += _cover(tmp, paths.keep_visible, "mode=1777")
     return notes
 
 

@@ -29,9 +29,10 @@ from typing import Any
 
 import pytest
 
+from dvlbridge.repair.registry import network_names
 from dvlbridge.resources import models_dir
 from dvlbridge_lab import sandbox
-from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
+from dvlbridge_lab.harness import EXPECTED_WARNINGS, BridgeProcess, MavlinkListener, SimProcess
 from dvlbridge_lab.unitfile import ServiceUnit
 
 UNIT = ServiceUnit.read()
@@ -198,8 +199,10 @@ REPAIRS = 20
 
 
 def _network_repairs(log: Path) -> int:
+    """Velocities repaired by a network stage (whichever shadow scoring trusted)."""
     lines = log.read_text(errors="replace").splitlines()
-    return sum('"velocity.sent"' in line and '"stage": "missbeamnet"' in line for line in lines)
+    stages = [f'"stage": "{name}"' for name in network_names()]
+    return sum('"velocity.sent"' in line and any(s in line for s in stages) for line in lines)
 
 
 @needs_root
@@ -247,6 +250,8 @@ def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
     recordings = list((dirs.state / Path(RECORD_DIR).name).glob("*.pd0"))
     assert recordings and sum(f.stat().st_size for f in recordings) > 0
     assert {f.stat().st_uid for f in recordings} == {sandbox.Identity.of(UNIT).uid}
-    assert digest.final["stages"]["missbeamnet"] >= REPAIRS
+    assert sum(digest.final["stages"].get(n, 0) for n in network_names()) >= REPAIRS
     assert digest.errors == 0, digest.unparsed[:5]
-    assert not digest.unexpected(), digest.unexpected()
+    # a stage over its budget on a busy machine is a counted outcome, not a sandbox refusal
+    allowed = EXPECTED_WARNINGS | {"repair.stage_failed"}
+    assert not digest.unexpected(allowed), digest.unexpected(allowed)

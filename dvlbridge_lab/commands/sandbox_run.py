@@ -53,7 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _keep_visible() -> tuple[str, ...]:
-    """This environment's interpreter and code, which ProtectHome= would otherwise hide."""
+    """This environment's interpreter, venv and code, which ProtectHome= or PrivateTmp= would
+    otherwise hide (the service's own venv is under /opt)."""
     roots = {os.path.realpath(p) for p in (sys.base_prefix, sys.prefix)}
     roots.add(str(Path(__file__).resolve().parents[2]))
     return tuple(sorted(roots))
