@@ -75,7 +75,7 @@ from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
 from dvlbridge.pipeline import Pipeline, configured_chain, ensemble_time_s
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, Outcome, RepairRequest
 from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
 from dvlbridge.repair.manifest import Manifest, read_manifest
@@ -92,10 +92,15 @@ from firmware_sim.synth import Generators, stream
 
 #: Networks compared with PyTorch eager mode.
 TORCH_NETWORKS = ("missbeamnet", "libeamsnet")
-#: The chain must answer with this stage when its models are present.
+#: The chain's first stage: the end-to-end runs must see it answer.
 FIRST_STAGE = DEFAULT_ORDER[0]
-#: ... at least this often (a fall-back under load is an outcome to report, not an error).
-MIN_FIRST_STAGE_SHARE = 0.9
+#: In the chain run, at least this share of the repairs must come from the first stage the
+#: trust rule left (a fall-back past a stage that failed, under load, is an outcome to report
+#: up to the rest, not an error) ...
+MIN_TRUSTED_SHARE = 0.9
+#: ... and the first stage of the default order must answer at least this share, so that the
+#: figure times the network and not only the stages the trust rule prefers on this data.
+MIN_FIRST_STAGE_SHARE = 0.25
 VMDAS = "vmdas02_os"
 #: The ensemble rate at which the shadow rounds' CPU share is stated: 0.1 s per ensemble.
 SHADOW_INTERVAL_S = 0.1
@@ -215,6 +220,9 @@ class ChainRun:
     requests: list[RepairRequest]
     shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its messages
     outcomes: Counter[str]  # "stage:outcome" of every attempt
+    by_stage_s: dict[str, list[float]]  # latency_s by the stage that answered
+    #: Repairs answered past a stage that failed (not one the trust rule skipped).
+    fallbacks: int = 0
 
 
 def bench_chain(
@@ -236,7 +244,7 @@ def bench_chain(
         shadow = pipeline.chain.shadow
         if shadow is None:
             raise BenchError("the configured chain has no shadow scoring")
-        run = ChainRun([], [], Counter(), [], [], Counter())
+        run = ChainRun([], [], Counter(), [], [], Counter(), {})
         for i, data in enumerate(frames):
             began, began_cpu = time.perf_counter(), time.process_time()
             decoder.feed(data)
@@ -261,6 +269,9 @@ def bench_chain(
                 run.requests.append(request)
                 run.shadow_cpu_s.append(shadow_cpu)
                 run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
+                run.by_stage_s.setdefault(result.stage, []).append(elapsed)
+                skipped = result.attempts[:-1]
+                run.fallbacks += any(a.outcome is not Outcome.UNTRUSTED for a in skipped)
         return run
     finally:
         runner.close()
@@ -689,7 +700,9 @@ def _bench_decoder(sizes: Sizes, details: dict[str, Any]) -> dict[str, float]:
 
 
 def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> ChainRun:
-    """The product's pipeline on two-beam ensembles; it must answer with the first stage."""
+    """The product's pipeline on two-beam ensembles. Each must be answered by the first stage
+    the trust rule left, up to ``1 - MIN_TRUSTED_SHARE`` fall-backs, and the first stage of
+    the order must answer at least ``MIN_FIRST_STAGE_SHARE`` of them."""
     frames, complete = two_beam_stream(sizes.warmup + sizes.chain)
     chain = bench_chain(config, frames, complete, sizes.warmup)
     details["chain"] = {
@@ -699,13 +712,18 @@ def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> Ch
         "cpu_us": percentiles(chain.cpu_s),
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "answered_by": dict(chain.stages),
+        "latency_by_stage_us": {k: percentiles(v) for k, v in sorted(chain.by_stage_s.items())},
+        "fallbacks": chain.fallbacks,
         "attempts": dict(chain.outcomes),
         "shadow_cpu_us": percentiles(chain.shadow_cpu_s),
     }
     if max(chain.shadow_cpu_s) <= 0.0:
         raise BenchError("the shadow rounds did no measurable work")
-    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * len(chain.latency_s):
-        raise BenchError(f"the chain answered with {dict(chain.stages)}, not with {FIRST_STAGE}")
+    n = len(chain.latency_s)
+    if chain.fallbacks > (1.0 - MIN_TRUSTED_SHARE) * n:
+        raise BenchError(f"{chain.fallbacks} of {n} repairs fell back: {dict(chain.outcomes)}")
+    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * n:
+        raise BenchError(f"the chain answered with {dict(chain.stages)}, too seldom {FIRST_STAGE}")
     return chain
 
 

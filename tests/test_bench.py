@@ -97,10 +97,14 @@ def test_quick_run_has_the_documented_shape(quick_result: dict[str, Any]) -> Non
 @needs_models
 def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None:
     d = quick_result["details"]
-    # every timed repair was answered by the first stage of the default chain
-    answered = d["chain"]["answered_by"]
-    assert answered["missbeamnet"] >= bench.MIN_FIRST_STAGE_SHARE * d["chain"]["ensembles"]
-    assert sum(answered.values()) == d["chain"]["ensembles"]
+    # every timed repair was answered by the first stage the trust rule left, but a few, and
+    # often enough by the first stage of the default chain
+    chain = d["chain"]
+    answered, n = chain["answered_by"], chain["ensembles"]
+    assert answered["missbeamnet"] >= bench.MIN_FIRST_STAGE_SHARE * n
+    assert chain["fallbacks"] <= (1.0 - bench.MIN_TRUSTED_SHARE) * n
+    assert sum(answered.values()) == n
+    assert set(chain["latency_by_stage_us"]) == set(answered)
     assert d["decode"]["vmdas02_os"]["ensembles"] == 690
     assert d["startup"]["stages"].get("missbeamnet", 0) > 0
     e2e = d["e2e"]
