@@ -5,14 +5,16 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from support.stages import HungStage
 
-from dvlbridge.errors import ConfigError
+from dvlbridge.errors import ConfigError, ModelError
 from dvlbridge.repair.base import (
+    PAIRS,
     Array,
     Outcome,
     RepairRequest,
@@ -27,7 +29,9 @@ from dvlbridge.repair.chain import (
     UnavailableStage,
     build_chain,
 )
+from dvlbridge.repair.manifest import Manifest, StageEntry, write_manifest
 from dvlbridge.repair.registry import STAGE_NAMES
+from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.runtime.threads import ThreadedStageRunner
 
@@ -258,3 +262,29 @@ def test_model_based_fallback_answers_inline_after_an_overrun() -> None:
     assert outcomes(result) == [("slow", "timeout"), ("average", "ok")]
     assert calls == ["slow"]  # the average never went through the runner
     assert result.latency_s == pytest.approx(0.02)  # late, and the result says so
+
+
+def test_the_manifests_age_priors_reach_the_trust_rule_and_the_sigma(tmp_path: Path) -> None:
+    """By its priors, constrained drifts in long outages where the average holds: before any
+    shadow sample, the chain skips it there (counted untrusted) and keeps it one step ahead."""
+    priors = {"constrained": (0.01, 0.02, 0.04, 0.08), "average": (0.05, 0.05, 0.05, 0.05)}
+    stages: dict[str, StageEntry | ModelError] = {
+        name: StageEntry(beam_sigma=0.03, age_beam_rmse=dict(zip(BUCKET_LABELS, p, strict=True)))
+        for name, p in priors.items()
+    }
+    write_manifest(tmp_path, Manifest(history=3, pairs=PAIRS, geometry=None, stages=stages))
+    chain = build_chain(
+        ["constrained", "average"], BUDGET, InlineStageRunner(), tmp_path, shadow=ShadowSettings()
+    )
+    assert chain.shadow is not None
+    chain.shadow.observe(0.0, np.array([0.5, 0.4, -0.3, -0.2])).run()  # measured at 0 s
+    one_step = chain.repair(make_request(), 1.0)
+    assert isinstance(one_step, RepairResult) and one_step.stage == "constrained"
+    assert one_step.beam_sigma == pytest.approx(0.01)  # its prior one step ahead
+    late = chain.repair(make_request(), 20.0)
+    assert isinstance(late, RepairResult)
+    assert outcomes(late) == [("constrained", "untrusted"), ("average", "ok")]
+    assert late.beam_sigma == pytest.approx(0.05)
+    assert chain.counts[("constrained", Outcome.UNTRUSTED)] == 1
+    fresh = chain.with_shadow(ShadowSettings()).repair(make_request(), 5.0)  # nothing measured
+    assert isinstance(fresh, RepairResult) and fresh.stage == "average"

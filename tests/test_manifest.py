@@ -45,6 +45,12 @@ def test_the_shipped_manifest_parses_whole_and_writes_back_the_same(tmp_path: Pa
         ({"beam_sigma": 0.1, "inputs": [{"shape": [1]}]}, "no name"),
         ({"beam_sigma": 0.1, "normalisation": {"beam_std": 1}}, "no beam_mean"),
         ({"beam_sigma": 0.1, "validation": []}, "validation is not a table"),
+        ({"beam_sigma": 0.1, "age_beam_rmse": []}, "age_beam_rmse is not a table"),
+        ({"beam_sigma": 0.1, "age_beam_rmse": {"1": 0.1}}, "invalid age_beam_rmse"),
+        (
+            {"beam_sigma": 0.1, "age_beam_rmse": {"1": 0.1, "2-5": 0.1, "6-10": 0.1, "11-30": 0}},
+            "invalid age_beam_rmse",
+        ),
     ],
 )
 def test_a_bad_entry_disables_only_its_stage(entry: dict[str, Any], reason: str) -> None:
@@ -86,3 +92,22 @@ def test_the_default_order_is_valid_and_bad_orders_say_why() -> None:
     problems = order_problems(["average", "magic", "average"])
     assert any("'magic'" in p for p in problems) and any("twice" in p for p in problems)
     assert order_problems([]) == ["the repair order names no stage"]
+
+
+def test_age_priors_are_optional_within_format_2(tmp_path: Path) -> None:
+    data = shipped()
+    assert data["format"] == FORMAT == 2
+    data["stages"]["average"].pop("age_beam_rmse", None)
+    data["stages"]["constrained"]["age_beam_rmse"] = {
+        "11-30": 0.4,
+        "1": 0.1,
+        "2-5": 0.2,
+        "6-10": 0.3,
+    }
+    manifest = Manifest.from_json(data)
+    assert manifest.stage("average").age_beam_rmse == {}
+    priors = manifest.age_priors()
+    assert "average" not in priors
+    assert priors["constrained"] == (0.1, 0.2, 0.3, 0.4)  # in bucket order, however written
+    write_manifest(tmp_path, manifest)
+    assert "age_beam_rmse" not in json.loads((tmp_path / MANIFEST).read_text())["stages"]["average"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
@@ -103,6 +104,63 @@ def test_compared_with_any_later_trusted_stage() -> None:
     scorer = ShadowScorer([first, middle, last])
     feed(scorer, 200)
     assert scorer.untrusted(PAIRS[2], 1.0) == {"first", "middle"}
+
+
+#: Validation priors per age bucket (1, 2-5, 6-10, 11-30 s): "net" is the better stage one
+#: step ahead and drifts in long outages; "model" holds.
+PRIORS = {"net": (0.01, 0.02, 0.05, 0.2), "model": (0.015, 0.02, 0.03, 0.05)}
+
+
+def test_age_priors_give_sigma_and_trust_before_any_sample() -> None:
+    scorer = ShadowScorer([Offset("net", 0.01), Offset("model", -0.01)], priors=PRIORS)
+    assert scorer.rmse("net", PAIRS[0], 1.0) == pytest.approx(0.01)
+    assert scorer.rmse("net", PAIRS[0], 20.0) == pytest.approx(0.2)
+    assert scorer.rmse("model", PAIRS[0], 20.0) == pytest.approx(0.05)
+    assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()  # net is the better one here
+    assert scorer.untrusted(PAIRS[0], 3.0) == frozenset()  # equal priors: within the margin
+    assert scorer.untrusted(PAIRS[0], 8.0) == {"net"}
+    assert scorer.untrusted(PAIRS[0], 20.0) == {"net"}
+    assert scorer.untrusted(PAIRS[0], math.inf) == {"net"}  # no measured ensemble yet
+
+
+def test_the_prior_decides_while_the_shadow_cannot_tell_the_stages_apart() -> None:
+    # errors of equal size and opposite sign (exact in binary): the paired difference is
+    # zero, never significant
+    scorer = ShadowScorer([Offset("net", 2**-8), Offset("model", -(2**-8))], priors=PRIORS)
+    feed(scorer, 300)
+    assert scorer.rmse("net", PAIRS[0], 20.0) == pytest.approx(scorer.rmse("model", PAIRS[0], 20.0))
+    assert scorer.rmse("net", PAIRS[0], 20.0) < 0.2  # sigma: the shadow's, not the prior
+    assert scorer.untrusted(PAIRS[0], 20.0) == {"net"}
+    assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()
+
+
+def test_significant_shadow_evidence_overrules_the_prior() -> None:
+    # the vehicle's data says otherwise: net is ten times better at every age
+    scorer = ShadowScorer([Offset("net", 0.001), Offset("model", 0.01)], priors=PRIORS)
+    assert scorer.untrusted(PAIRS[0], 20.0) == {"net"}
+    feed(scorer, 300)
+    assert scorer.untrusted(PAIRS[0], 20.0) == frozenset()
+    # and the other way round: worse by the shadow where the prior says better
+    worse = ShadowScorer([Offset("net", 0.05), Offset("model", 0.01)], priors=PRIORS)
+    feed(worse, 300)
+    assert worse.untrusted(PAIRS[0], 1.0) == {"net"}
+
+
+def test_a_stage_without_a_prior_is_not_untrusted_by_one() -> None:
+    scorer = ShadowScorer(
+        [Offset("net", 0.01, beam_sigma=0.3), Offset("model", 0.01)],
+        priors={"model": PRIORS["model"]},
+    )
+    assert scorer.untrusted(PAIRS[0], 20.0) == frozenset()
+    assert scorer.rmse("net", PAIRS[0], 20.0) == pytest.approx(0.3)  # its beam_sigma
+
+
+@pytest.mark.parametrize(
+    "prior", [(0.1, 0.2, 0.3), (0.1, 0.2, 0.3, -1.0), (0.1, 0.2, 0.3, math.nan)]
+)
+def test_a_malformed_prior_is_refused(prior: tuple[float, ...]) -> None:
+    with pytest.raises(ValueError, match="one positive RMSE per age bucket"):
+        ShadowScorer([Offset("a", 0.01)], priors={"a": prior})
 
 
 @dataclass

@@ -14,10 +14,10 @@ inline, bypassing the runner, even when a slower stage before them overran the
 budget. A thread hand-off on a loaded machine can take longer than the
 reserve; the fallback must not depend on the scheduler.
 
-With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage whose shadow
-error for the request's pair and outage age is demonstrably worse than a
-later stage's is skipped (``untrusted``), and the answer's ``beam_sigma`` is
-its shadow RMSE there.
+With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage worse than a
+later one for the request's pair and outage age (by its shadow error where
+that is significant, else by its validation prior for that age) is skipped
+(``untrusted``), and the answer's ``beam_sigma`` is its shadow RMSE there.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,6 +109,7 @@ class RepairChain:
         max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
         reserve_s: float = DEFAULT_RESERVE_S,
         shadow: ShadowSettings | None = None,
+        priors: Mapping[str, Sequence[float]] | None = None,
     ) -> None:
         if not stages:
             raise ConfigError(["the repair chain needs at least one stage"])
@@ -125,6 +126,7 @@ class RepairChain:
         self._clock = clock
         self._max_beam_speed = max_beam_speed
         self._reserve_s = reserve_s
+        self._priors = dict(priors or {})
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
@@ -135,12 +137,13 @@ class RepairChain:
             else ShadowScorer(
                 [s for s in self._stages if not isinstance(s, UnavailableStage)],
                 shadow,
+                priors=self._priors,
                 call=self._shadow_call,
             )
         )
 
     def with_shadow(self, settings: ShadowSettings) -> RepairChain:
-        """The same stages and settings, with shadow scoring (fresh scores)."""
+        """The same stages, settings and priors, with shadow scoring (fresh scores)."""
         return RepairChain(
             self._stages,
             self._budget_s,
@@ -149,6 +152,7 @@ class RepairChain:
             max_beam_speed=self._max_beam_speed,
             reserve_s=self._reserve_s,
             shadow=settings,
+            priors=self._priors,
         )
 
     def _shadow_call(self, stage: Estimator, request: RepairRequest) -> Array:
@@ -297,6 +301,13 @@ def load_stages(
     ``geometry`` is the DVL's (the constrained stage needs it); by default
     the shipped models' (the Snapir paper layout).
     """
+    return load_chain_stages(order, models_dir, geometry)[0]
+
+
+def load_chain_stages(
+    order: Sequence[str], models_dir: Path | None = None, geometry: BeamGeometry | None = None
+) -> tuple[list[Estimator | UnavailableStage], dict[str, tuple[float, ...]]]:
+    """(:func:`load_stages`, the shadow priors of the manifest: its ``age_beam_rmse``)."""
     if problems := order_problems(order):
         raise ConfigError(problems)
     directory = shipped_models_dir() if models_dir is None else models_dir
@@ -321,7 +332,7 @@ def load_stages(
                 reason=str(err),
             )
             stages.append(UnavailableStage(name, str(err)))
-    return stages
+    return stages, {} if manifest is None else manifest.age_priors()
 
 
 def build_chain(
@@ -336,13 +347,16 @@ def build_chain(
     reserve_s: float = DEFAULT_RESERVE_S,
     shadow: ShadowSettings | None = None,
 ) -> RepairChain:
-    """The chain of the stages named in ``order`` (see :func:`load_stages`)."""
+    """The chain of the stages named in ``order`` (see :func:`load_stages`), with the
+    manifest's shadow priors."""
+    stages, priors = load_chain_stages(order, models_dir, geometry)
     return RepairChain(
-        load_stages(order, models_dir, geometry),
+        stages,
         budget_s,
         runner,
         clock=clock,
         max_beam_speed=max_beam_speed,
         reserve_s=reserve_s,
         shadow=shadow,
+        priors=priors,
     )

@@ -10,10 +10,17 @@ and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train`
                                 "inputs": [{"name": "history", "shape": ["batch", 3, 4]}, ...],
                                 "outputs": [{"name": "missing", "shape": ["batch", 2]}],
                                 "normalisation": {...}, "beam_sigma": ..., "validation": {...},
+                                "age_beam_rmse": {"1": ..., "2-5": ..., "6-10": ..., "11-30": ...},
                                 "details": {"parameters": ..., ...}},
                 "missbeamnet_projected": {"base": "missbeamnet", ...},
                 "blend": {"members": ["missbeamnet", ...], "weights": [...], ...},
-                "average": {"beam_sigma": ..., "validation": {...}}, ...}}
+                "average": {"beam_sigma": ..., "validation": {...}, "age_beam_rmse": {...}},
+                ...}}
+
+``age_beam_rmse`` (optional, any stage) is the stage's validation beam RMSE in each
+outage-age bucket of shadow scoring (:data:`~dvlbridge.repair.shadow.BUCKET_LABELS`):
+the shadow scorer's priors. It was added within format 2: a reader that does not
+know it ignores it, and a manifest without it still parses.
 
 The whole file must parse for any stage to load. One stage's entry that does
 not (a missing or invalid field) disables that stage only: :meth:`Manifest.stage`
@@ -33,6 +40,7 @@ import numpy as np
 
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import Array
+from dvlbridge.repair.shadow import BUCKET_LABELS
 from dvlbridge.repair.stages.constrained import convex_weights
 
 MANIFEST = "manifest.json"
@@ -83,6 +91,7 @@ class StageEntry:
 
     ``details`` holds what training reports about the stage (parameter count,
     best epoch, steps, time, selection): recorded, never read by the bridge.
+    ``age_beam_rmse`` is its validation beam RMSE per outage-age bucket (empty: unknown).
     """
 
     beam_sigma: float
@@ -96,10 +105,16 @@ class StageEntry:
     members: tuple[str, ...] = ()  # a blend's networks ...
     weights: tuple[float, ...] = ()  # ... and their weights (each >= 0, at most 1 in total)
     details: Mapping[str, Any] = field(default_factory=dict)
+    age_beam_rmse: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.beam_sigma, int | float) and self.beam_sigma > 0):
             raise ModelError(f"invalid beam_sigma {self.beam_sigma!r}")
+        ages = self.age_beam_rmse
+        if ages and (
+            set(ages) != set(BUCKET_LABELS) or not all(_positive(v) for v in ages.values())
+        ):
+            raise ModelError(f"invalid age_beam_rmse {dict(ages)!r} (buckets {BUCKET_LABELS})")
         members, weights = list(self.members), list(self.weights)
         if (weights and not members) or len(set(members)) != len(members):
             raise ModelError(f"invalid blend members {members}")
@@ -124,6 +139,8 @@ class StageEntry:
         if self.members:
             out |= {"members": list(self.members), "weights": list(self.weights)}
         out |= {"beam_sigma": self.beam_sigma, "validation": dict(self.validation)}
+        if self.age_beam_rmse:
+            out["age_beam_rmse"] = {b: self.age_beam_rmse[b] for b in BUCKET_LABELS}
         if self.details:
             out["details"] = dict(self.details)
         return out
@@ -153,6 +170,7 @@ class StageEntry:
                 members=_strings(data.get("members", []), "blend members"),
                 weights=_numbers(data.get("weights", []), "blend weights"),
                 details=_mapping(data.get("details", {}), "details"),
+                age_beam_rmse=_mapping(data.get("age_beam_rmse", {}), "age_beam_rmse"),
             )
         except KeyError as err:
             raise ModelError(f"no {err.args[0]}") from err
@@ -188,6 +206,14 @@ class Manifest:
         if isinstance(entry, ModelError):
             raise ModelError(f"the manifest's entry for {name}: {entry}")
         return entry
+
+    def age_priors(self) -> dict[str, tuple[float, ...]]:
+        """Every stage's ``age_beam_rmse``, in bucket order (stages without one left out)."""
+        return {
+            name: tuple(e.age_beam_rmse[b] for b in BUCKET_LABELS)
+            for name, e in self.stages.items()
+            if isinstance(e, StageEntry) and e.age_beam_rmse
+        }
 
     def to_json(self) -> dict[str, Any]:
         broken = [name for name, e in self.stages.items() if isinstance(e, ModelError)]
@@ -289,6 +315,15 @@ def _mapping(value: object, what: str) -> Mapping[str, Any]:
     if not isinstance(value, dict):
         raise TypeError(f"{what} is not a table")
     return value
+
+
+def _positive(value: object) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and bool(np.isfinite(value))
+        and value > 0
+    )
 
 
 def _str(value: object, what: str) -> str:

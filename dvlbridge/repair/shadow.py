@@ -13,22 +13,32 @@ pair whose values are known, and keeps the error:
 Errors are kept per (pair, outage age bucket, stage), the age being the time
 since the pair was last measured (:data:`BUCKET_LABELS`), as exponentially
 weighted moments with time constant :attr:`ShadowSettings.forget_s`, so the
-scores follow the vehicle, the bottom and the sea state. Until the
-evidence outweighs it, each stage's prior is its validation beam error
-(the manifest's ``beam_sigma``), counted as :attr:`ShadowSettings.prior_weight`
-samples.
+scores follow the vehicle, the bottom and the sea state.
+
+**Priors.** Each stage may come with its validation beam RMSE per age bucket
+(``priors``: the manifest's ``age_beam_rmse``, the same quantity the cells hold,
+measured on the validation recordings). Until a cell holds
+:attr:`ShadowSettings.prior_samples` shadow samples, a stage's error there is that
+prior (or, without one, its age-blind ``beam_sigma``).
 
 **The trust rule** (:meth:`ShadowScorer.untrusted`). Walking the chain
 backwards, each stage is compared with every later stage that is itself
-trusted (any of them would answer in its place). It is untrusted when,
-against one of them, on the samples both answered in this (pair, age) cell:
+trusted (any of them would answer in its place). Against each of them, on the
+samples both answered in this (pair, age) cell (or, where the pair's cell holds
+fewer than ``min_samples`` effective samples, in every pair's cells at this age):
 
-* the weighted effective sample count is at least ``min_samples``;
-* the mean of the paired difference of squared errors ``d = e_i^2 - e_j^2``
-  is above ``z`` standard errors, the count being deflated for the lag-one
-  autocorrelation of ``d`` (``n (1 - rho) / (1 + rho)``: errors within a
-  shadow outage are strongly correlated);
-* and its RMSE exceeds the other's by the factor ``margin``.
+* the shadow evidence is *significant* when the weighted effective sample count
+  is at least ``min_samples`` and the mean of the paired difference of squared
+  errors ``d = e_i^2 - e_j^2`` is more than ``z`` standard errors from zero, either
+  way, the count being deflated for the lag-one autocorrelation of ``d``
+  (``n (1 - rho) / (1 + rho)``: errors within a shadow outage are strongly
+  correlated);
+* where it is, stage i is worse when ``d`` is positive and its shadow RMSE exceeds
+  the other's by the factor ``margin``;
+* where it is not, stage i is worse when its prior RMSE in this bucket exceeds the
+  other's by the factor ``margin`` (no prior for either: not worse).
+
+A stage worse than one of the later trusted stages is untrusted.
 
 The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
 returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step`, which
@@ -62,9 +72,9 @@ def age_bucket(age_s: float) -> int:
 class ShadowSettings:
     outage_s: float = 30.0  # length of one shadow outage
     forget_s: float = 600.0  # time constant of the exponential forgetting
-    prior_samples: float = 5.0  # shadow samples before they replace the manifest's error
-    min_samples: float = 20.0  # effective samples before a stage can be untrusted
-    z: float = 3.0  # one-sided standard errors of the paired difference
+    prior_samples: float = 5.0  # shadow samples before they replace the prior error
+    min_samples: float = 20.0  # effective samples before the shadow evidence can decide
+    z: float = 3.0  # standard errors of the paired difference: significant shadow evidence
     margin: float = 1.1  # RMSE ratio a stage must exceed to be untrusted
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
 
@@ -233,14 +243,18 @@ class ShadowScorer:
         stages: Sequence[Estimator],
         settings: ShadowSettings | None = None,
         *,
-        priors: Mapping[str, float] | None = None,
+        priors: Mapping[str, Sequence[float]] | None = None,
         call: StageCall = direct_call,
     ) -> None:
         self.settings = settings or ShadowSettings()
         self._stages = tuple(stages)
         self.names = tuple(s.name for s in self._stages)
-        given = priors or {}
-        self._prior = np.array([given.get(s.name, s.beam_sigma) ** 2 for s in self._stages])
+        #: (stage, bucket): the validation beam RMSE, NaN where the stage has no prior.
+        self._prior_rmse = _prior_table(self.names, priors or {})
+        sigma = np.array([[s.beam_sigma] for s in self._stages], dtype=np.float64)
+        #: (stage, bucket): the error until the shadow has samples: the prior, else beam_sigma.
+        known = np.isfinite(self._prior_rmse)
+        self._prior_mse = np.square(np.where(known, self._prior_rmse, sigma))
         self._call = call
         # [pair][bucket]
         self._cells = [[_Cell(len(self._stages)) for _ in BUCKET_LABELS] for _ in PAIRS]
@@ -344,25 +358,37 @@ class ShadowScorer:
             return math.inf
         return max(0.0, time_s - self.last_measured_s)
 
-    def _mse(self, moments: _Moments) -> Array:
+    def _mse(self, moments: _Moments, bucket: int) -> Array:
         """Mean squared error per stage: the prior until ``prior_samples`` shadow samples."""
         with np.errstate(invalid="ignore", divide="ignore"):
             shadow = moments.s1 / moments.w
-        out: Array = np.where(moments.w >= self.settings.prior_samples, shadow, self._prior)
+        prior = self._prior_mse[:, bucket]
+        out: Array = np.where(moments.w >= self.settings.prior_samples, shadow, prior)
         return out
 
     def rmse(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
         """The stage's estimated-beam RMSE for this pair and outage age (or its prior)."""
-        cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
-        return math.sqrt(float(self._mse(cell.squared)[self.names.index(stage)]))
+        bucket = age_bucket(age_s)
+        cell = self._cells[PAIRS.index(pair)][bucket]
+        return math.sqrt(float(self._mse(cell.squared, bucket)[self.names.index(stage)]))
 
     def samples(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
         """The (forgetting-weighted) shadow samples behind :meth:`rmse`."""
         cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
         return float(cell.squared.w[self.names.index(stage)])
 
+    def pooled_rmse(self, stage: str) -> tuple[float, ...]:
+        """The stage's shadow RMSE in each age bucket, every pair pooled (NaN: no sample)."""
+        i = self.names.index(stage)
+        out = []
+        for bucket in range(len(BUCKET_LABELS)):
+            moments = _pooled([row[bucket] for row in self._cells]).squared
+            out.append(math.sqrt(moments.s1[i] / moments.w[i]) if moments.w[i] > 0 else math.nan)
+        return tuple(out)
+
     def untrusted(self, pair: tuple[int, int], age_s: float) -> frozenset[str]:
-        """Stages demonstrably worse than a later stage that would answer in their place.
+        """Stages worse than a later stage that would answer in their place (see the module
+        doc): by the shadow evidence where it is significant, else by the priors.
 
         The evidence is this pair's; where it holds fewer than ``min_samples`` effective
         samples, that of every pair at this outage age."""
@@ -372,21 +398,44 @@ class ShadowScorer:
         own, every = cell.paired.evidence(), pooled.paired.evidence()
         thin = own[2] < self.settings.min_samples
         mean, se, n = (np.where(thin, b, a) for a, b in zip(own, every, strict=True))
-        mse = np.where(thin.diagonal(), self._mse(pooled.squared), self._mse(cell.squared))
-        s = self.settings
+        mse = np.where(
+            thin.diagonal(), self._mse(pooled.squared, bucket), self._mse(cell.squared, bucket)
+        )
+        worse = self._worse(mean, se, n, mse, bucket)
         out: set[str] = set()
         answering: list[int] = [len(self._stages) - 1]  # later stages that stay trusted
         for i in range(len(self._stages) - 2, -1, -1):
-            if any(
-                n[i, j] >= s.min_samples
-                and mean[i, j] > s.z * se[i, j]
-                and mse[i] > s.margin**2 * mse[j]
-                for j in answering
-            ):
+            if any(worse[i, j] for j in answering):
                 out.add(self.names[i])
             else:
                 answering.append(i)
         return frozenset(out)
+
+    def _worse(self, mean: Array, se: Array, n: Array, mse: Array, bucket: int) -> Array:
+        """[i, j]: stage i is worse than stage j, by the paired shadow evidence (mean, standard
+        error, effective count of d_ij) where it is significant, else by the priors."""
+        s = self.settings
+        with np.errstate(invalid="ignore"):
+            significant = (n >= s.min_samples) & (np.abs(mean) > s.z * se)
+            by_shadow = (mean > 0) & (mse[:, None] > s.margin**2 * mse[None, :])
+            prior = self._prior_rmse[:, bucket]
+            by_prior = prior[:, None] > s.margin * prior[None, :]  # NaN (no prior): False
+        out: Array = np.where(significant, by_shadow, by_prior)
+        return out
+
+
+def _prior_table(names: Sequence[str], priors: Mapping[str, Sequence[float]]) -> Array:
+    """(stage, bucket) prior RMSE from ``priors`` (stage -> one value per age bucket)."""
+    out = np.full((len(names), len(BUCKET_LABELS)), np.nan)
+    for i, name in enumerate(names):
+        values = priors.get(name)
+        if values is None:
+            continue
+        row = np.asarray(values, dtype=np.float64)
+        if row.shape != (len(BUCKET_LABELS),) or not np.all(np.isfinite(row) & (row > 0)):
+            raise ValueError(f"the prior of {name} is not one positive RMSE per age bucket")
+        out[i] = row
+    return out
 
 
 def _pooled(cells: Sequence[_Cell]) -> _Cell:
