@@ -9,7 +9,17 @@ import numpy as np
 import pytest
 
 from dvlbridge.cli import main
+from dvlbridge.geometry import paper_geometry
+from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.registry import STAGE_NAMES
+from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.repair.stages.constrained import ConstrainedEstimator
+from dvlbridge.snapir import BeamModel
+from dvlbridge_lab.evaluation.chain import CHAIN
+from dvlbridge_lab.evaluation.validation import loro_priors, markdown, summary, validate
+from dvlbridge_lab.training.dataset import recording
+from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
@@ -135,3 +145,47 @@ def test_time_column_must_increase(tmp_path: Path) -> None:
     lines[5], lines[6] = lines[6], lines[5]
     path.write_text("\n".join(lines) + "\n")
     assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 1
+
+
+def _tail(number: int, samples: int, interval_s: float) -> Tail:
+    t = np.arange(samples) * interval_s
+    velocity = np.column_stack(
+        [1.5 + 0.2 * np.sin(t / (7.0 + number)), 0.3 * np.sin(t / 11.0), 0.05 * np.cos(t / 3.0)]
+    )
+    rec = recording(number, velocity, paper_geometry(), BeamModel(), 0)
+    return Tail(number, f"{interval_s:g}s", interval_s, rec, cut=samples * 4 // 5)
+
+
+def test_age_priors_are_geometric_means_over_the_tails_that_have_samples() -> None:
+    nan = float("nan")
+    per_tail = [{"a": (1.0, 4.0, nan, 2.0), "b": (1.0, nan, 1.0, 1.0)}, {"a": (4.0, 1.0, 9.0, 8.0)}]
+    priors = age_priors(per_tail)
+    assert priors.keys() == {"a"}  # no tail has a sample of b in 2-5 s
+    assert priors["a"] == pytest.approx((2.0, 2.0, 9.0, 4.0))
+
+
+def test_a_drifting_stage_has_a_larger_prior_in_longer_outages() -> None:
+    stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
+    rmse = tail_rmse(stages, _tail(1, 300, 1.0))
+    assert set(rmse) == {"constrained", "average"}
+    constrained = rmse["constrained"]
+    assert all(np.isfinite(constrained)) and constrained[3] > 2 * constrained[0]
+
+
+def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
+    """A chain of one stage repairs exactly as that stage does on the tail: the same samples
+    (warmed on the head), the same vector RMSE in every protocol."""
+    tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
+    stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
+    priors = loro_priors(stages, tails)
+    assert priors[0] == age_priors([tail_rmse(stages, tails[1])])  # only the other trajectory's
+    scores = validate(
+        stages[:1], stages, tails, paper_geometry(), settings=ShadowSettings(), priors="loro"
+    )
+    for s in scores:
+        assert s.rmse[CHAIN] == pytest.approx(s.rmse["constrained"])
+        assert s.ratio["paper"] == pytest.approx(1.0)  # constrained beats the average here
+        assert s.best["paper"] == "constrained"
+    total = summary(scores)["1s"]
+    assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
+    assert "| within 1.05 | 2 of 2" in markdown(scores)

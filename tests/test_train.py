@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dvlbridge.cli import main
-from dvlbridge.repair.base import RepairRequest
+from dvlbridge.errors import ModelError
+from dvlbridge.repair.base import PAIRS, RepairRequest
 from dvlbridge.repair.chain import InlineStageRunner, RepairResult, build_chain
-from dvlbridge.repair.manifest import Normalisation, read_manifest, sha256_file
+from dvlbridge.repair.manifest import (
+    Manifest,
+    Normalisation,
+    StageEntry,
+    read_manifest,
+    sha256_file,
+    write_manifest,
+)
 from dvlbridge.repair.registry import NETWORKS
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
+from dvlbridge.repair.shadow import BUCKET_LABELS
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
@@ -46,6 +56,8 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     assert set(manifest.stage("blend").members) <= set(SEED_AVERAGED_STAGES)
     for name in ("average", "constrained"):
         assert manifest.stage(name).beam_sigma > 0
+    # every stage has its shadow priors, one validation beam RMSE per outage-age bucket
+    assert manifest.age_priors().keys() == manifest.stages.keys()
     assert read_manifest(out) == manifest  # the writer and the parser agree
 
     chain = build_chain(
@@ -122,3 +134,23 @@ def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Pa
     assert "update" in after.provenance
     chain = build_chain(["libeamsnet", "outagenet"], 1.0, InlineStageRunner(), out)
     assert chain.unavailable == ()
+
+
+def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path) -> None:
+    entries = {
+        name: StageEntry(beam_sigma=0.1, validation={"beam_rmse": 0.1})
+        for name in ("constrained", "average")
+    }
+    stages: dict[str, StageEntry | ModelError] = dict(entries)
+    before = Manifest(history=3, pairs=PAIRS, geometry=None, stages=stages)
+    write_manifest(tmp_path, before)
+    assert main(["train", "--priors-only", "--out", str(tmp_path / "absent")]) == 2
+    assert main(["train", "--priors-only", "--trajectories", "1", "--out", str(tmp_path)]) == 0
+    after = read_manifest(tmp_path)
+    for name, entry in entries.items():
+        assert replace(after.stage(name), age_beam_rmse={}) == entry
+    assert replace(after, stages=stages, training={}) == before
+    assert "age_beam_rmse" in after.training
+    constrained = after.age_priors()["constrained"]
+    assert len(constrained) == len(BUCKET_LABELS)
+    assert constrained[-1] > constrained[0]  # it drifts in long outages

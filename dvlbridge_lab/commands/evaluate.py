@@ -2,12 +2,13 @@
 
 By default the Snapir test trajectories 12 and 13, beams synthesised with the
 paper's model; ``--velocity-csv`` evaluates on any ``DVL_trajectoryN.csv``
-style recording instead. Reports the paper's four metrics on the velocity
-norm plus the velocity-vector RMSE, for each missing pair and their mean
-(paper protocol), the RMSEs under sustained outages, and the calibration of
-the covariance the bridge would send. The ``chain`` estimator is the
-configured repair chain with its shadow scoring (see
-:mod:`dvlbridge_lab.evaluation.chain`).
+style recording instead, and ``--validation`` on the validation tails of
+trajectories 1-11 (:mod:`dvlbridge_lab.evaluation.validation`). Reports the
+paper's four metrics on the velocity norm plus the velocity-vector RMSE, for
+each missing pair and their mean (paper protocol), the RMSEs under sustained
+outages, and the calibration of the covariance the bridge would send. The
+``chain`` estimator is the configured repair chain with its shadow scoring
+(see :mod:`dvlbridge_lab.evaluation.chain`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from dvlbridge.repair.chain import (
     InlineStageRunner,
     RepairChain,
     UnavailableStage,
+    load_chain_stages,
     load_stages,
 )
 from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
@@ -39,7 +41,9 @@ from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
 from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
+from dvlbridge_lab.evaluation.validation import markdown, summary, validate
 from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
+from dvlbridge_lab.training.priors import validation_tails
 
 #: The paper's three first, then every other stage.
 DEFAULT_ESTIMATORS = (*DEFAULT_ORDER, *(n for n in STAGE_NAMES if n not in DEFAULT_ORDER), CHAIN)
@@ -63,6 +67,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", type=Path, help="write PNG figures into this folder")
     parser.add_argument("--models", type=Path, help="models folder (default: the shipped one)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the beam noise")
+    parser.add_argument(
+        "--validation",
+        action="store_true",
+        help="evaluate on the validation tails of trajectories 1-11 (as recorded and resampled "
+        "at 0.5 s and 2 s; beams as in training) instead of 12-13, each tail on its own, the "
+        "chain warmed on the recording's first 80 %%",
+    )
+    parser.add_argument(
+        "--chain-priors",
+        choices=("loro", "none"),
+        default="loro",
+        help="with --validation: the chain's shadow priors per outage age, measured on the "
+        "other trajectories' tails (loro, default), or none (the age-blind beam_sigma)",
+    )
     parser.add_argument(
         "--chain-order",
         default=",".join(RepairConfig().order),
@@ -98,8 +116,9 @@ def _recordings(
 
 
 def _chain_factory(order: Sequence[str], models: Path | None) -> Callable[[], RepairChain]:
-    """Fresh chains of the ``order`` stages (loaded once), each with its own shadow state."""
-    stages = load_stages(order, models)
+    """Fresh chains of the ``order`` stages (loaded once) with the manifest's shadow priors,
+    each with its own shadow state."""
+    stages, priors = load_chain_stages(order, models)
 
     def make() -> RepairChain:
         return RepairChain(
@@ -108,9 +127,45 @@ def _chain_factory(order: Sequence[str], models: Path | None) -> Callable[[], Re
             InlineStageRunner(),
             clock=lambda: 0.0,
             shadow=ShadowSettings(),
+            priors=priors,
         )
 
     return make
+
+
+def _available(stages: Sequence[Estimator | UnavailableStage]) -> list[Estimator]:
+    for stage in stages:
+        if isinstance(stage, UnavailableStage):
+            sys.stderr.write(f"skipping {stage.name}: {stage.reason}\n")
+    return [s for s in stages if not isinstance(s, UnavailableStage)]
+
+
+def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
+    """``--validation``: the chain and the single stages on every validation tail."""
+    order = [n for n in args.chain_order.split(",") if n]
+    try:
+        chain_stages = _available(load_stages(order, args.models))
+        stages = _available(load_stages([n for n in names if n != CHAIN], args.models))
+    except ConfigError as err:
+        sys.stderr.write(f"{err}\n")
+        return 2
+    if not chain_stages or not stages:
+        sys.stderr.write("--validation needs the chain and at least one single stage\n")
+        return 1
+    scores = validate(
+        chain_stages,
+        stages,
+        validation_tails(),
+        paper_geometry(),
+        settings=ShadowSettings(),
+        priors=args.chain_priors,
+    )
+    if args.json:
+        out = {"tails": [s.as_json() for s in scores], "summary": summary(scores)}
+        sys.stdout.write(json.dumps(out, indent=2) + "\n")
+    else:
+        sys.stdout.write(markdown(scores) + "\n")
+    return 0
 
 
 def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
@@ -217,6 +272,8 @@ def _plot(
 def run(args: argparse.Namespace) -> int:
     logs.configure("auto", "warning")  # stderr: stdout carries the result
     names = [n for n in args.estimators.split(",") if n]
+    if args.validation:
+        return _validation(args, names)
     try:
         loaded = (
             load_stages([n for n in names if n != CHAIN], args.models) if names != [CHAIN] else []
@@ -235,12 +292,7 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as err:
         sys.stderr.write(f"cannot read the recording: {err}\n")
         return 1
-    stages: list[Estimator] = []
-    for stage in loaded:
-        if isinstance(stage, UnavailableStage):
-            sys.stderr.write(f"skipping {stage.name}: {stage.reason}\n")
-        else:
-            stages.append(stage)
+    stages = _available(loaded)
     if not stages and make_chain is None:
         sys.stderr.write("no estimator could be loaded\n")
         return 1

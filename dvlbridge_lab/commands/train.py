@@ -75,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "already in --out; the other stages stay as trained there",
     )
     parser.add_argument(
+        "--priors-only",
+        action="store_true",
+        help="train nothing: measure the shadow priors (each stage's validation beam RMSE per "
+        "outage age) of the models already in --out and store them in its manifest; needs "
+        "no PyTorch",
+    )
+    parser.add_argument(
         "--no-augmentation",
         action="store_true",
         help="train on rollouts of the recordings as they are: no resampled, scaled, rotated "
@@ -91,6 +98,8 @@ def _trajectories(text: str) -> tuple[int, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.priors_only:
+        return _priors_only(args)
     try:
         from dvlbridge_lab.training.rollout import RolloutConfig  # noqa: PLC0415
         from dvlbridge_lab.training.trainer import (  # noqa: PLC0415
@@ -121,13 +130,8 @@ def run(args: argparse.Namespace) -> int:
     ):
         sys.stderr.write("--epochs, --seeds, --max-steps and --rollout-epochs must be positive\n")
         return 2
-    try:
-        trajectories = _trajectories(args.trajectories)
-    except ValueError:
-        sys.stderr.write(f"--trajectories: cannot read {args.trajectories!r}\n")
-        return 2
-    if not trajectories or not set(trajectories) <= set(TRAIN_TRAJECTORIES):
-        sys.stderr.write("--trajectories must be within the training trajectories 1-11\n")
+    trajectories = _checked_trajectories(args.trajectories)
+    if trajectories is None:
         return 2
     out = models_dir() if args.out is None else args.out
     config = TrainConfig(
@@ -160,6 +164,36 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {out} in {manifest.provenance.get('update', manifest.provenance)['wall_time_s']} "
         "s; validation (mean over pairs):\n" + json.dumps(summary, indent=2) + "\n"
     )
+    return 0
+
+
+def _checked_trajectories(text: str) -> tuple[int, ...] | None:
+    """The ``--trajectories`` (``None``, said on stderr, when invalid)."""
+    try:
+        trajectories = _trajectories(text)
+    except ValueError:
+        sys.stderr.write(f"--trajectories: cannot read {text!r}\n")
+        return None
+    if not trajectories or not set(trajectories) <= set(TRAIN_TRAJECTORIES):
+        sys.stderr.write("--trajectories must be within the training trajectories 1-11\n")
+        return None
+    return trajectories
+
+
+def _priors_only(args: argparse.Namespace) -> int:
+    from dvlbridge_lab.training.priors import validation_tails, write_age_priors  # noqa: PLC0415
+
+    trajectories = _checked_trajectories(args.trajectories)
+    if trajectories is None:
+        return 2
+    out = models_dir() if args.out is None else args.out
+    try:
+        read_manifest(out)
+    except ModelError as err:
+        sys.stderr.write(f"--priors-only needs the manifest of a training run in {out}: {err}\n")
+        return 2
+    write_age_priors(out, validation_tails(trajectories, seed=args.seed))
+    sys.stderr.write(f"wrote the shadow priors into {out}\n")
     return 0
 
 

@@ -26,6 +26,8 @@ from dvlbridge_lab.training.dataset import Recording
 
 #: Outage lengths, in seconds (the recording's sampling interval turns them into samples).
 OUTAGE_DURATIONS = (1, 5, 10, 30)
+#: The protocols, keyed as in the evaluation's JSON: the paper's one step, and the outages.
+PROTOCOLS = ("paper", *(str(d) for d in OUTAGE_DURATIONS))
 #: 1-sigma noise of a measured beam in the covariance (the daemon's default).
 MEASURED_SIGMA = DvlConfig().beam_sigma_m_s
 

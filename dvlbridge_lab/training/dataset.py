@@ -87,6 +87,26 @@ def resample(velocity: Array, interval_s: float, source_interval_s: float = 1.0)
     return np.stack([np.interp(times, source, velocity[:, i]) for i in range(3)], axis=1)
 
 
+#: Sampling intervals (s) of the scored variants of each held-out recording.
+INTERVALS = (1.0, 0.5, 2.0)
+
+
+def variants(
+    rec: Recording, geometry: BeamGeometry, model: BeamModel, seed: int
+) -> dict[str, Recording]:
+    """The recording as recorded and resampled at each of :data:`INTERVALS`, keyed "1s" etc."""
+    out = {}
+    for interval in INTERVALS:
+        if interval == 1.0:
+            out["1s"] = rec
+            continue
+        velocity = resample(rec.velocity, interval)
+        rng = np.random.default_rng([seed, rec.number, round(interval * 10)])
+        beams = model.synthesize(geometry.matrix, velocity, rng)
+        out[f"{interval:g}s"] = Recording(rec.number, velocity, beams)
+    return out
+
+
 def rotation(yaw_deg: float, pitch_deg: float, roll_deg: float) -> Array:
     """The rotation by yaw about z, then pitch about y, then roll about x (degrees)."""
     y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])

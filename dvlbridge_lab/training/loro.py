@@ -24,32 +24,12 @@ from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
-from dvlbridge.snapir import BeamModel
-from dvlbridge_lab.evaluation.protocols import evaluate_stage
-from dvlbridge_lab.training.dataset import Recording, resample, snapir_recordings, split, windows
-from dvlbridge_lab.training.rollout import PROTOCOLS, protocol_rmse
+from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
+from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
+from dvlbridge_lab.training.rollout import protocol_rmse
 from dvlbridge_lab.training.trainer import TrainConfig, fit_network_on
 
-#: Sampling intervals (s) of the scored variants of each held-out recording.
-INTERVALS = (1.0, 0.5, 2.0)
-
 Scores = dict[str, float]
-
-
-def variants(
-    rec: Recording, geometry: BeamGeometry, model: BeamModel, seed: int
-) -> dict[str, Recording]:
-    """The recording as recorded and resampled at each of :data:`INTERVALS`, keyed "1s" etc."""
-    out = {}
-    for interval in INTERVALS:
-        if interval == 1.0:
-            out["1s"] = rec
-            continue
-        velocity = resample(rec.velocity, interval)
-        rng = np.random.default_rng([seed, rec.number, round(interval * 10)])
-        beams = model.synthesize(geometry.matrix, velocity, rng)
-        out[f"{interval:g}s"] = Recording(rec.number, velocity, beams)
-    return out
 
 
 def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Scores:

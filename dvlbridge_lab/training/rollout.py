@@ -32,12 +32,9 @@ from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.metrics import geometric_mean
-from dvlbridge_lab.evaluation.protocols import OUTAGE_DURATIONS
+from dvlbridge_lab.evaluation.protocols import OUTAGE_DURATIONS, PROTOCOLS
 from dvlbridge_lab.training.dataset import Augmentation, Recording, Sequences, sequences
 from dvlbridge_lab.training.networks import RepairNet
-
-#: The protocols, keyed as in the evaluation's JSON: the paper's one step, and the outages.
-PROTOCOLS = ("paper", *(str(d) for d in OUTAGE_DURATIONS))
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,7 @@ from dvlbridge_lab.training.networks import (
     libeamsnet,
     missbeamnet,
 )
+from dvlbridge_lab.training.priors import validation_tails, write_age_priors
 from dvlbridge_lab.training.rollout import BestWeights, RolloutConfig, descend, fit_rollout
 
 NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
@@ -459,7 +460,8 @@ def _split_recordings(
 
 
 def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
-    """Train, export and validate every network; write ``manifest.json``; return it."""
+    """Train, export and validate every network; write ``manifest.json`` with every stage's
+    shadow priors; return it."""
     started = time.perf_counter()
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
@@ -583,4 +585,11 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     if previous is not None:
         manifest = _updated(previous, manifest, config)
     write_manifest(config.out, manifest)
-    return manifest
+    tails = validation_tails(
+        config.trajectories,
+        geometry=geometry,
+        model=config.beam_model,
+        seed=config.seed,
+        fraction=config.validation_fraction,
+    )
+    return write_age_priors(config.out, tails, progress)

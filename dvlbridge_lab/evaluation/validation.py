@@ -1,0 +1,243 @@
+"""The deployed chain against the single stages on validation (``dvlbridge eval --validation``).
+
+Every validation tail (:func:`~dvlbridge_lab.training.priors.validation_tails`:
+the last 20 % of trajectories 1-11, as recorded and resampled at 0.5 s and 2 s)
+is scored on its own:
+
+* each single stage on the tail, by :func:`~dvlbridge_lab.evaluation.protocols.evaluate_stage`;
+* the chain with its shadow scoring, fresh for each tail, warmed on the recording's
+  first 80 % (observed only) and evaluated on the same samples of the tail
+  (:func:`~dvlbridge_lab.evaluation.chain.chain_recording`);
+* with ``priors="loro"``, the chain's shadow priors for trajectory k are measured
+  on the other trajectories' tails only (every sampling interval), so no prior has
+  seen the recording it is used on; with ``"none"``, it has none (every stage's
+  prior is its age-blind ``beam_sigma``, used for sigma only).
+
+Reported per tail: each estimator's vector RMSE (mean of the six pairs) and
+calibration per protocol, and the chain's ratio to the best single stage.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.base import HISTORY, Estimator
+from dvlbridge.repair.chain import DEFAULT_BUDGET_S, InlineStageRunner, RepairChain
+from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
+from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
+from dvlbridge_lab.training.priors import BucketRmse, Tail, age_priors, tail_rmse
+
+Priors = Literal["loro", "none"]
+#: The chain's target: at most this times the best single stage, per recording.
+RATIO_TARGET = 1.05
+#: The calibration target range.
+CALIBRATION_RANGE = (0.7, 1.4)
+
+
+def vector_rmse(report: StageReport) -> dict[str, float | None]:
+    """Vector RMSE per protocol (``None``: no outage that long fits)."""
+    outage = {k: None if m is None else m.vector_rmse for k, m in report.outage.items()}
+    return {"paper": report.mean.vector_rmse} | outage
+
+
+def calibration(report: StageReport) -> dict[str, float | None]:
+    return {"paper": report.calibration} | dict(report.outage_calibration)
+
+
+def loro_priors(stages: Sequence[Estimator], tails: Sequence[Tail]) -> list[dict[str, BucketRmse]]:
+    """For each tail, the priors measured on the tails of the other trajectories."""
+    per_tail = [tail_rmse(stages, tail) for tail in tails]
+    return [
+        age_priors(
+            [rmse for other, rmse in zip(tails, per_tail, strict=True) if other.number != t.number]
+        )
+        for t in tails
+    ]
+
+
+def chain_reports(
+    stages: Sequence[Estimator],
+    tails: Sequence[Tail],
+    geometry: BeamGeometry,
+    settings: ShadowSettings,
+    priors: Sequence[Mapping[str, BucketRmse]],
+) -> list[StageReport]:
+    """The chain of ``stages`` on each tail, with that tail's priors."""
+
+    def factory(tail_priors: Mapping[str, BucketRmse]) -> Callable[[], RepairChain]:
+        return lambda: RepairChain(
+            stages,
+            DEFAULT_BUDGET_S,
+            InlineStageRunner(),
+            clock=lambda: 0.0,
+            shadow=settings,
+            priors=tail_priors,
+        )
+
+    return [
+        evaluate_chain(
+            factory(p),
+            [t.recording],
+            geometry,
+            intervals=[t.interval_s],
+            first=t.cut + HISTORY,  # the samples the single stages are scored on
+        )
+        for t, p in zip(tails, priors, strict=True)
+    ]
+
+
+def stage_reports(
+    stages: Sequence[Estimator], tails: Sequence[Tail], geometry: BeamGeometry
+) -> list[dict[str, StageReport]]:
+    return [
+        {s.name: evaluate_stage(s, [t.tail], geometry, intervals=[t.interval_s]) for s in stages}
+        for t in tails
+    ]
+
+
+@dataclass(frozen=True)
+class TailScores:
+    """One tail's chain and single-stage scores, and the chain's ratio to the best stage."""
+
+    number: int
+    variant: str
+    rmse: dict[str, dict[str, float | None]]  # estimator -> protocol -> vector RMSE
+    calibration: dict[str, dict[str, float | None]]
+    best: dict[str, str]  # protocol -> the best single stage
+    ratio: dict[str, float | None]  # protocol -> chain / best single stage
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "trajectory": self.number,
+            "variant": self.variant,
+            "vector_rmse": self.rmse,
+            "calibration": self.calibration,
+            "best": self.best,
+            "ratio": self.ratio,
+        }
+
+
+def tail_scores(tail: Tail, chain: StageReport, stages: Mapping[str, StageReport]) -> TailScores:
+    rmse = {CHAIN: vector_rmse(chain)} | {n: vector_rmse(r) for n, r in stages.items()}
+    best: dict[str, str] = {}
+    ratio: dict[str, float | None] = {}
+    for p in PROTOCOLS:
+        fitted: dict[str, float] = {
+            n: v for n, by in rmse.items() if n != CHAIN and (v := by[p]) is not None
+        }
+        chain_value = rmse[CHAIN][p]
+        if not fitted or chain_value is None:
+            ratio[p] = None
+            continue
+        best[p] = min(fitted, key=fitted.__getitem__)
+        ratio[p] = chain_value / fitted[best[p]]
+    cal = {CHAIN: calibration(chain)} | {n: calibration(r) for n, r in stages.items()}
+    return TailScores(tail.number, tail.variant, rmse, cal, best, ratio)
+
+
+def summary(scores: Sequence[TailScores]) -> dict[str, Any]:
+    """Per variant: recordings within the ratio target and the worst ratio per protocol;
+    every estimator's mean vector RMSE and calibration over the recordings, and how many
+    (recording, protocol) calibrations fall in :data:`CALIBRATION_RANGE`."""
+    out: dict[str, Any] = {}
+    for variant in dict.fromkeys(s.variant for s in scores):
+        rows = [s for s in scores if s.variant == variant]
+        ratios = {p: [r for s in rows if (r := s.ratio[p]) is not None] for p in PROTOCOLS}
+        estimators = list(rows[0].rmse)
+        out[variant] = {
+            "within": {p: sum(r <= RATIO_TARGET for r in v) for p, v in ratios.items()},
+            "recordings": {p: len(v) for p, v in ratios.items()},
+            "worst": {p: max(v, default=None) for p, v in ratios.items()},
+            "mean_vector_rmse": {e: _means(rows, e, "rmse") for e in estimators},
+            "mean_calibration": {e: _means(rows, e, "calibration") for e in estimators},
+            "calibration_in_range": {e: _in_range(rows, e) for e in estimators},
+        }
+    return out
+
+
+def _means(rows: Sequence[TailScores], estimator: str, field: str) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for p in PROTOCOLS:
+        values = [v for s in rows if (v := getattr(s, field)[estimator][p]) is not None]
+        out[p] = float(np.mean(values)) if values else None
+    return out
+
+
+def _in_range(rows: Sequence[TailScores], estimator: str) -> list[int]:
+    """[calibrations in range, calibrations] over the rows' protocols."""
+    low, high = CALIBRATION_RANGE
+    values = [v for s in rows for v in s.calibration[estimator].values() if v is not None]
+    return [sum(low <= v <= high for v in values), len(values)]
+
+
+def validate(
+    chain_stages: Sequence[Estimator],
+    stages: Sequence[Estimator],
+    tails: Sequence[Tail],
+    geometry: BeamGeometry,
+    *,
+    settings: ShadowSettings,
+    priors: Priors,
+) -> list[TailScores]:
+    """Every tail's scores: the chain of ``chain_stages`` against each of ``stages``."""
+    tail_priors = loro_priors(chain_stages, tails) if priors == "loro" else [{} for _ in tails]
+    chains = chain_reports(chain_stages, tails, geometry, settings, tail_priors)
+    singles = stage_reports(stages, tails, geometry)
+    return [tail_scores(*row) for row in zip(tails, chains, singles, strict=True)]
+
+
+def _number(value: float | None, digits: int = 4) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def markdown(scores: Sequence[TailScores]) -> str:
+    """The per-recording ratio table and the mean table of every variant."""
+    totals = summary(scores)
+    lines: list[str] = []
+    for variant, total in totals.items():
+        rows = [s for s in scores if s.variant == variant]
+        lines += [
+            f"**Validation, {variant}: vector RMSE (m/s), mean of the six pairs; chain "
+            "(ratio to the best single stage)**",
+            "",
+            "| recording | " + " | ".join(PROTOCOLS) + " | best stage (paper / 30) |",
+            "|---" * (len(PROTOCOLS) + 2) + "|",
+        ]
+        for s in rows:
+            cells = [f"{_number(s.rmse[CHAIN][p])} ({_number(s.ratio[p], 2)})" for p in PROTOCOLS]
+            best = f"{s.best.get('paper', '-')} / {s.best.get(PROTOCOLS[-1], '-')}"
+            lines.append(f"| {s.number} | " + " | ".join(cells) + f" | {best} |")
+        within = [
+            f"{total['within'][p]} of {total['recordings'][p]}, worst "
+            f"{_number(total['worst'][p], 2)}"
+            for p in PROTOCOLS
+        ]
+        lines += [f"| within {RATIO_TARGET} | " + " | ".join(within) + " | |", ""]
+        lines += [
+            f"**Validation, {variant}: mean over recordings, vector RMSE and calibration**",
+            "",
+            "| estimator | "
+            + " | ".join(PROTOCOLS)
+            + " | calibration "
+            + " / ".join(PROTOCOLS)
+            + f" | calibration in {CALIBRATION_RANGE[0]}-{CALIBRATION_RANGE[1]} |",
+            "|---" * (len(PROTOCOLS) + 3) + "|",
+        ]
+        for name, means in total["mean_vector_rmse"].items():
+            cal = total["mean_calibration"][name]
+            inside, count = total["calibration_in_range"][name]
+            lines.append(
+                f"| {name} | "
+                + " | ".join(_number(means[p]) for p in PROTOCOLS)
+                + " | "
+                + " / ".join(_number(cal[p], 2) for p in PROTOCOLS)
+                + f" | {inside} of {count} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
