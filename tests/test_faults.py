@@ -346,7 +346,9 @@ def test_daemon_runs_on_with_broken_models(tmp_path: Path) -> None:
         listener.wait(lambda: not r.sim.running(), timeout=30)
         listener.drain_quiet(1.0, timeout=10)
     disabled = _events(r.bridge, "repair.stage_disabled")
-    assert sorted(e["stage"] for e in disabled) == ["libeamsnet", "missbeamnet"]
+    # broken or absent: every network of the default order
+    networks = [n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.NETWORK]
+    assert sorted(e["stage"] for e in disabled) == sorted(networks)
     final = _events(r.bridge, "stats.final")[0]
     # the dropout was repaired by the first model-based stage of the default order
     first_model_based = next(n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.MODEL)

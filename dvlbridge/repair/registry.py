@@ -39,10 +39,12 @@ PROJECTED = {"missbeamnet_projected": "missbeamnet"}
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
 #: The paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) with the
-#: model-based constrained stage before the average: by leave-one-recording-out validation on
-#: trajectories 1-11 it beats the average one step ahead and in outages up to 10 s, and the
-#: average is ahead only at 30 s, by 4 % (docs/networks.md).
-DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "constrained", "average")
+#: model-based constrained stage before the average (by leave-one-recording-out validation on
+#: trajectories 1-11 it beats the average one step ahead and in outages up to 10 s) and OutageNet
+#: before it: the best stage in long outages by leave-one-recording-out, and, with the shadow
+#: priors handing long outages over by age, the chain's 30 s outage error on the validation
+#: tails falls from 0.2070 to 0.1743 m/s at 1 s sampling (docs/repair.md).
+DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "outagenet", "constrained", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
 FALLBACK_BEAM_SIGMA = 0.2

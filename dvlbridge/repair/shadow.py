@@ -75,7 +75,7 @@ class ShadowSettings:
     prior_samples: float = 5.0  # shadow samples before they replace the prior error
     min_samples: float = 20.0  # effective samples before the shadow evidence can decide
     z: float = 3.0  # standard errors of the paired difference: significant shadow evidence
-    margin: float = 1.1  # RMSE ratio a stage must exceed to be untrusted
+    margin: float = 1.2  # RMSE ratio a stage must exceed to be untrusted (tuned on validation)
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
 
 
