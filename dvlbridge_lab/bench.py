@@ -10,7 +10,7 @@ What is measured:
 * ``chain_latency_us``: one ensemble at a time, PD0 bytes -> decoder ->
   :class:`~dvlbridge.velocity.VelocitySolver` -> the daemon's repair chain
   (default order, two beams missing, stages on the daemon's
-  :class:`~dvlbridge.runtime.bridge.ThreadedStageRunner`) -> NED -> MAVLink bytes.
+  :class:`~dvlbridge.runtime.threads.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
   Shadow scoring runs as in the daemon, after each ensemble's messages: the
   chain's :class:`~dvlbridge.repair.shadow.ShadowScorer` observes the

@@ -126,10 +126,10 @@ class Harness:
     def idle(self) -> bool:
         """Every byte pushed was read and decoded, and every ensemble came to an outcome."""
         b, p = self.bridge, self.bridge.pipeline.stats
-        done = p.velocities_sent + sum(p.no_velocity.values()) + b.stats.internal_errors
+        done = p.velocities_sent + sum(p.no_velocity.values()) + b.processor.stats.internal_errors
         return (
             b.port.decoder.stats.bytes_in >= self.pushed
-            and b._queue.empty()
+            and not b.processor.waiting
             and done == p.ensembles
         )
 
@@ -275,9 +275,9 @@ def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
         await h.feed(*(pd0(n, drop=(0, 3)) for n in range(4, 10)), gap=0.02)
 
     run_with(h, script)
-    assert h.bridge.stats.queue_dropped >= 2
+    assert h.bridge.processor.stats.queue_dropped >= 2
     vse = h.of_type("VISION_SPEED_ESTIMATE")
-    assert len(vse) == 9 - h.bridge.stats.queue_dropped
+    assert len(vse) == 9 - h.bridge.processor.stats.queue_dropped
     # the newest ensemble always survives: the last message is ensemble 9's
     assert h.bridge.pipeline.stats.stages["slow"] == len(vse) - 3
 
@@ -352,8 +352,8 @@ def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Pa
     got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
     np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
     np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, np.radians(120.0)), atol=0.01)
-    stats = h.bridge.link.parser.stats
-    assert h.bridge.link.parser.autopilot == (1, 1)
+    stats = h.bridge.autopilot.link.parser.stats
+    assert h.bridge.autopilot.link.parser.autopilot == (1, 1)
     assert stats.rejected == {"other_component": 3, "other_system": 1}
     assert stats.accepted == 1
 
@@ -406,7 +406,8 @@ def test_signed_link_rejects_unsigned_wrongly_signed_and_replayed_attitude(
         np.testing.assert_allclose(vse, body_to_ned(V, 0, 0, np.radians(yaw)), atol=0.01)
     assert h.messages and all(m.get_signed() for m in h.messages)
     assert h.parser.signing.goodsig_count == len(h.messages)
-    assert h.bridge.link.parser.stats.rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
+    rejected = h.bridge.autopilot.link.parser.stats.rejected
+    assert rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
@@ -503,16 +504,17 @@ def test_reload_keeps_the_link_state_unless_the_mavlink_section_changes(tmp_path
     h = Harness(config_module.load({"port": "loop"}, env=base), reload=reload)
 
     async def script(h: Harness) -> None:
-        first = h.bridge.link.parser
+        link = h.bridge.autopilot.link
+        first = link.parser
         await h.bridge._reload_config()  # the repair order only: same identification, streams
-        assert h.bridge.link.parser is first
+        assert link.parser is first
         key_file.chmod(0o644)
         await h.bridge._reload_config()  # an unfit key file: the running configuration stays
-        assert h.bridge.link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
+        assert link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
         key_file.chmod(0o600)
         await h.bridge._reload_config()
-        assert h.bridge.link.parser is not first
-        assert h.bridge.link.parser.signing is h.bridge.pipeline.encoder.signing is not None
+        assert link.parser is not first
+        assert link.parser.signing is h.bridge.pipeline.encoder.signing is not None
 
     run_with(h, script)
 

@@ -1,24 +1,23 @@
 """The running bridge: the tasks that feed the pipeline and carry its output.
 
-:class:`Bridge` wires, in one :class:`asyncio.TaskGroup`:
+:class:`Bridge` builds one :class:`~dvlbridge.pipeline.Pipeline` and the three
+sides around it, and runs their tasks in one :class:`asyncio.TaskGroup`:
 
-* the reader, :class:`~dvlbridge.runtime.dvl_port.DvlPort`: the DVL port read
+* ``read``, :class:`~dvlbridge.runtime.dvl_port.DvlPort`: the DVL port read
   on its own thread, recorded, set up and reopened as needed, and decoded;
-  ensembles go into a bounded queue that drops the oldest (a stale velocity is
-  worse than none);
-* the processor: each ensemble through :class:`~dvlbridge.pipeline.Pipeline`;
-  a two-beam ensemble's repair runs on the inference thread (its network
-  stages on :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads),
-  so inference never blocks MAVLink;
-* the heartbeat (1 Hz by default), which also keeps the endpoint connected
-  and asks the autopilot for ATTITUDE until it streams it;
-* the pilot's side (:class:`~dvlbridge.autopilot.session.PilotSession`, at
-  10 Hz): the parameter check, the EKF origin, time sync, NAMED_VALUE_* and
-  STATUSTEXT, and, when configured, the live status page's server;
-* periodic statistics, and systemd's watchdog pings.
+  its events come to the bridge, which queues the ensembles for the processor;
+* ``process``, :class:`~dvlbridge.runtime.processor.Processor`: the bounded
+  queue that drops the oldest (a stale velocity is worse than none), each
+  ensemble through the pipeline, a two-beam ensemble's repair and the shadow
+  rounds on the inference thread, so inference never blocks MAVLink;
+* ``heartbeat`` (1 Hz by default) and ``pilot`` (10 Hz),
+  :class:`~dvlbridge.runtime.autopilot_side.AutopilotSide`: the MAVLink link
+  (kept connected, ATTITUDE asked for until it streams), the pilot's session
+  (the parameter check, the EKF origin, time sync, NAMED_VALUE_* and
+  STATUSTEXT) and, when configured, the live status page's server;
+* ``stats``, the periodic statistics, and ``watchdog``, systemd's pings.
 
-MAVLink input arrives through :class:`~dvlbridge.runtime.link.MavlinkLink`'s
-reader. SIGTERM/SIGINT stop the bridge (within a second), SIGHUP reloads the
+SIGTERM/SIGINT stop the bridge (within a second), SIGHUP reloads the
 configuration. Everything here is I/O, threads and clocks; what an ensemble
 becomes is the pipeline's business.
 """
@@ -29,60 +28,28 @@ import asyncio
 import contextlib
 import signal
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import structlog
 
 from dvlbridge import logs
-from dvlbridge.autopilot.session import PilotSession
 from dvlbridge.config import Config
 from dvlbridge.errors import ConfigError
 from dvlbridge.frames import Ensemble
-from dvlbridge.mavlink_out import (
-    MSG_ID_ATTITUDE,
-    SEVERITY_WARNING,
-    AutopilotAttitude,
-    build_link,
-)
-from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
-from dvlbridge.repair.shadow import ShadowRound
-from dvlbridge.runtime.dvl_port import DvlPort, wall_us
-from dvlbridge.runtime.link import MavlinkLink
-from dvlbridge.runtime.status_server import StatusServer
+from dvlbridge.mavlink_out import build_link
+from dvlbridge.pipeline import Pipeline, configured_chain
+from dvlbridge.runtime.autopilot_side import AutopilotSide
+from dvlbridge.runtime.dvl_port import DvlPort
+from dvlbridge.runtime.processor import Processor
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
-from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
+from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.transport import ByteSource, Endpoint
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
 from dvlbridge.transport.serial_source import SerialSource
 
 log = structlog.get_logger("dvlbridge")
-
-#: Ensembles waiting for the processor; a newer one pushes the oldest out.
-QUEUE_SIZE = 8
-#: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
-#: refuses samples older than 500 ms, and navigation is better without a stale one.
-MAX_AGE_US = 300_000
-#: How often the pilot's side is given the time (retries, TIMESYNC, NAMED_VALUE_*).
-PILOT_TICK_S = 0.1
-#: Autopilot log events worth a warning (the rest are info).
-AUTOPILOT_WARNINGS = frozenset(
-    {
-        "autopilot.param_mismatch",
-        "autopilot.param_no_answer",
-        "autopilot.param_fix_failed",
-        "autopilot.origin_failed",
-    }
-)
-
-
-@dataclass
-class BridgeStats:
-    """What the runtime counts (the pipeline counts the rest)."""
-
-    queue_dropped: int = 0
-    internal_errors: int = 0
 
 
 @dataclass(frozen=True)
@@ -93,12 +60,8 @@ class Sources:
     endpoint: Callable[[Config], Endpoint] = lambda c: open_endpoint(c.mavlink.url)
 
 
-#: How long a stopping bridge waits for the stage call in progress on its inference thread.
-INFERENCE_DRAIN_S = 0.5
-
-
 class Bridge:
-    """Tasks, queues, threads and signals around one :class:`Pipeline`."""
+    """Tasks and signals around one :class:`Pipeline`, its port, processor and autopilot side."""
 
     def __init__(
         self,
@@ -109,32 +72,19 @@ class Bridge:
     ) -> None:
         self.sources = sources or Sources()
         self._reload = reload
-        self.stats = BridgeStats()
-        self._runner = ThreadedStageRunner()
-        self._inference = DaemonExecutor("repair")
-        self._queue: asyncio.Queue[tuple[Ensemble, int]] = asyncio.Queue(QUEUE_SIZE)
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self.config = config
         self.port = DvlPort(config, self.sources.source, self)
+        runner = ThreadedStageRunner()
         encoder, parser = build_link(config.mavlink, time.time)
         self.pipeline = Pipeline(
-            config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
+            config, configured_chain(config, runner), encoder, boot_s=time.monotonic()
         )
-        self.link = MavlinkLink(
-            self.sources.endpoint(config),
-            parser,
-            self._on_attitude,
-            self._on_message,
-            self._on_autopilot,
+        self.autopilot = AutopilotSide(
+            config, self.pipeline, self.sources.endpoint(config), parser, self._stats_fields
         )
-        self.pilot = PilotSession(config, self.pipeline.encoder, started=time.monotonic())
-        self.pipeline.autopilot_time = self.pilot.odometry_time
-        self.status_server = (
-            StatusServer(config.status.listen, self._status_snapshot)
-            if config.status.listen
-            else None
-        )
+        self.processor = Processor(self.pipeline, runner, self.autopilot)
 
     def stop(self) -> None:
         self._stop.set()
@@ -157,22 +107,21 @@ class Bridge:
         log.info(
             "bridge.starting",
             port=self.port.source.name,
-            mavlink=self.link.endpoint.name,
+            mavlink=self.autopilot.link.endpoint.name,
             stages=list(chain.names),
             unavailable=list(chain.unavailable),
             attitude=self.config.attitude.source,
             layout=self.config.dvl.layout,
         )
         try:
-            if self.status_server is not None:
-                await self.status_server.start()
-            self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
+            await self.autopilot.start()
+            self.autopilot.stages_disabled(chain.unavailable)
             async with asyncio.TaskGroup() as group:
                 self._tasks = [
                     group.create_task(self.port.run(), name="read"),
-                    group.create_task(self._process_loop(), name="process"),
-                    group.create_task(self._heartbeat_loop(), name="heartbeat"),
-                    group.create_task(self._pilot_loop(), name="pilot"),
+                    group.create_task(self.processor.run(), name="process"),
+                    group.create_task(self.autopilot.heartbeat_loop(), name="heartbeat"),
+                    group.create_task(self.autopilot.pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
                 ]
@@ -184,15 +133,9 @@ class Bridge:
         finally:
             for sig in handled:
                 loop.remove_signal_handler(sig)
-            self._inference.shutdown(wait=False)
-            # a shadow stage call may be in progress: a process exiting under a running
-            # onnxruntime session aborts
-            self._inference.join(INFERENCE_DRAIN_S)
-            self._runner.close()
+            self.processor.close()  # drains the inference thread, then closes the stage runner
             self.port.close()
-            self.link.close()
-            if self.status_server is not None:
-                await self.status_server.close()
+            await self.autopilot.close()
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -205,12 +148,9 @@ class Bridge:
         if self._reload is None:
             log.warning("config.reload_unsupported")
             return
-        loop = asyncio.get_running_loop()
         try:
             config = self._reload()
-            chain = await loop.run_in_executor(
-                self._inference, configured_chain, config, self._runner
-            )
+            chain = await self.processor.load_chain(config)
             # new ids, trust rules or key: a new signing state and a new identification
             link = (
                 build_link(config.mavlink, time.time)
@@ -223,14 +163,11 @@ class Bridge:
         old, self.config = self.config, config
         logs.configure(config.log.format, config.log.level)
         mav = config.mavlink
-        if link is not None:
-            self.pipeline.encoder, self.link.parser = link
         self.pipeline.reconfigure(config, chain)
-        self.pilot.reconfigure(config, self.pipeline.encoder)
-        self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
+        self.autopilot.reconfigure(config, link)
         self.port.reconfigure(config)
         if mav.url != old.mavlink.url:
-            self.link.replace(self.sources.endpoint(config))
+            self.autopilot.link.replace(self.sources.endpoint(config))
         log.info(
             "config.reloaded",
             stages=list(chain.names),
@@ -239,108 +176,21 @@ class Bridge:
             mavlink=mav.url,
         )
 
-    # -- DVL input (the port's events) -------------------------------------
+    # -- the DVL port's events ---------------------------------------------
 
     def ensemble(self, ensemble: Ensemble, arrival_us: int) -> None:
-        if self._queue.full():
-            oldest, _ = self._queue.get_nowait()
-            self._drop_stale(oldest, "queue_full")
-        self._queue.put_nowait((ensemble, arrival_us))
+        self.processor.put(ensemble, arrival_us)
 
     def connected(self, reconnect: bool) -> None:
         if reconnect:
             self.pipeline.mark_discontinuity()
-            self._send_all(self.pilot.port(True, time.monotonic()))
+            self.autopilot.port(True)
 
     def lost(self) -> None:
-        self._send_all(self.pilot.port(False, time.monotonic()))
+        self.autopilot.port(False)
 
     def setup_failed(self, text: str) -> None:
-        self.link.send(self.pipeline.encoder.statustext(SEVERITY_WARNING, text))
-
-    # -- processing --------------------------------------------------------
-
-    async def _process_loop(self) -> None:
-        while True:
-            ensemble, arrival_us = await self._queue.get()
-            if wall_us() - arrival_us > MAX_AGE_US:
-                self._drop_stale(ensemble, "too_old")
-                continue
-            try:
-                outputs = await self._process(ensemble, arrival_us)
-            except asyncio.CancelledError:
-                raise
-            except Exception:  # one bad ensemble must not stop the bridge
-                self.stats.internal_errors += 1
-                log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
-                continue
-            self._send_all(outputs.messages)
-            now, wall = time.monotonic(), time.time_ns()
-            self._send_all(self.pilot.ensemble(now, wall, ensemble, outputs))
-            if outputs.shadow is not None:
-                await self._shadow(outputs.shadow)
-
-    async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
-        step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
-        if isinstance(step, RepairNeeded):
-            chain = self.pipeline.chain
-            result = await asyncio.get_running_loop().run_in_executor(
-                self._inference, chain.repair, step.request, step.time_s
-            )
-            return self.pipeline.complete(step, result, time.monotonic())
-        return step
-
-    async def _shadow(self, work: ShadowRound) -> None:
-        """Shadow scoring after the messages are sent: one stage call at a time on the
-        inference thread, given up as soon as an ensemble is waiting."""
-        loop = asyncio.get_running_loop()
-        while work.pending:
-            if not self._queue.empty():
-                work.abandon()
-                return
-            await loop.run_in_executor(self._inference, work.step)
-
-    def _drop_stale(self, ensemble: Ensemble, why: str) -> None:
-        self.stats.queue_dropped += 1
-        log.debug("ensemble.dropped_stale", ensemble=ensemble.variable.ensemble_number, why=why)
-
-    # -- MAVLink -----------------------------------------------------------
-
-    def _send_all(self, messages: Iterable[bytes]) -> None:
-        for message in messages:
-            self.link.send(message)
-
-    def _on_attitude(self, message: AutopilotAttitude) -> None:
-        self.pipeline.autopilot_attitude(message.attitude, time.monotonic())
-
-    def _on_autopilot(self, source: tuple[int, int], heartbeat_autopilot: int) -> None:
-        self.pilot.identify(source, heartbeat_autopilot)
-
-    def _on_message(self, message: Any) -> None:
-        self._send_all(self.pilot.message(message, time.monotonic(), time.time_ns()))
-
-    async def _pilot_loop(self) -> None:
-        while True:
-            self._send_all(self.pilot.tick(time.monotonic(), time.time_ns()))
-            for event, fields in self.pilot.take_events():
-                (log.warning if event in AUTOPILOT_WARNINGS else log.info)(event, **fields)
-            await asyncio.sleep(PILOT_TICK_S)
-
-    def _status_snapshot(self) -> dict[str, Any]:
-        return self.pilot.snapshot(time.time_ns(), self._stats_fields())
-
-    async def _heartbeat_loop(self) -> None:
-        while True:
-            self.link.maintain()
-            encoder, mav = self.pipeline.encoder, self.config.mavlink
-            self.link.send(encoder.heartbeat(active=bool(self.pipeline.velocity_ok)))
-            attitude = self.config.attitude
-            stale = not self.pipeline.attitude_fresh(time.monotonic())
-            if attitude.source == "autopilot" and stale:
-                rate = attitude.request_hz
-                target = (mav.target_system, mav.target_component)
-                self.link.send(encoder.request_interval(*target, MSG_ID_ATTITUDE, rate))
-            await asyncio.sleep(1.0 / mav.heartbeat_hz)
+        self.autopilot.warn(text)
 
     # -- housekeeping ------------------------------------------------------
 
@@ -354,7 +204,7 @@ class Bridge:
 
     def _stats_fields(self) -> dict[str, Any]:
         """The counters of the ``stats`` event (also on the status page)."""
-        e, s, p = self.link.endpoint.stats, self.stats, self.pipeline.stats
+        s, p = self.processor.stats, self.pipeline.stats
         return dict(
             ensembles=p.ensembles,
             velocities_sent=p.velocities_sent,
@@ -365,14 +215,7 @@ class Bridge:
             queue_dropped=s.queue_dropped,
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,
-            mavlink_sent=e.sent,
-            mavlink_dropped=e.dropped,
-            mavlink_errors=e.errors,
-            mavlink_bad_frames=self.link.parser.bad_frames,
-            mavlink_accepted=self.link.parser.stats.accepted,
-            mavlink_ignored=self.link.parser.stats.ignored,
-            mavlink_rejected=dict(self.link.parser.stats.rejected),
-            autopilot=self.link.parser.autopilot,
+            **self.autopilot.stats_fields(),
             **self.port.stats_fields(),
         )
 

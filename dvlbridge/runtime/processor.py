@@ -1,0 +1,135 @@
+"""The processing side of the bridge: a bounded queue of ensembles and the pipeline behind it.
+
+:class:`Processor` takes ensembles from the DVL port into a queue of
+:data:`QUEUE_SIZE` that drops the oldest (a stale velocity is worse than
+none), and its :meth:`Processor.run` task puts each one through the
+:class:`~dvlbridge.pipeline.Pipeline`, dropping one older than
+:data:`MAX_AGE_US` when its turn comes. A two-beam ensemble's repair runs on
+the inference thread (the chain's network stages on
+:class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads), so inference
+never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
+business; after it, the ensemble's shadow round runs, one stage call at a time,
+abandoned as soon as another ensemble waits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import structlog
+
+from dvlbridge.config import Config
+from dvlbridge.frames import Ensemble
+from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
+from dvlbridge.repair.chain import RepairChain
+from dvlbridge.repair.shadow import ShadowRound
+from dvlbridge.runtime.dvl_port import wall_us
+from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
+
+log = structlog.get_logger("dvlbridge")
+
+#: Ensembles waiting for the processor; a newer one pushes the oldest out.
+QUEUE_SIZE = 8
+#: An ensemble older than this when its turn comes is dropped, not processed: ArduPilot
+#: refuses samples older than 500 ms, and navigation is better without a stale one.
+MAX_AGE_US = 300_000
+#: How long a stopping bridge waits for the stage call in progress on its inference thread.
+INFERENCE_DRAIN_S = 0.5
+
+
+@dataclass
+class ProcessorStats:
+    """What the runtime counts (the pipeline counts the rest)."""
+
+    queue_dropped: int = 0
+    internal_errors: int = 0
+
+
+class Outlet(Protocol):
+    """Where what the pipeline made of an ensemble goes."""
+
+    def processed(self, ensemble: Ensemble, outputs: Outputs) -> None: ...
+
+
+class Processor:
+    """The queue, the inference thread and the stage runner around one :class:`Pipeline`."""
+
+    def __init__(self, pipeline: Pipeline, runner: ThreadedStageRunner, outlet: Outlet) -> None:
+        """``runner`` is the one ``pipeline``'s chain was built with; the processor closes it."""
+        self.pipeline = pipeline
+        self.stats = ProcessorStats()
+        self._runner = runner
+        self._outlet = outlet
+        self._inference = DaemonExecutor("repair")
+        self._queue: asyncio.Queue[tuple[Ensemble, int]] = asyncio.Queue(QUEUE_SIZE)
+
+    @property
+    def waiting(self) -> bool:
+        """Whether an ensemble is queued for its turn."""
+        return not self._queue.empty()
+
+    def put(self, ensemble: Ensemble, arrival_us: int) -> None:
+        """Queue an ensemble that arrived at ``arrival_us``; a full queue drops its oldest."""
+        if self._queue.full():
+            oldest, _ = self._queue.get_nowait()
+            self._drop_stale(oldest, "queue_full")
+        self._queue.put_nowait((ensemble, arrival_us))
+
+    async def load_chain(self, config: Config) -> RepairChain:
+        """The chain ``config`` names, built on the inference thread (its models load there)."""
+        return await asyncio.get_running_loop().run_in_executor(
+            self._inference, configured_chain, config, self._runner
+        )
+
+    def close(self) -> None:
+        """Stop the inference thread, wait a little for its call in progress, stop the stages."""
+        self._inference.shutdown(wait=False)
+        # a shadow stage call may be in progress: a process exiting under a running
+        # onnxruntime session aborts
+        self._inference.join(INFERENCE_DRAIN_S)
+        self._runner.close()
+
+    async def run(self) -> None:
+        while True:
+            ensemble, arrival_us = await self._queue.get()
+            if wall_us() - arrival_us > MAX_AGE_US:
+                self._drop_stale(ensemble, "too_old")
+                continue
+            try:
+                outputs = await self._process(ensemble, arrival_us)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # one bad ensemble must not stop the bridge
+                self.stats.internal_errors += 1
+                log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
+                continue
+            self._outlet.processed(ensemble, outputs)
+            if outputs.shadow is not None:
+                await self._shadow(outputs.shadow)
+
+    async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
+        step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
+        if isinstance(step, RepairNeeded):
+            chain = self.pipeline.chain
+            result = await asyncio.get_running_loop().run_in_executor(
+                self._inference, chain.repair, step.request, step.time_s
+            )
+            return self.pipeline.complete(step, result, time.monotonic())
+        return step
+
+    async def _shadow(self, work: ShadowRound) -> None:
+        """Shadow scoring after the messages are sent: one stage call at a time on the
+        inference thread, given up as soon as an ensemble is waiting."""
+        loop = asyncio.get_running_loop()
+        while work.pending:
+            if self.waiting:
+                work.abandon()
+                return
+            await loop.run_in_executor(self._inference, work.step)
+
+    def _drop_stale(self, ensemble: Ensemble, why: str) -> None:
+        self.stats.queue_dropped += 1
+        log.debug("ensemble.dropped_stale", ensemble=ensemble.variable.ensemble_number, why=why)
