@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from conftest import REPO
 from support import plain_pd0
-from test_real_files import assert_same
+from test_pd0_real_files import assert_same
 
 from dvlbridge.commands.decode import ensemble_json
 from dvlbridge.config import DvlConfig

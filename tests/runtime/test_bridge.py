@@ -200,7 +200,7 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert stats.no_velocity == {"too_few_beams": 2}
 
 
-REAL_PD0 = Path(__file__).resolve().parents[1] / "data" / "pd0" / "vmdas02_os.ENR"
+REAL_PD0 = Path(__file__).resolve().parents[2] / "data" / "pd0" / "vmdas02_os.ENR"
 
 
 def test_real_capture_janus_head_and_its_bad_ensemble(tmp_path: Path) -> None:

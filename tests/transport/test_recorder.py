@@ -17,7 +17,7 @@ from dvlbridge.transport.recorder import FLUSH_INTERVAL_S, RETRY_S, Recorder
 from firmware_sim.replay import MAX_GAP_S, Piece, loop_period, pieces, timeline
 from firmware_sim.synth import make_ensemble
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REAL_FILES = sorted(
     [REPO / "data" / "pd0" / "vmdas02_os.ENR", *(REPO / "data" / "pd0-corpus").glob("*")]
 )

@@ -31,7 +31,7 @@ from dvlbridge.snapir import load_trajectory
 pytestmark = pytest.mark.hil
 __all__ = ["clean_env"]  # the fixture, imported for the tests here
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REAL_FILES = sorted(
     [REPO / "data" / "pd0" / "vmdas02_os.ENR", *(REPO / "data" / "pd0-corpus").glob("*")]
 )

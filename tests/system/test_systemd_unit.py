@@ -20,7 +20,7 @@ import pytest
 
 from dvlbridge_lab.unitfile import parse_unit
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 UNIT = ROOT / "systemd" / "dvlbridge.service"
 SYSUSERS = ROOT / "systemd" / "dvlbridge.sysusers"
 INSTALLED_BINARY = "/opt/dvlbridge/venv/bin/dvlbridge"
