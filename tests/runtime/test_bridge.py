@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import asyncio
 import os
-import pty
 import signal
 import socket
 import threading
 import time
-import tty
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
@@ -22,26 +20,18 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.loopback import LoopbackEndpoint, LoopbackSource
+from support.sockets import free_port
 
 from dvlbridge import config as config_module
 from dvlbridge.config import Config
-from dvlbridge.errors import TransportError
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.base import Outcome
 from dvlbridge.repair.chain import RepairFailure, RepairResult
 from dvlbridge.runtime.bridge import Bridge, Sources
-from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.signing import ticks
-from dvlbridge.transport.mavlink_endpoints import (
-    TcpClient,
-    UdpIn,
-    UdpOut,
-    open_endpoint,
-    parse_url,
-)
-from dvlbridge.transport.serial_source import Backoff, SerialSource
+from dvlbridge.transport.mavlink_endpoints import open_endpoint
 
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 V = np.array([1.5, 0.2, 0.05])
@@ -585,169 +575,7 @@ def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert got[-1] == "STOPPING=1"
 
 
-def test_sd_notify_helpers() -> None:
-    assert sd_notify("READY=1", {}) is False
-    assert watchdog_interval({}) is None
-    assert watchdog_interval({"WATCHDOG_USEC": "3000000"}) == 1.5
-    assert watchdog_interval({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"}) is None
-
-
-# -- the DVL port ---------------------------------------------------------------------
-
-
-def test_serial_source_on_a_pty_and_its_hangup() -> None:
-    master, slave = pty.openpty()
-    tty.setraw(slave)
-    source = SerialSource(os.ttyname(slave), 115_200)
-    source.open()
-    os.write(master, b"\x7f\x7fabc")
-    got = b""
-    deadline = time.monotonic() + 2
-    while len(got) < 5 and time.monotonic() < deadline:
-        got += source.read()
-    assert got == b"\x7f\x7fabc"
-    assert source.read() == b""  # a timeout is not an error
-    os.close(slave)
-    os.close(master)  # the device goes away
-    with pytest.raises(TransportError):
-        for _ in range(20):
-            source.read()
-    source.close()
-    with pytest.raises(TransportError):
-        SerialSource("/dev/does-not-exist", 115_200).open()
-
-
-def test_serial_source_writes_and_breaks_only_where_a_line_can() -> None:
-    master, slave = pty.openpty()
-    tty.setraw(slave)
-    source = SerialSource(os.ttyname(slave), 115_200)
-    with pytest.raises(TransportError):
-        source.write(b"EX00000\r")  # not open
-    assert not source.send_break()
-    source.open()
-    source.write(b"EX00000\r")
-    assert os.read(master, 64) == b"EX00000\r"
-    assert source.send_break(0.01)  # a device opened as a serial port
-    source.close()
-    os.close(slave)
-    os.close(master)
-    with socket.socket() as server:
-        server.bind(("127.0.0.1", 0))
-        server.listen(1)
-        url = SerialSource(f"socket://127.0.0.1:{server.getsockname()[1]}", 115_200)
-        url.open()
-        assert not url.send_break()  # a socket carries no break
-        url.close()
-
-
-def test_backoff_is_capped() -> None:
-    backoff = Backoff(initial=0.05, cap=1.0)
-    delays = [backoff.next_delay() for _ in range(8)]
-    assert delays == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 1.0, 1.0]
-    backoff.reset()
-    assert backoff.next_delay() == 0.05
-
-
 # -- MAVLink peers that are absent, refuse, or come late ------------------------------
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def test_connection_strings() -> None:
-    assert parse_url("udpout:127.0.0.1:14550") == ("udpout", "127.0.0.1", 14_550)
-    assert parse_url("udp::14550") == ("udpin", "0.0.0.0", 14_550)
-    assert parse_url("tcp:autopilot.local:5760") == ("tcp", "autopilot.local", 5760)
-    assert parse_url("/dev/ttyAMA0,921600") == ("serial", "/dev/ttyAMA0", 921_600)
-    assert parse_url("/dev/ttyACM0") == ("serial", "/dev/ttyACM0", 57_600)
-    for bad in ("udpout:host", "tcp:host:99999", "COM3", "/dev/ttyS0,fast"):
-        with pytest.raises(ValueError, match=r"expected|baud"):
-            parse_url(bad)
-
-
-def test_udpout_to_nobody_never_raises() -> None:
-    ep = open_endpoint(f"udpout:127.0.0.1:{free_port()}")
-    assert isinstance(ep, UdpOut)
-    ep.maintain()
-    results = [ep.send(b"x" * 60) for _ in range(200)]
-    assert ep.receive() == b""
-    assert ep.stats.sent + ep.stats.dropped == 200
-    assert ep.stats.dropped >= 1 and not all(results)  # ICMP refusals show up as drops
-    ep.close()
-
-
-def test_udpout_receives_replies_udpin_answers_last_sender() -> None:
-    port = free_port()
-    server = open_endpoint(f"udpin:127.0.0.1:{port}")
-    assert isinstance(server, UdpIn)
-    server.maintain()
-    assert server.send(b"nobody yet") is False  # no peer has spoken
-    client = open_endpoint(f"udpout:127.0.0.1:{port}")
-    assert client.send(b"hello")
-    time.sleep(0.05)
-    assert server.receive() == b"hello"
-    assert server.send(b"reply")
-    time.sleep(0.05)
-    assert client.receive() == b"reply"
-    server.close()
-    client.close()
-
-
-def test_tcp_client_absent_server_then_appears_then_goes() -> None:
-    port = free_port(socket.SOCK_STREAM)
-    ep = open_endpoint(f"tcp:127.0.0.1:{port}")
-    assert isinstance(ep, TcpClient)
-    for _ in range(5):
-        ep.maintain()
-        assert ep.send(b"lost") is False
-        time.sleep(0.02)
-    assert ep.stats.dropped == 5
-    server = socket.socket()
-    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    server.bind(("127.0.0.1", port))
-    server.listen()
-    deadline = time.monotonic() + 2
-    while ep.fileno() is None and time.monotonic() < deadline:
-        ep.maintain()
-        time.sleep(0.02)
-    conn, _ = server.accept()
-    assert ep.send(b"data")
-    assert conn.recv(10) == b"data"
-    conn.sendall(b"back")
-    time.sleep(0.05)
-    assert ep.receive() == b"back"
-    conn.close()
-    server.close()
-    time.sleep(0.05)
-    assert ep.receive() == b""
-    assert ep.fileno() is None  # noticed the server went away
-    ep.close()
-
-
-def test_tcp_buffer_is_bounded() -> None:
-    """A server that accepts but never reads: the buffer stops growing, messages drop."""
-    server = socket.socket()
-    server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    server.bind(("127.0.0.1", 0))
-    server.listen()
-    ep = TcpClient("127.0.0.1", server.getsockname()[1])
-    deadline = time.monotonic() + 2
-    while ep.fileno() is None and time.monotonic() < deadline:
-        ep.maintain()
-        time.sleep(0.01)
-    conn, _ = server.accept()
-    for _ in range(200_000):
-        ep.send(b"y" * 100)
-        if ep.stats.dropped:
-            break
-    assert ep.stats.dropped > 0
-    assert len(ep._out) <= 65_536
-    conn.close()
-    server.close()
-    ep.close()
 
 
 def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
