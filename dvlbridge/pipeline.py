@@ -49,9 +49,11 @@ from dvlbridge.velocity import (
     MEASURED,
     Attitude,
     BodyVelocity,
+    ClockState,
     MeasurementClock,
     NoVelocity,
     PendingRepair,
+    SolverState,
     VelocityEstimate,
     VelocitySolver,
     to_ned,
@@ -131,6 +133,18 @@ class Outputs:
     shadow: ShadowRound | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class PipelineState:
+    """What :meth:`Pipeline.save` keeps: the solver's history, the clock mapping, the output
+    state. The chain's state (its shadow scores, its counts) is not in it."""
+
+    solver: SolverState
+    clock: ClockState
+    discontinuity: bool
+    velocity_ok: bool | None
+    reset_counter: int
+
+
 class Pipeline:
     """The per-ensemble sequence and its state: beam history, clock mapping, output state."""
 
@@ -171,6 +185,27 @@ class Pipeline:
         self._clock.reset()
         if self.chain.shadow is not None:
             self.chain.shadow.interrupt()
+
+    def save(self) -> PipelineState:
+        """The state to :meth:`restore` after a what-if: the evaluation asks one pipeline how
+        it would repair the same moment under several masks and outages."""
+        return PipelineState(
+            self.solver.save(),
+            self._clock.save(),
+            self._discontinuity,
+            self.velocity_ok,
+            self.reset_counter,
+        )
+
+    def restore(self, state: PipelineState) -> None:
+        """Go back to a :meth:`save`: the ensembles handled since are forgotten (but stay in
+        :attr:`stats`). The chain is not restored: two-beam ensembles leave it as it was,
+        while a measured one feeds its shadow scores."""
+        self.solver.restore(state.solver)
+        self._clock.restore(state.clock)
+        self._discontinuity = state.discontinuity
+        self.velocity_ok = state.velocity_ok
+        self.reset_counter = state.reset_counter
 
     # -- attitude ------------------------------------------------------------------
 

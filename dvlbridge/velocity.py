@@ -181,6 +181,14 @@ def rotate_covariance(rotation: Array, covariance: Array) -> Array:
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class SolverState:
+    """What :meth:`VelocitySolver.save` keeps: the beam history and the last ensemble's time."""
+
+    history: tuple[Array, ...]
+    last_time: datetime | None
+
+
 class VelocitySolver:
     """Stateful (the beam history) but pure: ensembles in, velocities or reasons out."""
 
@@ -201,6 +209,14 @@ class VelocitySolver:
         """Forget the history (an outage, a reconnect, a reload)."""
         self._history.clear()
         self._last_time = None
+
+    def save(self) -> SolverState:
+        return SolverState(tuple(h.copy() for h in self._history), self._last_time)
+
+    def restore(self, state: SolverState) -> None:
+        """Go back to a :meth:`save`: later ensembles are forgotten."""
+        self._history = deque((h.copy() for h in state.history), maxlen=HISTORY)
+        self._last_time = state.last_time
 
     def geometry(self, ensemble: Ensemble) -> BeamGeometry | None:
         angle = self.config.beam_angle_deg or ensemble.fixed.beam_angle_deg
@@ -410,6 +426,15 @@ def to_ned(body: BodyVelocity, attitude: Attitude, usec: int) -> VelocityEstimat
     )
 
 
+@dataclass(frozen=True)
+class ClockState:
+    """What :meth:`MeasurementClock.save` keeps."""
+
+    deltas: tuple[int, ...]
+    last_rtc_us: int | None
+    last_usec: int
+
+
 class MeasurementClock:
     """Maps the DVL's RTC to the vehicle clock (microseconds).
 
@@ -430,6 +455,14 @@ class MeasurementClock:
     def reset(self) -> None:
         self._deltas.clear()
         self._last_rtc_us = None
+
+    def save(self) -> ClockState:
+        return ClockState(tuple(self._deltas), self._last_rtc_us, self._last_usec)
+
+    def restore(self, state: ClockState) -> None:
+        """Go back to a :meth:`save`: later ensembles are forgotten."""
+        self._deltas = deque(state.deltas, maxlen=CLOCK_WINDOW)
+        self._last_rtc_us, self._last_usec = state.last_rtc_us, state.last_usec
 
     def map(self, rtc: datetime, arrival_us: int) -> tuple[int, bool]:
         """(vehicle-clock time of the measurement, whether the RTC was discontinuous)."""

@@ -177,3 +177,25 @@ def test_reconfigure_is_a_discontinuity(tmp_path: Path) -> None:
     second = run(pipeline, ensemble(2))[0]
     (a,), (b,) = decode(first), decode(second)
     assert (a.reset_counter, b.reset_counter) == (0, 1)
+
+
+def test_restore_forgets_a_what_if(tmp_path: Path) -> None:
+    """After save, a repair and a lost velocity, restore: what follows is as if neither came."""
+    config = make_config(tmp_path)
+    asked, plain = make_pipeline(config), make_pipeline(config)
+    history = [ensemble(n) for n in range(1, 4)]
+    run(asked, *history)
+    run(plain, *history)
+    saved = asked.save()
+    what_if = run(asked, ensemble(4, drop=(0, 1)), ensemble(5, drop=(0, 1, 2)))
+    assert what_if[0].estimate is not None and what_if[1].reason is NoVelocity.TOO_FEW_BEAMS
+    assert asked.velocity_ok is False and len(asked.solver.history) == 0
+    asked.restore(saved)
+    rest = [ensemble(4), ensemble(5, drop=(0, 1))]
+    after, expected = run(asked, *rest), run(plain, *rest)
+    for a, e in zip(after, expected, strict=True):
+        assert a.estimate is not None and e.estimate is not None
+        assert a.estimate.usec == e.estimate.usec
+        assert np.array_equal(a.estimate.velocity_ned, e.estimate.velocity_ned)
+        assert np.array_equal(a.estimate.body.covariance, e.estimate.body.covariance)
+    assert asked.reset_counter == plain.reset_counter and asked.velocity_ok is True

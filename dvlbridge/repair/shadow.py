@@ -253,6 +253,7 @@ class ShadowScorer:
         self._open: ShadowRound | None = None
         #: Stage calls that raised or returned unusable values, per stage.
         self.failures = dict.fromkeys(self.names, 0)
+        #: Rounds recorded; the cells (and so the trust rule's verdicts) change only when it grows.
         self.rounds = 0
         self.abandoned = 0
 

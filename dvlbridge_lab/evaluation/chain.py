@@ -1,22 +1,28 @@
 """The repair chain as deployed, shadow scoring included, under both protocols.
 
-Each recording gets a fresh chain (a vehicle's own shadow state). The
-recording is walked once, sample by sample; at sample k the chain has
-observed, through :meth:`~dvlbridge.repair.shadow.ShadowScorer.observe`,
-exactly the measured samples before k, and then:
+The chain runs inside the daemon's own :class:`~dvlbridge.pipeline.Pipeline`:
+each sample becomes the ensemble firmware-sim would send
+(:func:`firmware_sim.synth.make_ensemble`, so the beams carry PD0's 1 mm/s
+quantisation), and what is scored is the velocity and covariance the bridge
+would send with it. Each recording gets a fresh pipeline and chain (a
+vehicle's own shadow state). The recording is walked once; at sample k the
+pipeline has handled exactly the measured samples before k, their shadow
+rounds run to the end, and then:
 
 * **paper**: it repairs sample k for each of the six pairs, the history the
   N measured samples before it;
 * **outage**: when an outage of a duration starts at k (the same schedule as
-  :func:`~dvlbridge_lab.evaluation.protocols.outage_protocol`), it repairs the
+  :func:`~dvlbridge_lab.evaluation.protocols.outage_protocol`), it handles the
   outage for each pair, its history holding its own repairs, its shadow state
   frozen (no measured sample arrives during a dropout).
 
-The chain runs its stages inline on a clock that never advances: its
-budget is the daemon's business, not the evaluation's. Sample k is
-observed only after every repair of it, so the shadow state never holds
-the ground truth of what is evaluated. Samples before ``first`` are
-observed only (warm-up), not evaluated.
+After each what-if the pipeline goes back to its saved state
+(:meth:`~dvlbridge.pipeline.Pipeline.save`), and sample k is handled as
+measured only after every repair of it, so the shadow state never holds the
+ground truth of what is evaluated. The chain's stages run inline on a clock
+that never advances: the budget is the daemon's business, not the
+evaluation's. Samples before ``first`` are handled only (warm-up), not
+evaluated.
 """
 
 from __future__ import annotations
@@ -25,8 +31,11 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from dvlbridge.config import AttitudeConfig, Config, DvlConfig
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, RepairRequest
+from dvlbridge.mavlink_out import MavlinkEncoder
+from dvlbridge.pipeline import Outputs, Pipeline
+from dvlbridge.repair.base import HISTORY, PAIRS, Array
 from dvlbridge.repair.chain import RepairChain, RepairResult
 from dvlbridge_lab.evaluation.protocols import (
     OUTAGE_DURATIONS,
@@ -37,45 +46,72 @@ from dvlbridge_lab.evaluation.protocols import (
     masked,
     outage_samples,
     outage_starts,
-    repair_row,
     stage_report,
 )
 from dvlbridge_lab.training.dataset import Recording
+from firmware_sim.synth import make_ensemble
 
 #: The evaluated stage's name in reports.
 CHAIN = "chain"
+#: The beam history survives gaps of this many sample intervals (the configured default
+#: at least): a recording's own interval never breaks it.
+HISTORY_GAP_INTERVALS = 2.5
+#: Arrival of an ensemble's bytes after its RTC time (any constant: the clock mapping only).
+ARRIVAL_DELAY_US = 20_000
 
 
 class ChainFailedError(Exception):
-    """No stage of the chain answered (every one unavailable or failing)."""
+    """No velocity came out of the pipeline for a repair (every stage unavailable or failing)."""
 
 
-def _repair(
-    chain: RepairChain, history: Array, beams: Array, pair: tuple[int, int], time_s: float
-) -> tuple[Array, float]:
-    request = RepairRequest(history=history, beams=masked(beams, pair), missing=pair)
-    result = chain.repair(request, time_s)
-    if not isinstance(result, RepairResult):
-        raise ChainFailedError(f"the chain failed: {result.attempts}")
-    return result.beams, result.beam_sigma
+def _pipeline(chain: RepairChain, geometry: BeamGeometry, interval_s: float) -> Pipeline:
+    """The daemon's pipeline for a DVL of ``geometry``, rotated by the DVL's own attitude."""
+    gap = max(DvlConfig().max_history_gap_s, HISTORY_GAP_INTERVALS * interval_s)
+    dvl = DvlConfig(
+        layout=geometry.layout, beam_angle_deg=geometry.beam_angle_deg, max_history_gap_s=gap
+    )
+    config = Config(dvl=dvl, attitude=AttitudeConfig(source="dvl"))
+    mav = config.mavlink
+    return Pipeline(config, chain, MavlinkEncoder(mav.system_id, mav.component_id))
 
 
-def _outage(
-    chain: RepairChain,
-    geometry: BeamGeometry,
-    rec: Recording,
-    times: Array,
-    pair: tuple[int, int],
-    *,
-    span: range,
-) -> list[Row]:
-    history = rec.beams[span.start - HISTORY : span.start].copy()
-    rows = []
-    for k in span:
-        out, sigma = _repair(chain, history, rec.beams[k], pair, float(times[k]))
-        history = np.vstack([history[1:], out])
-        rows.append(repair_row(geometry, out, rec.velocity[k], pair, sigma))
-    return rows
+class _Walk:
+    """One recording through one pipeline: samples as ensembles, repairs scored."""
+
+    def __init__(
+        self, pipeline: Pipeline, geometry: BeamGeometry, rec: Recording, interval_s: float
+    ) -> None:
+        self.pipeline = pipeline
+        self.geometry = geometry
+        self.rec = rec
+        self.times: Array = np.arange(len(rec.beams), dtype=np.float64) * interval_s
+
+    def _handle(self, k: int, beams: Array) -> Outputs:
+        ensemble = make_ensemble(k, float(self.times[k]), beams, (0.0, 0.0, 0.0))
+        arrival_us = round(ensemble.variable.time.timestamp() * 1e6) + ARRIVAL_DELAY_US
+        return self.pipeline.handle(ensemble, arrival_us, float(self.times[k]))
+
+    def measured(self, k: int) -> None:
+        """Sample k as measured; its shadow round runs to the end."""
+        outputs = self._handle(k, self.rec.beams[k])
+        if outputs.shadow is not None:
+            outputs.shadow.run()
+
+    def repaired(self, k: int, pair: tuple[int, int]) -> Row:
+        """Sample k with ``pair`` missing, scored against the truth."""
+        outputs = self._handle(k, masked(self.rec.beams[k], pair))
+        estimate, result = outputs.estimate, outputs.repair
+        if estimate is None or not isinstance(result, RepairResult):
+            attempts = None if result is None else result.attempts
+            raise ChainFailedError(
+                f"sample {k}: no repaired velocity ({outputs.reason}; {attempts})"
+            )
+        truth = self.rec.velocity[k]
+        error = estimate.body.velocity - truth
+        missing = list(pair)
+        beam_error = result.beams[missing] - self.geometry.matrix[missing] @ truth
+        nees = float(error @ np.linalg.solve(estimate.body.covariance, error))
+        return estimate.body.velocity, truth, beam_error, nees
 
 
 def chain_recording(
@@ -90,7 +126,8 @@ def chain_recording(
     """(paper repairs per pair, outage repairs per duration and pair) of one recording."""
     if chain.shadow is None:
         raise ValueError("the chain is evaluated with its shadow scoring")
-    times: Array = np.arange(len(rec.beams), dtype=np.float64) * interval_s
+    pipeline = _pipeline(chain, geometry, interval_s)
+    walk = _Walk(pipeline, geometry, rec, interval_s)
     samples = {str(d): outage_samples(d, interval_s) for d in durations}
     starts = {d: set(outage_starts(len(rec.beams), m, first=first)) for d, m in samples.items()}
     paper: dict[tuple[int, int], list[Row]] = {p: [] for p in PAIRS}
@@ -98,17 +135,17 @@ def chain_recording(
         d: {p: [] for p in PAIRS} for d in samples
     }
     for k in range(len(rec.beams)):
+        saved = pipeline.save()
         if k >= max(HISTORY, first):
             for p in PAIRS:
-                out, sigma = _repair(
-                    chain, rec.beams[k - HISTORY : k], rec.beams[k], p, float(times[k])
-                )
-                paper[p].append(repair_row(geometry, out, rec.velocity[k], p, sigma))
+                paper[p].append(walk.repaired(k, p))
+                pipeline.restore(saved)
         for d, m in samples.items():
             if k in starts[d]:
                 for p in PAIRS:
-                    outage[d][p] += _outage(chain, geometry, rec, times, p, span=range(k, k + m))
-        chain.shadow.observe(float(times[k]), rec.beams[k]).run()
+                    outage[d][p] += [walk.repaired(j, p) for j in range(k, k + m)]
+                    pipeline.restore(saved)
+        walk.measured(k)
     return (
         {p: collect(r) for p, r in paper.items()},
         {d: {p: collect(r) for p, r in by_pair.items()} for d, by_pair in outage.items()},
