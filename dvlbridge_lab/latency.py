@@ -36,10 +36,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pty
+import select
 import statistics
 import subprocess
 import sys
+import threading
 import time
+import tty
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -72,6 +76,8 @@ BAUD = 115_200
 BITS_PER_BYTE = 10
 #: The process a loaded run competes with.
 CPU_HOG = "while True:\n    pass\n"
+#: The kernel's share: writes of one ensemble's size to a bare pty, and the time between them.
+PTY_WRITES, PTY_INTERVAL_S = 300, 0.02
 
 
 def wire_ms(nbytes: int, baud: int = BAUD) -> float:
@@ -82,6 +88,41 @@ def wire_ms(nbytes: int, baud: int = BAUD) -> float:
 def ms(samples_s: list[float]) -> dict[str, float]:
     """p50, p99 and max in milliseconds."""
     return {k: round(v / 1e3, 3) for k, v in percentiles(samples_s).items()}
+
+
+def pty_wakeup_s(nbytes: int, writes: int = PTY_WRITES) -> list[float]:
+    """From just before ``write()`` of ``nbytes`` to a bare pty to the moment a thread blocked
+    in ``select`` on its other side has them: what the kernel alone adds, on this machine."""
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    woke: list[int] = []
+    done = threading.Event()
+
+    def reader() -> None:
+        got = 0
+        while len(woke) < writes:
+            select.select([slave], [], [])
+            now = time.monotonic_ns()
+            got += len(os.read(slave, 65536))
+            if got >= nbytes:
+                woke.append(now)
+                got = 0
+        done.set()
+
+    thread = threading.Thread(target=reader, name="pty-reader", daemon=True)
+    thread.start()
+    wrote = []
+    try:
+        for _ in range(writes):
+            time.sleep(PTY_INTERVAL_S)
+            wrote.append(time.monotonic_ns())
+            os.write(master, b"\x7f" * nbytes)
+        if not done.wait(10.0):
+            raise BenchError(f"the pty reader woke for {len(woke)} of {writes} writes")
+    finally:
+        os.close(master)
+        os.close(slave)
+    return [(w - s) / 1e9 for s, w in zip(wrote, woke, strict=True)]
 
 
 @contextlib.contextmanager
@@ -270,6 +311,7 @@ def latency_runs(quick: bool, workdir: Path, config_file: Path) -> dict[str, Any
         seconds, workdir / "loaded-default", config_file, load=LOAD_PROCESSES, unit=None
     )
     nbytes = quiet.bytes_per_ensemble
+    kernel = pty_wakeup_s(nbytes)
     return {
         "e2e_latency_ms": ms(quiet.latency_s),
         "e2e_latency_loaded_ms": ms(loaded.latency_s),
@@ -283,6 +325,7 @@ def latency_runs(quick: bool, workdir: Path, config_file: Path) -> dict[str, Any
             "seconds_per_run": seconds,
             "drop_random": DROP_RANDOM,
             "bytes_per_ensemble": nbytes,
+            "pty_wakeup_ms": ms(kernel),
             "quiet": quiet.summary(),
             "loaded": loaded.summary(),
             "loaded_default_scheduling": default.summary(),

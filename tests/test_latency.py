@@ -17,7 +17,7 @@ import pytest
 from dvlbridge.pd0 import decode_all
 from dvlbridge_lab.bench import BenchError
 from dvlbridge_lab.harness import _kv_line
-from dvlbridge_lab.latency import BAUD, ClockOffset, match, wire_ms
+from dvlbridge_lab.latency import BAUD, ClockOffset, match, pty_wakeup_s, wire_ms
 
 
 def test_wire_time_of_an_ensemble() -> None:
@@ -46,6 +46,12 @@ def test_a_message_that_does_not_match_stops_the_benchmark(
 ) -> None:
     with pytest.raises(BenchError, match=why):
         match(arrivals, {5_000: 7, 5_001: 7}, {7: 1_000_000})
+
+
+def test_pty_wakeup_is_one_sample_per_write_and_never_negative() -> None:
+    samples = pty_wakeup_s(237, writes=5)
+    assert len(samples) == 5
+    assert all(0.0 <= s < 10.0 for s in samples)  # a time, not a clock reading
 
 
 def test_clock_offset_is_the_realtime_minus_monotonic_difference() -> None:
