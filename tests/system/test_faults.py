@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from structlog.testing import capture_logs
+from support.sockets import free_port
 from support.stages import HungStage
 
 from dvlbridge.repair.base import PAIRS, Array, Outcome, RepairRequest
@@ -85,13 +86,6 @@ def _events(bridge: BridgeProcess, name: str) -> list[dict[str, Any]]:
     return [e for e in bridge.log_lines() if isinstance(e, dict) and e.get("event") == name]
 
 
-def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-    return port
-
-
 # -- the serial port ------------------------------------------------------------
 
 
@@ -129,7 +123,7 @@ def test_serial_port_unplugged_and_back(tmp_path: Path) -> None:
 @pytest.mark.hil
 @pytest.mark.slow
 def test_udp_peer_absent_then_appears(tmp_path: Path) -> None:
-    port = _free_port()
+    port = free_port()
     url = f"udpout:127.0.0.1:{port}"
     with rig(tmp_path, ["--speed", "10", "--count", "120"], mavlink=url) as r:
         time.sleep(3.0)  # nobody listens: every datagram is refused by the kernel
@@ -192,7 +186,7 @@ class _TcpPeer:
 @pytest.mark.hil
 @pytest.mark.slow
 def test_tcp_peer_refusing_then_accepting(tmp_path: Path) -> None:
-    port = _free_port(socket.SOCK_STREAM)
+    port = free_port(socket.SOCK_STREAM)
     with rig(tmp_path, ["--speed", "10", "--count", "100"], mavlink=f"tcp:127.0.0.1:{port}") as r:
         time.sleep(2.5)  # connection refused on every attempt
         assert r.bridge.running()

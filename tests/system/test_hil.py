@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from support.sockets import free_port
 
 from dvlbridge.geometry import body_to_ned
 from dvlbridge.snapir import Trajectory, load_trajectory
@@ -35,12 +36,6 @@ DROPS = ["--drop", "1,2@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
 #: Four measured beams against the recording rotated by its attitude (m/s, per axis):
 #: the simulator's beam noise and bias are 1 mm/s each, PD0 quantizes to 1 mm/s.
 MEASURED_TOLERANCE = 0.012
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def window(trajectory: Trajectory, span: tuple[float, float]) -> set[int]:

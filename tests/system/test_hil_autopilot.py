@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 from support.browser import start_render
+from support.sockets import free_port
 
 from dvlbridge.autopilot.params import Autopilot
 from dvlbridge_lab.harness import BridgeProcess, SimProcess
@@ -29,12 +30,6 @@ pytestmark = pytest.mark.hil
 ORIGIN = (32.8201, 34.9551, -12.5)
 #: Looped: the simulator streams until the test stops it.
 SIM = ["--trajectory", "13", "--speed", "10", "--loop"]
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager
@@ -169,7 +164,7 @@ def test_health_reaches_the_ground_station(tmp_path: Path) -> None:
 
 
 def test_the_status_page_renders(tmp_path: Path) -> None:
-    port = free_tcp_port()
+    port = free_port(socket.SOCK_STREAM)
     autopilot = StandinAutopilot()
     config = f'[status]\nlisten = "127.0.0.1:{port}"\n'
     with running(tmp_path, autopilot, config) as bridge:
