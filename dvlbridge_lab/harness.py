@@ -34,8 +34,9 @@ from dvlbridge.repair.base import Outcome
 
 #: SIGTERM must end the bridge within this (the service asks for 1 s; the margin is for load).
 STOP_TIMEOUT_S = 5.0
-#: A repair whose attempts all came to these failed for want of history (start-up).
-FOR_WANT_OF_HISTORY = frozenset({Outcome.NO_HISTORY, Outcome.UNAVAILABLE})
+#: A repair whose attempts all came to these failed for want of history (start-up): a stage the
+#: trust rule skipped was not run, and the ones that ran lacked history.
+FOR_WANT_OF_HISTORY = frozenset({Outcome.NO_HISTORY, Outcome.UNAVAILABLE, Outcome.UNTRUSTED})
 #: Warnings the harness itself causes: the bridge starts before the simulator's
 #: pty exists, and the simulator hangs up at the end.
 EXPECTED_WARNINGS = frozenset({"serial.open_failed", "serial.lost"})

@@ -43,7 +43,7 @@ BLEND = "blend"
 #: trajectories 1-11 it beats the average one step ahead and in outages up to 10 s) and OutageNet
 #: before it: the best stage in long outages by leave-one-recording-out, and, with the shadow
 #: priors handing long outages over by age, the chain's 30 s outage error on the validation
-#: tails falls from 0.2070 to 0.1743 m/s at 1 s sampling (docs/repair.md).
+#: tails falls from 0.2069 to 0.1744 m/s at 1 s sampling (docs/repair.md).
 DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "outagenet", "constrained", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.

@@ -173,8 +173,9 @@ def test_a_drifting_stage_has_a_larger_prior_in_longer_outages() -> None:
 
 
 def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
-    """A chain of one stage repairs exactly as that stage does on the tail: the same samples
-    (warmed on the head), the same vector RMSE in every protocol."""
+    """A chain of one stage repairs as that stage does on the tail: the same samples (warmed on
+    the head), the same vector RMSE in every protocol up to the chain's PD0 beam quantisation
+    (1 mm/s: it runs inside the pipeline, on the ensembles the DVL would send)."""
     tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
     stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
     priors = loro_priors(stages, tails)
@@ -183,8 +184,8 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
         stages[:1], stages, tails, paper_geometry(), settings=ShadowSettings(), priors="loro"
     )
     for s in scores:
-        assert s.rmse[CHAIN] == pytest.approx(s.rmse["constrained"])
-        assert s.ratio["paper"] == pytest.approx(1.0)  # constrained beats the average here
+        assert s.rmse[CHAIN] == pytest.approx(s.rmse["constrained"], rel=0.03)
+        assert s.ratio["paper"] == pytest.approx(1.0, rel=0.03)  # constrained beats the average
         assert s.best["paper"] == "constrained"
     total = summary(scores)["1s"]
     assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
