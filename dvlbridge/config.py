@@ -100,6 +100,9 @@ class MavlinkConfig:
     autopilot_sysid: int = _opt(0, _between(0, 255), "0: the target_system's HEARTBEAT")
     autopilot_compid: int = _opt(0, _between(0, 255), "0: learned from its HEARTBEAT")
     signing_key_file: str = _opt("", doc="empty: no MAVLink 2 signing")
+    signing_state_file: str = _opt(
+        AUTO, doc='"auto": signing-state.json in $STATE_DIRECTORY (systemd); "": not kept'
+    )
     vision_position_delta: bool = _opt(False)
     odometry: bool = _opt(False)
     distance_sensor: bool = _opt(False)
@@ -407,4 +410,19 @@ def _cross_checks(config: Config, require_port: bool) -> list[str]:
         problem = key_file_problem(Path(config.mavlink.signing_key_file))
         if problem is not None:
             problems.append(problem)
+        problem = _state_file_problem(config.mavlink.signing_state_file)
+        if problem is not None:
+            problems.append(problem)
     return problems
+
+
+def _state_file_problem(value: str) -> str | None:
+    """Why an explicit ``signing_state_file`` cannot be kept where it says, or None."""
+    if value in ("", AUTO):
+        return None
+    path = Path(value)
+    if path.is_dir():
+        return f"mavlink.signing_state_file {path}: is a directory; name a file in it"
+    if not path.parent.is_dir():
+        return f"mavlink.signing_state_file {path}: the directory {path.parent} does not exist"
+    return None

@@ -18,6 +18,27 @@ it receives, as the signing specification describes:
   at most one minute older than the local timestamp;
 * an accepted timestamp newer than the local one moves the local one forward.
 
+The specification also asks that the timestamp be kept in persistent storage
+(at least once a minute) and that the one used at start-up be the later of
+the clock's and the stored one. :class:`SigningState` is what is kept, and
+the rules around it are here, without I/O (the runtime writes the file):
+
+* a saved *checkpoint* reserves :data:`RESERVE_TICKS` ahead of the local
+  timestamp, and the local timestamp never passes the reservation without a
+  new checkpoint being handed to :attr:`Signing.persist` first, so every
+  timestamp sent or accepted so far is at most the last checkpoint's, even
+  after a crash;
+* a *clean* state, written at a normal stop, holds the exact local timestamp
+  and every stream's last accepted timestamp: restored, the next outgoing
+  timestamp is greater than any sent before, and a replay of any message
+  accepted before the stop is refused (:attr:`Verdict.REPLAYED`);
+* restored from a checkpoint (the bridge did not stop cleanly, so messages
+  may have been accepted after it), the reservation also becomes a *floor*:
+  no incoming timestamp at or below it is accepted on any stream. The
+  autopilot's new messages pass it once it has taken one of the bridge's
+  (whose timestamps start above it), as the specification has every signer
+  move its timestamp forward to a newer accepted one.
+
 pymavlink computes outgoing signatures (the encoder configures its
 ``MAVLink.signing``). Incoming ones are checked here rather than by
 pymavlink's ``check_signature``, because that records a stream's timestamp
@@ -30,10 +51,13 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import json
 import os
 import stat
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -54,6 +78,14 @@ SIGNATURE_BLOCK = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 SIGNATURE_BYTES = 6
 #: The link id of the bridge's one MAVLink connection.
 LINK_ID = 0
+#: How far ahead of the local timestamp a checkpoint reserves (30 s of ticks): the runtime
+#: saves one at least every 10 s, so the reservation is renewed long before it is reached.
+RESERVE_TICKS = 30 * TICKS_PER_S
+#: The format of a saved :class:`SigningState`.
+STATE_VERSION = 1
+
+#: (system id, component id, link id) of an incoming stream.
+Stream = tuple[int, int, int]
 
 
 class Verdict(enum.Enum):
@@ -64,6 +96,73 @@ class Verdict(enum.Enum):
     BAD_SIGNATURE = "bad_signature"
     REPLAYED = "replayed"
     STALE_STREAM = "stale_stream"
+
+
+@dataclass(frozen=True)
+class SigningState:
+    """What a link's signing keeps across restarts.
+
+    ``timestamp``: no timestamp sent or accepted so far is greater (exact when
+    ``clean``, a reservation otherwise); ``streams``: the last timestamp
+    accepted per incoming stream; ``floor``: incoming timestamps at or below
+    it are refused on every stream.
+    """
+
+    timestamp: int
+    streams: Mapping[Stream, int] = field(default_factory=dict)
+    floor: int = 0
+    clean: bool = False
+
+    def dumps(self) -> str:
+        """The state as one line of JSON (what the runtime writes)."""
+        streams = [[*stream, ts] for stream, ts in sorted(self.streams.items())]
+        body = {
+            "version": STATE_VERSION,
+            "timestamp": self.timestamp,
+            "floor": self.floor,
+            "clean": self.clean,
+            "streams": streams,
+        }
+        return json.dumps(body, separators=(",", ":")) + "\n"
+
+    @classmethod
+    def loads(cls, text: str) -> SigningState:
+        """Parse :meth:`dumps`' output; :class:`ValueError` says what is wrong with it."""
+        try:
+            body = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"not JSON ({err})") from None
+        if not isinstance(body, dict) or body.get("version") != STATE_VERSION:
+            raise ValueError(f"not a version {STATE_VERSION} signing state")
+        clean = body.get("clean")
+        if not isinstance(clean, bool):
+            raise ValueError("clean must be true or false")
+        return cls(
+            _timestamp(body.get("timestamp"), "timestamp"),
+            _streams(body.get("streams")),
+            _timestamp(body.get("floor"), "floor"),
+            clean,
+        )
+
+
+def _timestamp(value: Any, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_TIMESTAMP:
+        raise ValueError(f"{what} must be an integer from 0 to {MAX_TIMESTAMP}, got {value!r}")
+    return value
+
+
+def _streams(value: Any) -> dict[Stream, int]:
+    if not isinstance(value, list):
+        raise ValueError("streams must be a list")
+    out: dict[Stream, int] = {}
+    for item in value:
+        if not isinstance(item, list) or len(item) != 4:
+            raise ValueError(f"a stream is [system, component, link, timestamp], got {item!r}")
+        ids = item[:3]
+        if any(isinstance(i, bool) or not isinstance(i, int) or not 0 <= i <= 255 for i in ids):
+            raise ValueError(f"stream ids must be integers from 0 to 255, got {ids!r}")
+        out[(ids[0], ids[1], ids[2])] = _timestamp(item[3], "a stream's timestamp")
+    return out
 
 
 def key_file_problem(path: Path) -> str | None:
@@ -120,7 +219,12 @@ def signature_fields(frame: bytes) -> tuple[int, int, bytes] | None:
 
 
 class Signing:
-    """One link's signing state: the key, the local timestamp and the incoming streams."""
+    """One link's signing state: the key, the local timestamp and the incoming streams.
+
+    ``persist``, when set, is handed a checkpoint (:meth:`checkpoint`) before the
+    local timestamp passes the last one's reservation; it must keep it (the
+    runtime writes it to the state file) before returning.
+    """
 
     def __init__(self, key: bytes, clock: Callable[[], float], link_id: int = LINK_ID) -> None:
         if len(key) != KEY_BYTES:
@@ -129,14 +233,25 @@ class Signing:
         self.link_id = link_id
         self._clock = clock
         self.timestamp = ticks(clock())
-        self._streams: dict[tuple[int, int, int], int] = {}
+        self._streams: dict[Stream, int] = {}
+        self._floor = 0
+        #: The timestamp the last checkpoint reserved (0: none yet).
+        self.reserved = 0
+        self.persist: Callable[[SigningState], object] | None = None
 
     def _now(self) -> int:
         return max(self.timestamp, ticks(self._clock()))
 
+    def _advance(self, timestamp: int) -> None:
+        """Move the local timestamp to ``timestamp``, checkpointing first when it passes the
+        reservation (before the message that carries it is sent or acted on)."""
+        self.timestamp = timestamp
+        if self.persist is not None and timestamp > self.reserved:
+            self.persist(self.checkpoint())
+
     def next_timestamp(self) -> int:
         """The timestamp of the next outgoing message: newer than the last, at least the clock."""
-        self.timestamp = min(MAX_TIMESTAMP, max(self.timestamp + 1, ticks(self._clock())))
+        self._advance(min(MAX_TIMESTAMP, max(self.timestamp + 1, ticks(self._clock()))))
         return self.timestamp
 
     def signature(self, frame: bytes) -> bytes:
@@ -153,10 +268,31 @@ class Signing:
             return Verdict.BAD_SIGNATURE
         stream = (system, component, link_id)
         last = self._streams.get(stream)
-        if last is not None and timestamp <= last:
+        if timestamp <= self._floor or (last is not None and timestamp <= last):
             return Verdict.REPLAYED
         if last is None and timestamp + NEW_STREAM_WINDOW_TICKS < self._now():
             return Verdict.STALE_STREAM
         self._streams[stream] = timestamp
-        self.timestamp = max(self.timestamp, timestamp)
+        if timestamp > self.timestamp:
+            self._advance(timestamp)
         return Verdict.ACCEPTED
+
+    # -- keeping the state across restarts ------------------------------------------------------
+
+    def checkpoint(self) -> SigningState:
+        """The state to save while running: a reservation :data:`RESERVE_TICKS` ahead."""
+        self.reserved = max(self.reserved, min(MAX_TIMESTAMP, self.timestamp + RESERVE_TICKS))
+        return SigningState(self.reserved, dict(self._streams), self._floor, clean=False)
+
+    def final_state(self) -> SigningState:
+        """The state to save at a clean stop (nothing is sent or accepted after it)."""
+        return SigningState(self.timestamp, dict(self._streams), self._floor, clean=True)
+
+    def restore(self, state: SigningState) -> None:
+        """Continue from a saved state (before the first message): the local timestamp starts
+        at the later of the clock and the state, the streams carry on, and a checkpoint's
+        reservation becomes the floor."""
+        self.timestamp = max(self.timestamp, ticks(self._clock()), state.timestamp)
+        for stream, timestamp in state.streams.items():
+            self._streams[stream] = max(self._streams.get(stream, 0), timestamp)
+        self._floor = max(self._floor, state.floor, 0 if state.clean else state.timestamp)

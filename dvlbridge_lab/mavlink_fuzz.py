@@ -21,8 +21,12 @@ to :class:`~dvlbridge.mavlink_out.MavlinkParser` cut into chunks anywhere.
 
 Anything raised is an *unexpected exception* (:class:`~dvlbridge_lab.commands.fuzz.Findings`).
 
-Three trust set-ups are drawn. ``signed``: signing on, the autopilot identified
-by its HEARTBEAT; strangers may use its ids and come first. ``configured``:
+Four trust set-ups are drawn. ``signed``: signing on, the autopilot identified
+by its HEARTBEAT; strangers may use its ids and come first. ``restored``:
+signing on, the autopilot's ids configured, and the signing restored from the
+checkpoint a bridge that did not stop cleanly left (:data:`RESTORED`);
+strangers also replay the autopilot's frames from before the restart (signed
+with the key, timestamps up to the checkpoint's), first or anywhere. ``configured``:
 no signing, the autopilot's ids configured; strangers come anywhere but never
 use both of its ids (without signing, such a frame *is* the autopilot's, the
 limit signing exists for). ``heartbeat``: no signing, the autopilot identified
@@ -41,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge.mavlink_out import ACTED_ON, MavlinkParser
-from dvlbridge.signing import SIGNATURE_BLOCK, Signing, ticks
+from dvlbridge.signing import SIGNATURE_BLOCK, TICKS_PER_S, Signing, SigningState, ticks
 
 if TYPE_CHECKING:
     from hypothesis.strategies import DrawFn, SearchStrategy
@@ -52,7 +56,11 @@ KEY = bytes(range(1, 33))
 STRANGER_KEY = bytes(32)
 #: The fixed clock of every case (Unix seconds).
 NOW = 1_765_000_000.0
-MODES = ("signed", "configured", "heartbeat")
+MODES = ("signed", "restored", "configured", "heartbeat")
+SIGNED_MODES = frozenset({"signed", "restored"})
+#: The checkpoint of the ``restored`` set-up: a reservation a minute past the clock, and the
+#: autopilot's stream as it was saved before that.
+RESTORED = SigningState(ticks(NOW) + 60 * TICKS_PER_S, {(*AUTOPILOT, 0): ticks(NOW) - 10**6})
 
 
 @dataclass(frozen=True)
@@ -71,8 +79,10 @@ class LinkCase:
 
 
 def parser_for(mode: str) -> MavlinkParser:
-    signing = Signing(KEY, lambda: NOW) if mode == "signed" else None
-    fixed = AUTOPILOT if mode == "configured" else (0, 0)
+    signing = Signing(KEY, lambda: NOW) if mode in SIGNED_MODES else None
+    if signing is not None and mode == "restored":
+        signing.restore(RESTORED)
+    fixed = AUTOPILOT if mode in ("configured", "restored") else (0, 0)
     return MavlinkParser(
         AUTOPILOT[0], autopilot_system=fixed[0], autopilot_component=fixed[1], signing=signing
     )
@@ -122,6 +132,12 @@ def sender(system: int, component: int, key: bytes | None, timestamp: int = 0) -
         mav.signing.timestamp = timestamp or ticks(NOW)
         mav.signing.sign_outgoing = True
     return mav
+
+
+def genuine_start(mode: str) -> int:
+    """The autopilot's first timestamp: the clock's, or, restored, just past the checkpoint
+    (it has taken one of the restarted bridge's messages)."""
+    return RESTORED.timestamp + 1 if mode == "restored" else ticks(NOW)
 
 
 def message(kind: int, value: float) -> Any:
@@ -185,7 +201,7 @@ def link_cases() -> SearchStrategy[LinkCase]:
     )
 
     def genuine_frames(draw: DrawFn, mode: str) -> list[bytes]:
-        mav = sender(*AUTOPILOT, KEY if mode == "signed" else None)
+        mav = sender(*AUTOPILOT, KEY if mode in SIGNED_MODES else None, genuine_start(mode))
         kinds = draw(st.lists(st.tuples(st.integers(0, 5), values), min_size=1, max_size=8))
         frames = [bytes(message(6, 0.0).pack(mav))]
         for kind, value in kinds:
@@ -203,16 +219,20 @@ def link_cases() -> SearchStrategy[LinkCase]:
                 st.tuples(st.integers(0, 300), st.integers(0, 255), st.integers(0, 3))
             )
             damaged = mutate(frame, pos, value, op)
-            if choice == 2 and mode == "signed":
+            if choice == 2 and mode in SIGNED_MODES:
                 return with_crc(damaged)  # a signed frame altered, CRC right: its signature is not
             # unsigned, an unchanged copy would be a replay, which only signing can refuse
             return damaged if damaged != frame else b"\xfd"
-        if choice == 3 and earlier and mode == "signed":
+        if choice == 3 and earlier and mode in SIGNED_MODES:
             return draw(st.sampled_from(earlier))  # a replay
+        if choice == 4 and mode == "restored":  # recorded before the restart
+            stamp = RESTORED.timestamp - draw(st.integers(0, 10**7))
+            mav = sender(*AUTOPILOT, KEY, stamp)
+            return bytes(message(draw(st.integers(0, 6)), draw(values)).pack(mav))
         system, component = draw(ids)
-        if mode != "signed" and (system, component) == AUTOPILOT:
+        if mode not in SIGNED_MODES and (system, component) == AUTOPILOT:
             component = (component + 1) % 256
-        key = draw(st.sampled_from([None, STRANGER_KEY, KEY if mode != "signed" else None]))
+        key = draw(st.sampled_from([None, STRANGER_KEY, None if mode in SIGNED_MODES else KEY]))
         stamp = ticks(NOW) + draw(st.integers(-(10**7), 2**40))
         mav = sender(system, component, key, max(1, stamp))
         return bytes(message(draw(st.integers(0, 6)), draw(values)).pack(mav))

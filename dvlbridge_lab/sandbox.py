@@ -350,7 +350,8 @@ def drop_capabilities() -> None:
 
 
 def environment(unit: ServiceUnit, ids: Identity, passed: dict[str, str]) -> dict[str, str]:
-    """What systemd gives a service: a clean environment, the unit's Environment=, ``passed``."""
+    """What systemd gives a service: a clean environment (with ``STATE_DIRECTORY`` for a
+    ``StateDirectory=``), the unit's Environment=, ``passed``."""
     env = {
         "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin",
         "HOME": ids.home,
@@ -359,6 +360,8 @@ def environment(unit: ServiceUnit, ids: Identity, passed: dict[str, str]) -> dic
         "SHELL": ids.shell,
         "LANG": os.environ.get("LANG", "C.UTF-8"),
     }
+    if unit.state_directories:
+        env["STATE_DIRECTORY"] = ":".join(f"/var/lib/{n}" for n in unit.state_directories)
     return env | unit.environment | passed
 
 

@@ -1,6 +1,7 @@
 """What a process may do, as JSON on stdout: run by ``dvlbridge sandbox-run --probe PATH...``.
 
-Each PATH is tried for writing (a file is created and removed); the report
+Each PATH is tried for writing (a file is created, one is replaced atomically,
+both are removed); the report
 also holds the process's identity, its seccomp and privilege state from
 /proc, its scheduling, a mapping both writable and executable, socket
 families and a system call that the unit refuses.
@@ -18,6 +19,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from dvlbridge.runtime.signing_state import write_atomically
 from dvlbridge_lab.sandbox import PR_GET_MDWE, PR_GET_NO_NEW_PRIVS, iter_status, prctl
 
 #: Families the probe tries to open a socket of.
@@ -29,12 +31,16 @@ def _outcome(err: OSError | None) -> str:
 
 
 def try_write(directory: str) -> str:
-    """Make a folder in ``directory`` and a file in it (as a recorder would), then remove both."""
+    """Make a folder in ``directory``, a file in it (as a recorder would) and replace a file
+    atomically (as the signing state is saved), then remove them."""
     folder = Path(directory) / f".probe-{uuid.uuid4().hex}"
     try:
         folder.mkdir()
         (folder / "file").write_bytes(b"probe")
         (folder / "file").unlink()
+        write_atomically(folder / "state", "probe")
+        write_atomically(folder / "state", "probe again")
+        (folder / "state").unlink()
         folder.rmdir()
     except OSError as err:
         return _outcome(err)

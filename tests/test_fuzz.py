@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import struct
 from pathlib import Path
 
@@ -13,11 +14,11 @@ from hypothesis import HealthCheck, given, settings
 from dvlbridge import pd0
 from dvlbridge.mavlink_out import MavlinkParser
 from dvlbridge.pd0 import ErrorKind, Pd0Decoder, checksum
-from dvlbridge.signing import Signing, Verdict
+from dvlbridge.signing import Signing, SigningState, Verdict
 from dvlbridge_lab import mavlink_fuzz
 from dvlbridge_lab.commands import fuzz
 from dvlbridge_lab.commands.fuzz import FuzzCase, check_case, mutate, repair
-from dvlbridge_lab.mavlink_fuzz import LinkCase, check_link_case
+from dvlbridge_lab.mavlink_fuzz import SIGNED_MODES, LinkCase, check_link_case
 
 CI_EXAMPLES = 300
 ci = settings(
@@ -142,7 +143,20 @@ def test_a_parser_that_trusts_any_signature_is_caught(monkeypatch: pytest.Monkey
     monkeypatch.setattr(Signing, "verify", gullible)
     findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
     assert "strangers changed the output" in findings.violations
-    assert findings.violations["strangers changed the output"].mode == "signed"
+    assert findings.violations["strangers changed the output"].mode in SIGNED_MODES
+
+
+def test_a_restored_signing_that_forgets_its_floor_is_caught(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    real = Signing.restore
+
+    def forgetful(self: Signing, state: SigningState) -> None:
+        real(self, dataclasses.replace(state, clean=True))  # as if the stop had been clean
+
+    monkeypatch.setattr(Signing, "restore", forgetful)
+    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    assert findings.violations["strangers changed the output"].mode == "restored"
 
 
 def test_a_parser_that_follows_every_heartbeat_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:

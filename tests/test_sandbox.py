@@ -147,6 +147,7 @@ def test_probe_sees_the_units_restrictions(dirs: Dirs) -> None:
         readonly, "EROFS"
     )
     assert dirs.state.stat().st_uid == ids.uid
+    assert probe["environment"]["STATE_DIRECTORY"] == state  # where the signing state goes
     # the unit's scheduling, set before the privileges were dropped, as systemd does
     sched = UNIT.scheduling
     policy = getattr(os, f"SCHED_{(sched.cpu_policy or 'other').upper()}")

@@ -50,6 +50,7 @@ from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.repair.shadow import ShadowRound
 from dvlbridge.runtime.dvl_port import DvlPort, wall_us
 from dvlbridge.runtime.link import MavlinkLink
+from dvlbridge.runtime.signing_state import SigningStateFile, state_path
 from dvlbridge.runtime.status_server import StatusServer
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
@@ -118,6 +119,8 @@ class Bridge:
         self.config = config
         self.port = DvlPort(config, self.sources.source, self)
         encoder, parser = build_link(config.mavlink, time.time)
+        self.signing_state = SigningStateFile(state_path(config.mavlink), parser.signing)
+        self.signing_state.start()  # before the first message is signed
         self.pipeline = Pipeline(
             config, configured_chain(config, self._runner), encoder, boot_s=time.monotonic()
         )
@@ -175,6 +178,7 @@ class Bridge:
                     group.create_task(self._pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
+                    group.create_task(self.signing_state.run(), name="signing_state"),
                 ]
                 sd_notify("READY=1")
                 await self._stop.wait()
@@ -191,6 +195,7 @@ class Bridge:
             self._runner.close()
             self.port.close()
             self.link.close()
+            self.signing_state.close()
             if self.status_server is not None:
                 await self.status_server.close()
             self._log_stats("stats.final")
@@ -225,6 +230,7 @@ class Bridge:
         mav = config.mavlink
         if link is not None:
             self.pipeline.encoder, self.link.parser = link
+            self.signing_state.replace(link[1].signing)
         self.pipeline.reconfigure(config, chain)
         self.pilot.reconfigure(config, self.pipeline.encoder)
         self._send_all(self.pilot.stages_disabled(chain.unavailable, time.monotonic()))
@@ -373,6 +379,7 @@ class Bridge:
             mavlink_ignored=self.link.parser.stats.ignored,
             mavlink_rejected=dict(self.link.parser.stats.rejected),
             autopilot=self.link.parser.autopilot,
+            **self.signing_state.stats_fields(),
             **self.port.stats_fields(),
         )
 

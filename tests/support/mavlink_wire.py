@@ -6,6 +6,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from dvlbridge.mavlink_out import InputStats
+
 
 def wire(msg: Any, system: int = 1, component: int = 1) -> Any:
     """``msg`` packed as (system, component) and parsed back by pymavlink."""
@@ -22,3 +24,8 @@ def decode(data: bytes) -> list[Any]:
 
 def param_value(name: str, value: float, kind: int = mavlink2.MAV_PARAM_TYPE_REAL32) -> Any:
     return wire(mavlink2.MAVLink_param_value_message(name.encode(), value, kind, 10, 0))
+
+
+def judged(stats: InputStats) -> int:
+    """How many frames a :class:`~dvlbridge.mavlink_out.MavlinkParser` has come to a verdict on."""
+    return stats.accepted + stats.ignored + sum(stats.rejected.values())
