@@ -232,7 +232,11 @@ class Pipeline:
         step: BodyVelocity | NoVelocity
         if isinstance(result, RepairFailure):
             log.info(
-                "repair.failed", ensemble=number, missing=pending.request.missing, attempts=attempts
+                "repair.failed",
+                ensemble=number,
+                missing=pending.request.missing,
+                history=len(pending.request.history),
+                attempts=attempts,
             )
             step = self.solver.repair_failed()
         else:

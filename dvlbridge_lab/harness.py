@@ -28,14 +28,12 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from dvlbridge.repair.base import Outcome
+from dvlbridge.repair.base import HISTORY
 
 #: Recorded time per ensemble (the Navigator pings at 1 Hz).
 
 #: SIGTERM must end the bridge within this (the service asks for 1 s; the margin is for load).
 STOP_TIMEOUT_S = 5.0
-#: A repair whose attempts all came to these failed for want of history (start-up).
-FOR_WANT_OF_HISTORY = frozenset({Outcome.NO_HISTORY, Outcome.UNAVAILABLE})
 #: Warnings the harness itself causes: the bridge starts before the simulator's
 #: pty exists, and the simulator hangs up at the end.
 EXPECTED_WARNINGS = frozenset({"serial.open_failed", "serial.lost"})
@@ -171,7 +169,8 @@ class BridgeLog:
     sent_usec: dict[int, int] = field(default_factory=dict)  # message time_usec -> ensemble
     sent_stage: dict[int, str] = field(default_factory=dict)  # ensemble -> stage that answered
     none: dict[int, str] = field(default_factory=dict)  # ensemble number -> reason
-    no_history: set[int] = field(default_factory=set)  # repairs failed for want of history
+    no_history: set[int] = field(default_factory=set)  # repairs failed with a short history
+    dropped: dict[int, str] = field(default_factory=dict)  # dropped as stale -> why
     levels: Counter[str] = field(default_factory=Counter)
     events: Counter[tuple[str, str]] = field(default_factory=Counter)  # (level, event)
     unparsed: list[str] = field(default_factory=list)  # lines that are not JSON events
@@ -322,9 +321,11 @@ class BridgeProcess:
             elif event == "velocity.none":
                 out.none[int(item["ensemble"])] = str(item.get("reason"))
             elif event == "repair.failed":
-                outcomes = {Outcome(attempt[1]) for attempt in item.get("attempts", [])}
-                if Outcome.NO_HISTORY in outcomes and outcomes <= FOR_WANT_OF_HISTORY:
+                # with fewer rows than HISTORY, the last fallback (average) cannot answer
+                if int(item.get("history", HISTORY)) < HISTORY:
                     out.no_history.add(int(item["ensemble"]))
+            elif event == "ensemble.dropped_stale":
+                out.dropped[int(item["ensemble"])] = str(item.get("why"))
             elif event == "stats.final":
                 out.final = item
             elif event == "serial.connected":

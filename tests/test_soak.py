@@ -15,7 +15,13 @@ from dvlbridge_lab.harness import BridgeLog, SimReport
 
 #: Warnings a checkout without trained models adds (its network stages are disabled).
 NO_MODEL_WARNINGS = frozenset({"repair.stage_disabled", "repair.sigma_default"})
-MAX_STALE = 4
+#: Ensembles of the short soak (400 at 40x: one every 25 ms of wall time).
+ENSEMBLES = 400
+#: Stale drops accepted in the short soak. They are the bridge's counted and logged answer to a
+#: scheduling stall, not a loss: a 0.4 s stall (the bridge stopped with SIGSTOP) drops 6 to 9,
+#: three runs beside two busy loops dropped none. A tenth of the run is about a second of
+#: stalls in ten, far beyond a busy machine, and a bridge too slow to keep up exceeds it.
+MAX_STALE = ENSEMBLES // 10
 
 
 def expected_warnings() -> frozenset[str]:
@@ -44,6 +50,36 @@ def test_account_separates_start_up_repairs_without_history() -> None:
     valid, missing, reasons = account(sim, log)
     assert (valid, missing) == (13, [])
     assert reasons == Counter({soak.START_UP: 3, "repair_failed": 1})
+
+
+def test_account_names_stale_drops_and_repairs_after_a_gap() -> None:
+    sim = SimReport(sent=20, lost={9})
+    # 5-8 sent, 9 destroyed, 10-12 dropped as stale: a gap of five ensembles (> HISTORY_GAP),
+    # so 13 fails for want of history; 17 fails with the history of 14-16 (a real failure)
+    log = BridgeLog(
+        sent=[1, 2, 3, 4, 5, 6, 7, 8, 14, 15, 16, 18, 19, 20],
+        none={13: "repair_failed", 17: "repair_failed"},
+        no_history={13, 17},
+        dropped={10: "too_old", 11: "too_old", 12: "queue_full"},
+    )
+    valid, missing, reasons = account(sim, log)
+    assert (valid, missing) == (19, [])
+    assert reasons == Counter({soak.STALE: 3, soak.AFTER_GAP: 1, "repair_failed": 1})
+    # a gap no longer than HISTORY_GAP keeps the history: 13 had 7, 8 and 10
+    log.dropped = {11: "too_old", 12: "too_old"}
+    log.sent.append(10)
+    assert account(sim, log)[2] == Counter({soak.STALE: 2, "repair_failed": 2})
+
+
+def test_a_valid_ensemble_without_any_trace_fails_the_run() -> None:
+    sim = SimReport(sent=6, stopped=True)
+    log = BridgeLog(sent=[1, 2, 3, 5, 6], dropped={}, final={"queue_dropped": 1})
+    valid, missing, reasons = account(sim, log)
+    result = soak.SoakResult(sim, log, 5, valid, missing, reasons, 1, 1, 1, None, 1.0, 0, 0.1)
+    problems = result.problems(max_stale=4)
+    assert missing == [4]
+    assert any("neither a message nor a reason: [4]" in p for p in problems)
+    assert any("1 stale drops counted but 0 logged" in p for p in problems)
 
 
 def test_account_without_any_trace() -> None:
@@ -75,17 +111,23 @@ def test_sim_log_parsing(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_short_soak(tmp_path: Path) -> None:
     result = soak.soak(
-        400,
+        ENSEMBLES,
         40.0,
         tmp_path,
         sim_args=["--drop-random", "0.05", "--corrupt", "0.05", "--seed", "4"],
     )
-    # a scheduling stall on a loaded machine may make the bridge drop a stale burst
+    # a scheduling stall on a loaded machine may make the bridge drop a stale burst, and the
+    # two-beam ensembles right after a long one cannot be repaired: both counted and logged
     assert result.problems(expected_warnings(), max_stale=MAX_STALE) == []
-    assert result.sim.sent == 400
+    assert result.sim.sent == ENSEMBLES
     assert result.sim.lost, "the run should include destroyed ensembles"
     assert result.sim.random_dropouts > 0
-    unexplained = result.valid - result.messages - result.stale_dropped
-    assert unexplained == sum(result.no_velocity.values())  # start-up repairs only
-    assert result.messages > 350
-    assert result.bridge.final["checksum_errors"] > 0
+    assert result.missing == []
+    assert result.valid == result.messages + sum(result.no_velocity.values())
+    assert set(result.no_velocity) <= soak.ACCOUNTED
+    final = result.bridge.final
+    assert result.no_velocity[soak.STALE] == final["queue_dropped"] <= MAX_STALE
+    repairs_failed = result.no_velocity[soak.START_UP] + result.no_velocity[soak.AFTER_GAP]
+    assert repairs_failed <= final["no_velocity"].get("repair_failed", 0)
+    assert result.messages > 0.8 * result.valid
+    assert final["checksum_errors"] > 0

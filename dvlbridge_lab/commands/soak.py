@@ -13,10 +13,19 @@ listens on. At the end it prints:
 * the bridge's RSS after warm-up and at the end, and its peak;
 * warning and error log lines, beyond the injected faults.
 
-Each ensemble is traced by number through the bridge's ``velocity.sent``
-and ``velocity.none`` events, so the bridge runs at log level debug. The
-bridge flushes its input when it opens the port, so ensembles sent before it
-first connected are not counted as sent to it.
+Each ensemble is traced by number through the bridge's ``velocity.sent``,
+``velocity.none`` and ``ensemble.dropped_stale`` events, so the bridge runs at
+log level debug. The bridge flushes its input when it opens the port, so
+ensembles sent before it first connected are not counted as sent to it.
+
+Every valid ensemble must come to its message or to an outcome the bridge
+counts, logs and bounds (:data:`ACCOUNTED`): a stale drop after a scheduling
+stall (at most ``max_stale``), or a repair that failed for want of history
+because the ensembles before it never reached the solver (the start, or a gap
+of destroyed and stale-dropped ensembles longer than ``[dvl]
+max_history_gap_s``, after which the history is too old to use). Anything else
+without a message (a valid ensemble with no trace, a repair that failed with
+history) fails the run.
 
 The processes and the listener come from :mod:`dvlbridge_lab.harness`.
 """
@@ -34,7 +43,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from dvlbridge.config import DvlConfig
 from dvlbridge.repair.base import HISTORY
+from dvlbridge.velocity import NoVelocity
 
 #: Recorded time per ensemble (the Navigator pings at 1 Hz).
 from dvlbridge_lab.harness import (
@@ -57,6 +68,16 @@ MAX_RSS_GROWTH_KB = 5 * 1024
 #: A two-beam ensemble among the first ones the bridge sees cannot be repaired:
 #: the estimators need HISTORY complete beam vectors first. Counted apart.
 START_UP = "no_history_at_start"
+#: The same after a gap in what reached the solver (ensembles destroyed by the simulator or
+#: dropped as stale): a history older than max_history_gap_s is forgotten.
+AFTER_GAP = "no_history_after_gap"
+#: Ensembles the bridge dropped as stale (``ensemble.dropped_stale``), by reason.
+STALE = "dropped_stale"
+#: Outcomes without a message that the bridge counts, logs and bounds.
+ACCOUNTED = frozenset({START_UP, AFTER_GAP, STALE})
+#: The solver forgets its history across a gap of more ensembles than this (the default
+#: ``[dvl] max_history_gap_s`` at one ensemble per ENSEMBLE_PERIOD_S).
+HISTORY_GAP = round(DvlConfig().max_history_gap_s / ENSEMBLE_PERIOD_S)
 
 
 # -- accounting ------------------------------------------------------------------
@@ -68,8 +89,8 @@ class SoakResult:
     bridge: BridgeLog
     messages: int
     valid: int  # valid ensembles sent while the bridge was connected
-    missing: list[int]  # valid ensembles with neither a velocity nor a reason
-    no_velocity: Counter[str]
+    missing: list[int]  # valid ensembles with no trace at all
+    no_velocity: Counter[str]  # valid ensembles without a message, by outcome
     rss_start_kb: int | None
     rss_end_kb: int | None
     rss_peak_kb: int | None
@@ -86,7 +107,7 @@ class SoakResult:
 
     @property
     def stale_dropped(self) -> int:
-        """Ensembles the bridge's input queue dropped as stale (a burst after a stall)."""
+        """Ensembles the bridge's input queue dropped as stale (its own count)."""
         return int(self.bridge.final.get("queue_dropped", 0))
 
     def problems(
@@ -107,22 +128,24 @@ class SoakResult:
                 f"the pty dropped {self.sim.writes_short + self.sim.writes_unplugged} ensembles "
                 "(the bridge did not keep up: lower --speed)"
             )
-        stale = self.stale_dropped
-        if len(self.missing) > stale:
+        if self.missing:
             out.append(
-                f"{len(self.missing)} valid ensembles produced neither a message nor a reason "
-                f"({stale} of them may be the bridge's stale drops)"
+                f"{len(self.missing)} valid ensembles produced neither a message nor a reason: "
+                f"{self.missing[:10]}"
             )
+        stale = self.stale_dropped
         if stale > max_stale:
             out.append(f"the bridge dropped {stale} ensembles as stale (allowed {max_stale})")
+        if len(self.bridge.dropped) != stale:
+            out.append(f"{stale} stale drops counted but {len(self.bridge.dropped)} logged")
         if self.messages != len(self.bridge.sent):
             out.append(
                 f"{len(self.bridge.sent)} velocities sent but {self.messages} messages received"
             )
-        failures = {k: n for k, n in self.no_velocity.items() if k != START_UP}
+        failures = {k: n for k, n in self.no_velocity.items() if k not in ACCOUNTED}
         if failures:
             out.append(f"valid ensembles without a velocity: {failures}")
-        else:  # start-up ensembles without history lose the velocity, and say so
+        else:  # repairs without history lose the velocity, and say so
             expected_warnings |= {"velocity.lost", "repair.stage_failed"}
         growth = self.rss_growth_kb
         if growth is None or growth > MAX_RSS_GROWTH_KB:
@@ -137,27 +160,52 @@ class SoakResult:
 
 
 def account(sim: SimReport, bridge: BridgeLog) -> tuple[int, list[int], Counter[str]]:
-    """(valid ensembles offered, valid ones with no trace, no-velocity reasons of valid ones).
+    """(valid ensembles offered, valid ones with no trace, outcomes of valid ones without a
+    message).
 
     The bridge saw the stream from the first ensemble it traced on; before
-    that it was not connected (its port flushes on open). A repair that
-    failed for want of history while the bridge had sent fewer than HISTORY
-    velocities (it cannot have the history yet) is counted as :data:`START_UP`.
+    that it was not connected (its port flushes on open). A stale drop counts
+    as :data:`STALE`; a repair that failed for want of history while the
+    solver cannot have had HISTORY velocities (:func:`history_short`) counts as
+    :data:`START_UP` or :data:`AFTER_GAP`; any other reason is the bridge's.
     """
-    traced = set(bridge.sent) | set(bridge.none)
+    processed = sorted(set(bridge.sent) | set(bridge.none))
+    traced = set(processed) | set(bridge.dropped)
     if not traced:
         return 0, [], Counter()
     first = min(traced)
-    sent = set(bridge.sent)
-    ordered = sorted(sent)
     expected = [n for n in range(first, sim.sent + 1) if n not in sim.lost]
     missing = [n for n in expected if n not in traced]
     reasons: Counter[str] = Counter()
     for n in expected:
-        if n in bridge.none and n not in sent:
-            start_up = n in bridge.no_history and bisect.bisect_left(ordered, n) < HISTORY
-            reasons[START_UP if start_up else bridge.none[n]] += 1
+        if n in bridge.dropped:
+            reasons[STALE] += 1
+        elif n in bridge.none and n not in bridge.sent:
+            short = history_short(n, processed, bridge) if n in bridge.no_history else None
+            reasons[short or bridge.none[n]] += 1
     return len(expected), missing, reasons
+
+
+def history_short(n: int, processed: Sequence[int], bridge: BridgeLog) -> str | None:
+    """Why the solver had fewer than HISTORY velocities at ensemble ``n`` for a reason the
+    bridge accounts for (START_UP, or AFTER_GAP), or None.
+
+    The history is the velocities solved since the solver last forgot it: at the start,
+    across a gap of more than HISTORY_GAP ensembles that never reached it, or at an ensemble
+    without a velocity for another reason than a failed repair (a failed repair keeps it).
+    """
+    solved, later = 0, n
+    for m in reversed(processed[: bisect.bisect_left(processed, n)]):
+        if later - m > HISTORY_GAP:
+            return AFTER_GAP
+        if m in bridge.sent:
+            solved += 1
+        elif bridge.none.get(m) != NoVelocity.REPAIR_FAILED.value:
+            return None  # forgotten at an ensemble without a velocity: that one is the failure
+        if solved >= HISTORY:
+            return None
+        later = m
+    return START_UP
 
 
 def soak(
