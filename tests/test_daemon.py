@@ -22,6 +22,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.loopback import LoopbackEndpoint, LoopbackSource
+from support.mavlink_wire import judged
+from support.waiting import until
 
 from dvlbridge import config as config_module
 from dvlbridge.config import Config
@@ -31,7 +33,9 @@ from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.base import Outcome
 from dvlbridge.repair.chain import RepairFailure, RepairResult
-from dvlbridge.runtime.bridge import Bridge, Sources
+from dvlbridge.runtime import bridge as bridge_module
+from dvlbridge.runtime import dvl_port
+from dvlbridge.runtime.bridge import MAX_AGE_US, QUEUE_SIZE, Bridge, Sources
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.signing import ticks
 from dvlbridge.transport.mavlink_endpoints import (
@@ -87,6 +91,7 @@ class Harness:
         self.messages: list[Any] = []
         self.autopilot = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         self.pushed = 0
+        self.frames_sent = 0
 
     def collect(self) -> list[Any]:
         self.endpoint.peer.setblocking(False)
@@ -105,11 +110,20 @@ class Harness:
         msg = mavlink2.MAVLink_heartbeat_message(
             mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
         )
-        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
+        self.send(msg.pack(sender or self.autopilot))
 
     def send_attitude(self, roll: float, pitch: float, yaw: float, sender: Any = None) -> None:
         msg = mavlink2.MAVLink_attitude_message(0, roll, pitch, yaw, 0, 0, 0)
-        self.endpoint.peer.send(msg.pack(sender or self.autopilot))
+        self.send(msg.pack(sender or self.autopilot))
+
+    def send(self, frame: bytes) -> None:
+        """One MAVLink frame to the bridge, as the autopilot's side of the link."""
+        self.endpoint.peer.send(frame)
+        self.frames_sent += 1
+
+    async def judged(self) -> None:
+        """Wait until the bridge's parser has judged every frame sent with :meth:`send`."""
+        await until(lambda: judged(self.bridge.link.parser.stats) >= self.frames_sent)
 
     async def feed(self, *chunks: bytes, gap: float | None = None) -> None:
         """Push each chunk and wait until the bridge has dealt with it; with ``gap``, push
@@ -135,15 +149,6 @@ class Harness:
 
     async def settle(self) -> None:
         await until(self.idle)
-
-
-async def until(condition: Callable[[], bool], timeout: float = 30.0) -> None:
-    """Wait until ``condition()`` holds, letting the bridge's tasks run; fail after ``timeout``
-    (far beyond any step here: reaching it means the condition never came true)."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, f"{condition} never held"
-        await asyncio.sleep(0.002)
 
 
 def run_with(harness: Harness, script: Callable[[Harness], Awaitable[None]]) -> None:
@@ -249,37 +254,56 @@ def test_dropped_and_corrupt_bytes_are_counted_not_fatal(tmp_path: Path) -> None
     assert h.bridge.port.decoder.stats.checksum_errors >= 1
 
 
+class WallClock:
+    """The bridge's wall clock (arrival times, staleness), moved only by the test."""
+
+    def __init__(self) -> None:
+        self.us = 1_700_000_000_000_000
+
+    def __call__(self) -> int:
+        return self.us
+
+
 class SlowChain:
-    """A chain that takes 0.3 s per repair: ensembles pile up behind it."""
+    """A chain whose every repair takes a third of MAX_AGE_US on the bridge's wall clock."""
 
     names = ("slow",)
     unavailable = ()
     shadow = None
 
-    def __init__(self) -> None:
+    def __init__(self, wall: WallClock) -> None:
         self.counts: Counter[tuple[str, Outcome]] = Counter()
+        self.wall = wall
 
     def repair(self, request: Any, time_s: float | None = None) -> RepairResult | RepairFailure:
-        time.sleep(0.3)
+        self.wall.us += MAX_AGE_US // 3
         beams = request.beams.copy()
         beams[list(request.missing)] = PAPER.beams(V)[list(request.missing)]
-        return RepairResult(beams, "slow", 0.3, 0.01, ())
+        return RepairResult(beams, "slow", MAX_AGE_US / 3e6, 0.01, ())
 
 
-def test_stale_ensembles_are_dropped_oldest_first(tmp_path: Path) -> None:
+def test_stale_ensembles_are_dropped_oldest_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    wall = WallClock()
+    monkeypatch.setattr(bridge_module, "wall_us", wall)
+    monkeypatch.setattr(dvl_port, "wall_us", wall)
     h = Harness(make_config(tmp_path))
-    h.bridge.pipeline.chain = SlowChain()  # type: ignore[assignment]
+    h.bridge.pipeline.chain = SlowChain(wall)  # type: ignore[assignment]
+    burst = QUEUE_SIZE + 4
 
     async def script(h: Harness) -> None:
         await h.feed(*(pd0(n) for n in range(1, 4)))
-        await h.feed(*(pd0(n, drop=(0, 3)) for n in range(4, 10)), gap=0.02)
+        # one read brings a burst of two-beam ensembles: the queue keeps the newest QUEUE_SIZE
+        await h.feed(b"".join(pd0(n, drop=(0, 3)) for n in range(4, 4 + burst)))
 
     run_with(h, script)
-    assert h.bridge.stats.queue_dropped >= 2
-    vse = h.of_type("VISION_SPEED_ESTIMATE")
-    assert len(vse) == 9 - h.bridge.stats.queue_dropped
-    # the newest ensemble always survives: the last message is ensemble 9's
-    assert h.bridge.pipeline.stats.stages["slow"] == len(vse) - 3
+    # the 4 oldest pushed out of the full queue; of the rest, each repair ages the next by a
+    # third of MAX_AGE_US: three more are processed in time (the third exactly at the limit),
+    # and the four after them are older than MAX_AGE_US when their turn comes
+    assert h.bridge.stats.queue_dropped == 4 + 4
+    assert len(h.of_type("VISION_SPEED_ESTIMATE")) == 3 + 4
+    assert h.bridge.pipeline.stats.stages == {"measured": 3, "slow": 4}
 
 
 def test_port_vanishes_and_returns(tmp_path: Path) -> None:
@@ -341,11 +365,11 @@ def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Pa
         h.send_heartbeat(stranger)
         h.send_attitude(0.0, 0.0, spoofed, stranger)
         h.send_attitude(0.0, 0.0, spoofed, other_system)
-        await asyncio.sleep(0.05)
+        await h.judged()
         await h.feed(pd0(1))  # only strangers' attitudes: the DVL's heading (45)
         h.send_attitude(0.0, 0.0, np.radians(120.0))
         h.send_attitude(0.0, 0.0, spoofed, stranger)
-        await asyncio.sleep(0.05)
+        await h.judged()
         await h.feed(pd0(2))  # the autopilot's (120), not the later spoofed one
 
     run_with(h, script)
@@ -385,19 +409,19 @@ def test_signed_link_rejects_unsigned_wrongly_signed_and_replayed_attitude(
     async def script(h: Harness) -> None:
         h.send_heartbeat(unsigned)  # cannot identify the autopilot
         h.send_attitude(0.0, 0.0, spoofed, unsigned)
-        await asyncio.sleep(0.05)
+        await h.judged()
         await h.feed(pd0(1))  # no trusted attitude: the DVL's heading (45)
         h.send_heartbeat()
         genuine = mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, np.radians(120.0), 0, 0, 0)
         recorded = genuine.pack(h.autopilot)
-        h.endpoint.peer.send(recorded)
-        await asyncio.sleep(0.05)
+        h.send(recorded)
+        await h.judged()
         await h.feed(pd0(2))  # the autopilot's (120)
         h.send_attitude(0.0, 0.0, spoofed, wrong_key)
         h.send_attitude(0.0, 0.0, spoofed, unsigned)
         h.send_attitude(0.0, 0.0, np.radians(30.0))  # genuine, newer
-        h.endpoint.peer.send(recorded)  # an old genuine one, replayed
-        await asyncio.sleep(0.05)
+        h.send(recorded)  # an old genuine one, replayed
+        await h.judged()
         await h.feed(pd0(3))  # the newest genuine one (30), not the replayed 120
 
     run_with(h, script)
@@ -761,21 +785,22 @@ def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
     )
     received: list[Any] = []
 
+    def sent(n: int) -> Callable[[], bool]:
+        return lambda: bridge.pipeline.stats.velocities_sent == n
+
     async def main() -> None:
         task = asyncio.create_task(bridge.run())
         for n in range(1, 6):
             source.push(pd0(n))
-            await asyncio.sleep(0.02)
+        await until(sent(5))  # each to a port nobody listens on
         listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         listener.bind(("127.0.0.1", port))
         listener.setblocking(False)
-        await asyncio.sleep(0.1)
         for n in range(6, 9):
             source.push(pd0(n))
-            await asyncio.sleep(0.05)
-        await asyncio.sleep(0.1)
+        await until(sent(8))
         parser = mavlink2.MAVLink(None)
-        while True:
+        while True:  # a datagram sent on loopback is queued at the listener when send returns
             try:
                 received.extend(parser.parse_buffer(listener.recv(65_536)) or [])
             except BlockingIOError:
