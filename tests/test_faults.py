@@ -34,7 +34,8 @@ from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
-#: The issue's bounds.
+#: The product's real-time bounds, asserted here with the margins README.md gives from
+#: measurement: recovery about 1.0 s; SIGTERM 0.11 s quiet, 0.48-0.54 s at load average 7-10.
 RECOVERY_S = 2.0
 SIGTERM_EXIT_S = 1.0
 #: Budget given to the chain in the hang tests.

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from structlog.testing import capture_logs
 from support.loopback import LoopbackEndpoint, LoopbackSource
 from support.mavlink_wire import judged
 from support.waiting import until
@@ -242,9 +243,7 @@ def started(path: Path, clock: Clock | None = None) -> tuple[SigningStateFile, S
     return keeper, signing
 
 
-def test_missing_unreadable_and_corrupt_files_fall_back_to_the_clock(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_missing_unreadable_and_corrupt_files_fall_back_to_the_clock(tmp_path: Path) -> None:
     path = tmp_path / "signing-state.json"
     good = SigningState(ticks(NOW) + 10**9, {(1, 1, 0): 5}, clean=True).dumps()
     cases: list[tuple[str, Callable[[], object]]] = [
@@ -260,29 +259,30 @@ def test_missing_unreadable_and_corrupt_files_fall_back_to_the_clock(
             path.rmdir()
         path.unlink(missing_ok=True)
         damage()
-        keeper, signing = started(path)
+        with capture_logs() as logs:
+            keeper, signing = started(path)
         assert keeper.counts[outcome] == 1, outcome
         assert signing.next_timestamp() == ticks(NOW) + 1  # the clock's
-        assert f"signing.state_{outcome}" in capsys.readouterr().out
+        assert f"signing.state_{outcome}" in [e["event"] for e in logs]
     path.unlink()
     keeper, _ = started(path)
     assert keeper.counts == {"missing": 1, "saved": 1}  # and the checkpoint replaced it
     assert not SigningState.loads(path.read_text()).clean
 
 
-def test_an_unwritable_file_is_counted_logged_once_and_retried(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_an_unwritable_file_is_counted_logged_once_and_retried(tmp_path: Path) -> None:
     directory = tmp_path / "gone"
-    keeper, signing = started(directory / "signing-state.json")
-    keeper.save()
-    keeper.close()
+    with capture_logs() as logs:
+        keeper, signing = started(directory / "signing-state.json")
+        keeper.save()
+        keeper.close()
     assert keeper.counts == {"missing": 1, "save_failed": 3}
-    out = capsys.readouterr().out
-    assert out.count("signing.state_save_failed") == 1
+    assert [e["event"] for e in logs].count("signing.state_save_failed") == 1
     directory.mkdir()
-    keeper.save()
-    assert keeper.counts["saved"] == 1 and "signing.state_saved_again" in capsys.readouterr().out
+    with capture_logs() as logs:
+        keeper.save()
+    assert keeper.counts["saved"] == 1
+    assert [e["event"] for e in logs] == ["signing.state_saved_again"]
     signing.next_timestamp()  # the signing carries on either way
 
 
