@@ -361,7 +361,7 @@ def run_bridge(config: Config, autopilot: Autopilot, script: Script) -> Bridge:
 
     async def main() -> None:
         task = asyncio.create_task(bridge.run())
-        await until(lambda: bridge.link.endpoint.stats.sent > 0)  # its first HEARTBEAT
+        await until(lambda: bridge.autopilot.link.endpoint.stats.sent > 0)  # its first HEARTBEAT
         try:
             await script(bridge, endpoint)
         finally:
@@ -375,7 +375,7 @@ def run_bridge(config: Config, autopilot: Autopilot, script: Script) -> Bridge:
 
 async def deliver(bridge: Bridge, endpoint: LoopbackEndpoint, *frames: bytes) -> None:
     """Send frames to the bridge and wait until its parser has judged each of them."""
-    stats = bridge.link.parser.stats
+    stats = bridge.autopilot.link.parser.stats
     before = judged(stats)
     for frame in frames:
         endpoint.peer.send(frame)
@@ -415,9 +415,10 @@ def test_a_restarted_bridge_reuses_no_timestamp_and_refuses_replays(
         await deliver(bridge, endpoint, *recorded)
         recorded.append(autopilot.attitude())  # accepted after the last checkpoint
         await deliver(bridge, endpoint, recorded[-1])
-        assert bridge.link.parser.stats.accepted == 2  # the attitudes (the HEARTBEAT: ignored)
-        sent = bridge.link.endpoint.stats.sent
-        await until(lambda: bridge.link.endpoint.stats.sent > sent)  # one at the new timestamps
+        link = bridge.autopilot.link
+        assert link.parser.stats.accepted == 2  # the attitudes (the HEARTBEAT: ignored)
+        sent = link.endpoint.stats.sent
+        await until(lambda: link.endpoint.stats.sent > sent)  # one at the new timestamps
         on_disk.append(state_file.read_bytes())  # what a crash here would leave
 
     first = run_bridge(config, autopilot, first_run)
@@ -432,11 +433,11 @@ def test_a_restarted_bridge_reuses_no_timestamp_and_refuses_replays(
 
     async def second_run(bridge: Bridge, endpoint: LoopbackEndpoint) -> None:
         await deliver(bridge, endpoint, *recorded)  # every message of the first run, replayed
-        assert bridge.link.parser.stats.rejected == {"replayed": 3}
-        assert bridge.link.parser.stats.accepted == 0
+        assert bridge.autopilot.link.parser.stats.rejected == {"replayed": 3}
+        assert bridge.autopilot.link.parser.stats.accepted == 0
         autopilot.take(endpoint)  # the autopilot takes the bridge's HEARTBEAT ...
         await deliver(bridge, endpoint, autopilot.heartbeat(), autopilot.attitude())
-        assert bridge.link.parser.stats.accepted == 1  # ... and is heard again
+        assert bridge.autopilot.link.parser.stats.accepted == 1  # ... and is heard again
 
     second = run_bridge(config, autopilot, second_run)
     assert second.signing_state.counts["restored"] == 1
@@ -468,16 +469,16 @@ def test_a_reload_carries_the_signing_state_over(tmp_path: Path) -> None:
 
     async def main() -> None:
         task = asyncio.create_task(bridge.run())
-        old = bridge.link.parser
+        old = bridge.autopilot.link.parser
         try:
             recorded = [autopilot.heartbeat(), autopilot.attitude()]
             await deliver(bridge, endpoint, *recorded)
             assert old.stats.accepted == 1
             bridge._on_sighup()
-            await until(lambda: bridge.link.parser is not old)
+            await until(lambda: bridge.autopilot.link.parser is not old)
             await deliver(bridge, endpoint, *recorded)
-            assert bridge.link.parser.stats.rejected == {"replayed": 2}
-            new, before = bridge.link.parser.signing, old.signing
+            assert bridge.autopilot.link.parser.stats.rejected == {"replayed": 2}
+            new, before = bridge.autopilot.link.parser.signing, old.signing
             assert new is not None and before is not None and new.timestamp >= before.timestamp
         finally:
             bridge.stop()

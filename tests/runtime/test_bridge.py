@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import asyncio
 import os
-import pty
 import signal
 import socket
 import threading
 import time
-import tty
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
@@ -23,29 +21,21 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.loopback import LoopbackEndpoint, LoopbackSource
 from support.mavlink_wire import judged
+from support.sockets import free_port
 from support.waiting import until
 
 from dvlbridge import config as config_module
 from dvlbridge.config import Config
-from dvlbridge.errors import TransportError
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry, body_to_ned
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.base import Outcome
 from dvlbridge.repair.chain import RepairFailure, RepairResult
-from dvlbridge.runtime import bridge as bridge_module
-from dvlbridge.runtime import dvl_port
-from dvlbridge.runtime.bridge import MAX_AGE_US, QUEUE_SIZE, Bridge, Sources
-from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
+from dvlbridge.runtime import dvl_port, processor
+from dvlbridge.runtime.bridge import Bridge, Sources
+from dvlbridge.runtime.processor import MAX_AGE_US, QUEUE_SIZE
 from dvlbridge.signing import ticks
-from dvlbridge.transport.mavlink_endpoints import (
-    TcpClient,
-    UdpIn,
-    UdpOut,
-    open_endpoint,
-    parse_url,
-)
-from dvlbridge.transport.serial_source import Backoff, SerialSource
+from dvlbridge.transport.mavlink_endpoints import open_endpoint
 
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 V = np.array([1.5, 0.2, 0.05])
@@ -123,7 +113,7 @@ class Harness:
 
     async def judged(self) -> None:
         """Wait until the bridge's parser has judged every frame sent with :meth:`send`."""
-        await until(lambda: judged(self.bridge.link.parser.stats) >= self.frames_sent)
+        await until(lambda: judged(self.bridge.autopilot.link.parser.stats) >= self.frames_sent)
 
     async def feed(self, *chunks: bytes, gap: float | None = None) -> None:
         """Push each chunk and wait until the bridge has dealt with it; with ``gap``, push
@@ -140,10 +130,10 @@ class Harness:
     def idle(self) -> bool:
         """Every byte pushed was read and decoded, and every ensemble came to an outcome."""
         b, p = self.bridge, self.bridge.pipeline.stats
-        done = p.velocities_sent + sum(p.no_velocity.values()) + b.stats.internal_errors
+        done = p.velocities_sent + sum(p.no_velocity.values()) + b.processor.stats.internal_errors
         return (
             b.port.decoder.stats.bytes_in >= self.pushed
-            and b._queue.empty()
+            and not b.processor.waiting
             and done == p.ensembles
         )
 
@@ -205,7 +195,7 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert stats.no_velocity == {"too_few_beams": 2}
 
 
-REAL_PD0 = Path(__file__).resolve().parents[1] / "data" / "pd0" / "vmdas02_os.ENR"
+REAL_PD0 = Path(__file__).resolve().parents[2] / "data" / "pd0" / "vmdas02_os.ENR"
 
 
 def test_real_capture_janus_head_and_its_bad_ensemble(tmp_path: Path) -> None:
@@ -286,7 +276,7 @@ def test_stale_ensembles_are_dropped_oldest_first(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     wall = WallClock()
-    monkeypatch.setattr(bridge_module, "wall_us", wall)
+    monkeypatch.setattr(processor, "wall_us", wall)
     monkeypatch.setattr(dvl_port, "wall_us", wall)
     h = Harness(make_config(tmp_path))
     h.bridge.pipeline.chain = SlowChain(wall)  # type: ignore[assignment]
@@ -301,7 +291,7 @@ def test_stale_ensembles_are_dropped_oldest_first(
     # the 4 oldest pushed out of the full queue; of the rest, each repair ages the next by a
     # third of MAX_AGE_US: three more are processed in time (the third exactly at the limit),
     # and the four after them are older than MAX_AGE_US when their turn comes
-    assert h.bridge.stats.queue_dropped == 4 + 4
+    assert h.bridge.processor.stats.queue_dropped == 4 + 4
     assert len(h.of_type("VISION_SPEED_ESTIMATE")) == 3 + 4
     assert h.bridge.pipeline.stats.stages == {"measured": 3, "slow": 4}
 
@@ -376,8 +366,8 @@ def test_attitude_from_another_component_does_not_rotate_the_output(tmp_path: Pa
     got = [np.array([m.x, m.y, m.z]) for m in h.of_type("VISION_SPEED_ESTIMATE")]
     np.testing.assert_allclose(got[0], body_to_ned(V, 0, 0, np.radians(45.0)), atol=0.01)
     np.testing.assert_allclose(got[1], body_to_ned(V, 0, 0, np.radians(120.0)), atol=0.01)
-    stats = h.bridge.link.parser.stats
-    assert h.bridge.link.parser.autopilot == (1, 1)
+    stats = h.bridge.autopilot.link.parser.stats
+    assert h.bridge.autopilot.link.parser.autopilot == (1, 1)
     assert stats.rejected == {"other_component": 3, "other_system": 1}
     assert stats.accepted == 1
 
@@ -430,7 +420,8 @@ def test_signed_link_rejects_unsigned_wrongly_signed_and_replayed_attitude(
         np.testing.assert_allclose(vse, body_to_ned(V, 0, 0, np.radians(yaw)), atol=0.01)
     assert h.messages and all(m.get_signed() for m in h.messages)
     assert h.parser.signing.goodsig_count == len(h.messages)
-    assert h.bridge.link.parser.stats.rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
+    rejected = h.bridge.autopilot.link.parser.stats.rejected
+    assert rejected == {"unsigned": 3, "bad_signature": 1, "replayed": 1}
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
@@ -527,16 +518,17 @@ def test_reload_keeps_the_link_state_unless_the_mavlink_section_changes(tmp_path
     h = Harness(config_module.load({"port": "loop"}, env=base), reload=reload)
 
     async def script(h: Harness) -> None:
-        first = h.bridge.link.parser
+        link = h.bridge.autopilot.link
+        first = link.parser
         await h.bridge._reload_config()  # the repair order only: same identification, streams
-        assert h.bridge.link.parser is first
+        assert link.parser is first
         key_file.chmod(0o644)
         await h.bridge._reload_config()  # an unfit key file: the running configuration stays
-        assert h.bridge.link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
+        assert link.parser is first and h.bridge.config.mavlink.autopilot_sysid == 0
         key_file.chmod(0o600)
         await h.bridge._reload_config()
-        assert h.bridge.link.parser is not first
-        assert h.bridge.link.parser.signing is h.bridge.pipeline.encoder.signing is not None
+        assert link.parser is not first
+        assert link.parser.signing is h.bridge.pipeline.encoder.signing is not None
 
     run_with(h, script)
 
@@ -607,169 +599,7 @@ def test_systemd_ready_and_watchdog(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert got[-1] == "STOPPING=1"
 
 
-def test_sd_notify_helpers() -> None:
-    assert sd_notify("READY=1", {}) is False
-    assert watchdog_interval({}) is None
-    assert watchdog_interval({"WATCHDOG_USEC": "3000000"}) == 1.5
-    assert watchdog_interval({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"}) is None
-
-
-# -- the DVL port ---------------------------------------------------------------------
-
-
-def test_serial_source_on_a_pty_and_its_hangup() -> None:
-    master, slave = pty.openpty()
-    tty.setraw(slave)
-    source = SerialSource(os.ttyname(slave), 115_200)
-    source.open()
-    os.write(master, b"\x7f\x7fabc")
-    got = b""
-    deadline = time.monotonic() + 2
-    while len(got) < 5 and time.monotonic() < deadline:
-        got += source.read()
-    assert got == b"\x7f\x7fabc"
-    assert source.read() == b""  # a timeout is not an error
-    os.close(slave)
-    os.close(master)  # the device goes away
-    with pytest.raises(TransportError):
-        for _ in range(20):
-            source.read()
-    source.close()
-    with pytest.raises(TransportError):
-        SerialSource("/dev/does-not-exist", 115_200).open()
-
-
-def test_serial_source_writes_and_breaks_only_where_a_line_can() -> None:
-    master, slave = pty.openpty()
-    tty.setraw(slave)
-    source = SerialSource(os.ttyname(slave), 115_200)
-    with pytest.raises(TransportError):
-        source.write(b"EX00000\r")  # not open
-    assert not source.send_break()
-    source.open()
-    source.write(b"EX00000\r")
-    assert os.read(master, 64) == b"EX00000\r"
-    assert source.send_break(0.01)  # a device opened as a serial port
-    source.close()
-    os.close(slave)
-    os.close(master)
-    with socket.socket() as server:
-        server.bind(("127.0.0.1", 0))
-        server.listen(1)
-        url = SerialSource(f"socket://127.0.0.1:{server.getsockname()[1]}", 115_200)
-        url.open()
-        assert not url.send_break()  # a socket carries no break
-        url.close()
-
-
-def test_backoff_is_capped() -> None:
-    backoff = Backoff(initial=0.05, cap=1.0)
-    delays = [backoff.next_delay() for _ in range(8)]
-    assert delays == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 1.0, 1.0]
-    backoff.reset()
-    assert backoff.next_delay() == 0.05
-
-
 # -- MAVLink peers that are absent, refuse, or come late ------------------------------
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def test_connection_strings() -> None:
-    assert parse_url("udpout:127.0.0.1:14550") == ("udpout", "127.0.0.1", 14_550)
-    assert parse_url("udp::14550") == ("udpin", "0.0.0.0", 14_550)
-    assert parse_url("tcp:autopilot.local:5760") == ("tcp", "autopilot.local", 5760)
-    assert parse_url("/dev/ttyAMA0,921600") == ("serial", "/dev/ttyAMA0", 921_600)
-    assert parse_url("/dev/ttyACM0") == ("serial", "/dev/ttyACM0", 57_600)
-    for bad in ("udpout:host", "tcp:host:99999", "COM3", "/dev/ttyS0,fast"):
-        with pytest.raises(ValueError, match=r"expected|baud"):
-            parse_url(bad)
-
-
-def test_udpout_to_nobody_never_raises() -> None:
-    ep = open_endpoint(f"udpout:127.0.0.1:{free_port()}")
-    assert isinstance(ep, UdpOut)
-    ep.maintain()
-    results = [ep.send(b"x" * 60) for _ in range(200)]
-    assert ep.receive() == b""
-    assert ep.stats.sent + ep.stats.dropped == 200
-    assert ep.stats.dropped >= 1 and not all(results)  # ICMP refusals show up as drops
-    ep.close()
-
-
-def test_udpout_receives_replies_udpin_answers_last_sender() -> None:
-    port = free_port()
-    server = open_endpoint(f"udpin:127.0.0.1:{port}")
-    assert isinstance(server, UdpIn)
-    server.maintain()
-    assert server.send(b"nobody yet") is False  # no peer has spoken
-    client = open_endpoint(f"udpout:127.0.0.1:{port}")
-    assert client.send(b"hello")
-    time.sleep(0.05)
-    assert server.receive() == b"hello"
-    assert server.send(b"reply")
-    time.sleep(0.05)
-    assert client.receive() == b"reply"
-    server.close()
-    client.close()
-
-
-def test_tcp_client_absent_server_then_appears_then_goes() -> None:
-    port = free_port(socket.SOCK_STREAM)
-    ep = open_endpoint(f"tcp:127.0.0.1:{port}")
-    assert isinstance(ep, TcpClient)
-    for _ in range(5):
-        ep.maintain()
-        assert ep.send(b"lost") is False
-        time.sleep(0.02)
-    assert ep.stats.dropped == 5
-    server = socket.socket()
-    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    server.bind(("127.0.0.1", port))
-    server.listen()
-    deadline = time.monotonic() + 2
-    while ep.fileno() is None and time.monotonic() < deadline:
-        ep.maintain()
-        time.sleep(0.02)
-    conn, _ = server.accept()
-    assert ep.send(b"data")
-    assert conn.recv(10) == b"data"
-    conn.sendall(b"back")
-    time.sleep(0.05)
-    assert ep.receive() == b"back"
-    conn.close()
-    server.close()
-    time.sleep(0.05)
-    assert ep.receive() == b""
-    assert ep.fileno() is None  # noticed the server went away
-    ep.close()
-
-
-def test_tcp_buffer_is_bounded() -> None:
-    """A server that accepts but never reads: the buffer stops growing, messages drop."""
-    server = socket.socket()
-    server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    server.bind(("127.0.0.1", 0))
-    server.listen()
-    ep = TcpClient("127.0.0.1", server.getsockname()[1])
-    deadline = time.monotonic() + 2
-    while ep.fileno() is None and time.monotonic() < deadline:
-        ep.maintain()
-        time.sleep(0.01)
-    conn, _ = server.accept()
-    for _ in range(200_000):
-        ep.send(b"y" * 100)
-        if ep.stats.dropped:
-            break
-    assert ep.stats.dropped > 0
-    assert len(ep._out) <= 65_536
-    conn.close()
-    server.close()
-    ep.close()
 
 
 def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
