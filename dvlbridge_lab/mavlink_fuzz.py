@@ -60,7 +60,8 @@ MODES = ("signed", "restored", "configured", "heartbeat")
 SIGNED_MODES = frozenset({"signed", "restored"})
 #: The checkpoint of the ``restored`` set-up: a reservation a minute past the clock, and the
 #: autopilot's stream as it was saved before that.
-RESTORED = SigningState(ticks(NOW) + 60 * TICKS_PER_S, {(*AUTOPILOT, 0): ticks(NOW) - 10**6})
+RESTORED_STREAM = ticks(NOW) - 10**6
+RESTORED = SigningState(ticks(NOW) + 60 * TICKS_PER_S, {(*AUTOPILOT, 0): RESTORED_STREAM})
 
 
 @dataclass(frozen=True)
@@ -225,10 +226,8 @@ def link_cases() -> SearchStrategy[LinkCase]:
             return damaged if damaged != frame else b"\xfd"
         if choice == 3 and earlier and mode in SIGNED_MODES:
             return draw(st.sampled_from(earlier))  # a replay
-        if choice == 4 and mode == "restored":  # recorded before the restart
-            stamp = RESTORED.timestamp - draw(st.integers(0, 10**7))
-            mav = sender(*AUTOPILOT, KEY, stamp)
-            return bytes(message(draw(st.integers(0, 6)), draw(values)).pack(mav))
+        if choice == 4 and mode == "restored":
+            return recorded_before(draw)
         system, component = draw(ids)
         if mode not in SIGNED_MODES and (system, component) == AUTOPILOT:
             component = (component + 1) % 256
@@ -237,11 +236,20 @@ def link_cases() -> SearchStrategy[LinkCase]:
         mav = sender(system, component, key, max(1, stamp))
         return bytes(message(draw(st.integers(0, 6)), draw(values)).pack(mav))
 
+    def recorded_before(draw: DrawFn) -> bytes:
+        """The autopilot's frame from before the restart: newer than its saved stream, so only
+        the checkpoint's floor refuses it."""
+        stamp = draw(st.integers(RESTORED_STREAM + 1, RESTORED.timestamp))
+        mav = sender(*AUTOPILOT, KEY, stamp)
+        return bytes(message(draw(st.integers(0, 6)), draw(values)).pack(mav))
+
     @st.composite
     def case(draw: DrawFn) -> LinkCase:
         mode = draw(st.sampled_from(MODES))
         genuine = genuine_frames(draw, mode)
         parts: list[bytes] = []
+        if mode == "restored":  # a recording replayed as soon as the bridge is back
+            parts += [recorded_before(draw) for _ in range(draw(st.integers(1, 3)))]
         for n, frame in enumerate(genuine):
             if n or mode != "heartbeat":
                 for _ in range(draw(st.integers(0, 2))):
