@@ -43,6 +43,7 @@ from dvlbridge.pipeline import Pipeline, configured_chain
 from dvlbridge.runtime.autopilot_side import AutopilotSide
 from dvlbridge.runtime.dvl_port import DvlPort
 from dvlbridge.runtime.processor import Processor
+from dvlbridge.runtime.signing_state import SigningStateFile, state_path
 from dvlbridge.runtime.systemd import sd_notify, watchdog_interval
 from dvlbridge.runtime.threads import ThreadedStageRunner
 from dvlbridge.transport import ByteSource, Endpoint
@@ -78,6 +79,8 @@ class Bridge:
         self.port = DvlPort(config, self.sources.source, self)
         runner = ThreadedStageRunner()
         encoder, parser = build_link(config.mavlink, time.time)
+        self.signing_state = SigningStateFile(state_path(config.mavlink), parser.signing)
+        self.signing_state.start()  # before the first message is signed
         self.pipeline = Pipeline(
             config, configured_chain(config, runner), encoder, boot_s=time.monotonic()
         )
@@ -124,6 +127,7 @@ class Bridge:
                     group.create_task(self.autopilot.pilot_loop(), name="pilot"),
                     group.create_task(self._stats_loop(), name="stats"),
                     group.create_task(self._watchdog_loop(), name="watchdog"),
+                    group.create_task(self.signing_state.run(), name="signing_state"),
                 ]
                 sd_notify("READY=1")
                 await self._stop.wait()
@@ -136,6 +140,7 @@ class Bridge:
             self.processor.close()  # drains the inference thread, then closes the stage runner
             self.port.close()
             await self.autopilot.close()
+            self.signing_state.close()  # nothing is sent or accepted after this
             self._log_stats("stats.final")
             log.info("bridge.stopped")
 
@@ -165,6 +170,8 @@ class Bridge:
         mav = config.mavlink
         self.pipeline.reconfigure(config, chain)
         self.autopilot.reconfigure(config, link)
+        if link is not None:
+            self.signing_state.replace(link[1].signing)
         self.port.reconfigure(config)
         if mav.url != old.mavlink.url:
             self.autopilot.link.replace(self.sources.endpoint(config))
@@ -216,6 +223,7 @@ class Bridge:
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,
             **self.autopilot.stats_fields(),
+            **self.signing_state.stats_fields(),
             **self.port.stats_fields(),
         )
 
