@@ -28,8 +28,6 @@ from dvlbridge.errors import ConfigError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator, pair_label
 from dvlbridge.repair.chain import (
-    DEFAULT_BUDGET_S,
-    InlineStageRunner,
     RepairChain,
     UnavailableStage,
     load_chain_stages,
@@ -38,7 +36,7 @@ from dvlbridge.repair.chain import (
 from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
-from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
+from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.evaluation.validation import markdown, summary, validate
@@ -118,19 +116,7 @@ def _recordings(
 def _chain_factory(order: Sequence[str], models: Path | None) -> Callable[[], RepairChain]:
     """Fresh chains of the ``order`` stages (loaded once) with the manifest's shadow priors,
     each with its own shadow state."""
-    stages, priors = load_chain_stages(order, models)
-
-    def make() -> RepairChain:
-        return RepairChain(
-            stages,
-            DEFAULT_BUDGET_S,
-            InlineStageRunner(),
-            clock=lambda: 0.0,
-            shadow=ShadowSettings(),
-            priors=priors,
-        )
-
-    return make
+    return chain_factory(*load_chain_stages(order, models))
 
 
 def _available(stages: Sequence[Estimator | UnavailableStage]) -> list[Estimator]:

@@ -27,7 +27,7 @@ evaluated.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -35,8 +35,15 @@ from dvlbridge.config import AttitudeConfig, Config, DvlConfig
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Outputs, Pipeline
-from dvlbridge.repair.base import HISTORY, PAIRS, Array
-from dvlbridge.repair.chain import RepairChain, RepairResult
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator
+from dvlbridge.repair.chain import (
+    DEFAULT_BUDGET_S,
+    InlineStageRunner,
+    RepairChain,
+    RepairResult,
+    UnavailableStage,
+)
+from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge_lab.evaluation.protocols import (
     OUTAGE_DURATIONS,
     Repairs,
@@ -62,6 +69,24 @@ ARRIVAL_DELAY_US = 20_000
 
 class ChainFailedError(Exception):
     """No velocity came out of the pipeline for a repair (every stage unavailable or failing)."""
+
+
+def chain_factory(
+    stages: Sequence[Estimator | UnavailableStage],
+    priors: Mapping[str, Sequence[float]],
+    settings: ShadowSettings | None = None,
+) -> Callable[[], RepairChain]:
+    """Fresh chains of ``stages`` with shadow scoring and ``priors``, each with its own shadow
+    state, run inline on a clock that never advances (the module docstring says why)."""
+    shadow = settings or ShadowSettings()
+    return lambda: RepairChain(
+        stages,
+        DEFAULT_BUDGET_S,
+        InlineStageRunner(),
+        clock=lambda: 0.0,
+        shadow=shadow,
+        priors=priors,
+    )
 
 
 def _pipeline(chain: RepairChain, geometry: BeamGeometry, interval_s: float) -> Pipeline:

@@ -19,7 +19,7 @@ calibration per protocol, and the chain's ratio to the best single stage.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -27,9 +27,8 @@ import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.chain import DEFAULT_BUDGET_S, InlineStageRunner, RepairChain
 from dvlbridge.repair.shadow import ShadowSettings
-from dvlbridge_lab.evaluation.chain import CHAIN, evaluate_chain
+from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
 from dvlbridge_lab.training.priors import BucketRmse, Tail, age_priors, tail_rmse
 
@@ -70,19 +69,9 @@ def chain_reports(
 ) -> list[StageReport]:
     """The chain of ``stages`` on each tail, with that tail's priors."""
 
-    def factory(tail_priors: Mapping[str, BucketRmse]) -> Callable[[], RepairChain]:
-        return lambda: RepairChain(
-            stages,
-            DEFAULT_BUDGET_S,
-            InlineStageRunner(),
-            clock=lambda: 0.0,
-            shadow=settings,
-            priors=tail_priors,
-        )
-
     return [
         evaluate_chain(
-            factory(p),
+            chain_factory(stages, p, settings),
             [t.recording],
             geometry,
             intervals=[t.interval_s],
