@@ -229,10 +229,7 @@ class BottomTrack:
 
     def recorded_m_s(self) -> np.ndarray:
         """The four values in m/s as recorded, NaN only for :data:`BAD_VELOCITY`."""
-        out = np.array(self.velocity_mm_s, dtype=np.float64)
-        out[out == BAD_VELOCITY] = np.nan
-        out /= 1000.0
-        return out
+        return self._m_s(tuple(v != BAD_VELOCITY for v in self.velocity_mm_s))
 
     def valid(self, coordinates: CoordinateSystem) -> tuple[bool, ...]:
         """The bridge's judgement of each of the four values (see docs/coordinates.md).
@@ -264,15 +261,17 @@ class BottomTrack:
 
     def velocity_m_s(self, coordinates: CoordinateSystem = CoordinateSystem.BEAM) -> np.ndarray:
         """The four values in m/s, NaN where :meth:`valid` rejects them."""
-        out = self.recorded_m_s()
-        out[~np.array(self.valid(coordinates))] = np.nan
-        return out
+        return self._m_s(self.valid(coordinates))
+
+    def _m_s(self, use: tuple[bool, ...]) -> np.ndarray:
+        # four values: plain Python, then one array, costs a fraction of numpy's masking
+        pairs = zip(self.velocity_mm_s, use, strict=True)
+        values = [v / 1000.0 if ok else math.nan for v, ok in pairs]
+        return np.array(values, dtype=np.float64)
 
     def range_m(self) -> np.ndarray:
         """Beam ranges in m, NaN where there is no detection."""
-        out = np.array(self.range_cm, dtype=np.float64) / 100.0
-        out[out == 0] = np.nan
-        return out
+        return np.array([r / 100.0 if r else math.nan for r in self.range_cm], dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)

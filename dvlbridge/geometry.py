@@ -131,13 +131,19 @@ class BeamGeometry:
         With exactly three beams this is RDI's 3-beam solution: the system is
         square, so the error velocity is zero by construction.
         """
-        valid = tuple(bool(x) for x in np.isfinite(beams))
-        if sum(valid) < 3:
-            raise ValueError(f"least squares needs 3 beams, got {sum(valid)}")
-        if valid not in self._pinv:
-            self._pinv[valid] = np.linalg.pinv(self.matrix[list(valid)]).astype(np.float64)
-        out: Array = self._pinv[valid] @ beams[list(valid)]
+        finite = np.isfinite(beams)
+        out: Array = self._pseudo_inverse(finite) @ beams[finite]
         return out
+
+    def _pseudo_inverse(self, valid: Array) -> Array:
+        """The pseudo-inverse of the ``valid`` beams' rows (at least three), cached."""
+        key = tuple(bool(x) for x in valid)
+        pinv = self._pinv.get(key)
+        if pinv is None:
+            if sum(key) < 3:
+                raise ValueError(f"least squares needs 3 beams, got {sum(key)}")
+            pinv = self._pinv[key] = np.linalg.pinv(self.matrix[list(key)]).astype(np.float64)
+        return pinv
 
     def complete_three_beam(self, beams: Array) -> Array:
         """Fill one missing beam so that the error velocity is zero (RDI's 3-beam rule)."""
@@ -151,10 +157,12 @@ class BeamGeometry:
         out[k] = -float(w @ out) / w[k]
         return out
 
-    def covariance(self, beam_sigma: Array) -> Array:
-        """Velocity covariance for independent beam errors of std ``beam_sigma`` (4,)."""
-        pinv = np.linalg.pinv(self.matrix)
-        out: Array = pinv @ np.diag(np.square(beam_sigma)) @ pinv.T
+    def covariance(self, beam_sigma: Array, valid: Array | None = None) -> Array:
+        """Covariance of the least-squares velocity over the ``valid`` beams (default: all
+        four) for independent beam errors of std ``beam_sigma`` (4,)."""
+        use = np.ones(4, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        pinv = self._pseudo_inverse(use)
+        out: Array = (pinv * np.square(beam_sigma[use])) @ pinv.T
         return out
 
 

@@ -47,7 +47,7 @@ from dvlbridge.geometry import (
     ENU_TO_NED,
     Array,
     BeamGeometry,
-    janus_beam_matrix,
+    Layout,
     rdi_earth_rotation,
     rotation_rpy,
     rotation_rpy_deg,
@@ -169,13 +169,6 @@ class VelocityEstimate:
         return math.sqrt(max(0.0, float(np.trace(self.covariance_ned))) / 3.0)
 
 
-def ls_covariance(matrix: Array, valid: Array, beam_sigma: Array) -> Array:
-    """Covariance of the least-squares velocity over the ``valid`` beams (independent errors)."""
-    pinv = np.linalg.pinv(matrix[valid])
-    out: Array = pinv @ np.diag(np.square(beam_sigma[valid])) @ pinv.T
-    return out
-
-
 def rotate_covariance(rotation: Array, covariance: Array) -> Array:
     out: Array = rotation @ covariance @ rotation.T
     return out
@@ -197,7 +190,7 @@ class VelocitySolver:
         self.mounting = rotation_rpy_deg(
             config.mounting_roll_deg, config.mounting_pitch_deg, config.mounting_yaw_deg
         )
-        self._geometries: dict[tuple[float, bool], BeamGeometry] = {}
+        self._geometries: dict[tuple[Layout, float, bool], BeamGeometry] = {}
         self._history: deque[Array] = deque(maxlen=HISTORY)
         self._last_time: datetime | None = None
 
@@ -223,9 +216,13 @@ class VelocitySolver:
         if angle is None:
             return None
         convex = ensemble.fixed.convex if self.config.convex is None else self.config.convex
-        key = (angle, convex)
+        return self._geometry(self.config.layout, angle, convex)
+
+    def _geometry(self, layout: Layout, angle: float, convex: bool) -> BeamGeometry:
+        """One geometry per (layout, angle, convexity): each keeps its pseudo-inverses."""
+        key = (layout, angle, convex)
         if key not in self._geometries:
-            self._geometries[key] = BeamGeometry.create(self.config.layout, angle, convex)
+            self._geometries[key] = BeamGeometry.create(layout, angle, convex)
         return self._geometries[key]
 
     def begin(self, ensemble: Ensemble) -> BodyVelocity | PendingRepair | NoVelocity:
@@ -303,9 +300,8 @@ class VelocitySolver:
         beam_sigma: float,
     ) -> BodyVelocity:
         """Least squares over the finite ``beams`` (each with error ``sigma``); keep history."""
-        valid = np.isfinite(beams)
         velocity = geometry.least_squares(beams)
-        covariance = ls_covariance(geometry.matrix, valid, sigma)
+        covariance = geometry.covariance(sigma, np.isfinite(beams))
         self._history.append(complete.copy())
         bt = ensemble.bottom_track
         assert bt is not None
@@ -395,16 +391,15 @@ class VelocitySolver:
         if math.isfinite(error_m_s):
             sigma = max(sigma, abs(error_m_s) * math.sqrt(2.0) * math.sin(math.radians(angle)))
         convex = ensemble.fixed.convex if self.config.convex is None else self.config.convex
-        matrix = janus_beam_matrix(angle, convex)
-        used = np.array(seen) if sum(seen) == 3 else np.ones(4, dtype=bool)
-        return sigma, ls_covariance(matrix, used, np.full(4, sigma))
+        geometry = self._geometry("janus", angle, convex)
+        used = np.array(seen) if sum(seen) == 3 else None
+        return sigma, geometry.covariance(np.full(4, sigma), used)
 
 
 def bottom_range(bt: BottomTrack, use: tuple[bool, ...]) -> float | None:
     """Mean bottom-track range over the ``use`` beams that detected the bottom."""
-    ranges = bt.range_m()[np.array(use)]
-    ranges = ranges[np.isfinite(ranges)]
-    return float(ranges.mean()) if ranges.size else None
+    ranges = [r for r, ok in zip(bt.range_cm, use, strict=True) if ok and r]
+    return sum(ranges) / len(ranges) / 100.0 if ranges else None
 
 
 def to_ned(body: BodyVelocity, attitude: Attitude, usec: int) -> VelocityEstimate:

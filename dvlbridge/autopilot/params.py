@@ -23,7 +23,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from dvlbridge.config import AutopilotConfig, Config
 from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, Array, BeamGeometry
 from dvlbridge.mavlink_out import sigma_quality
-from dvlbridge.velocity import ls_covariance
 
 #: Larger delays describe no sample the bridge sends: it drops ensembles older than
 #: 300 ms before sending (ArduPilot itself refuses samples older than 500 ms).
@@ -124,7 +123,7 @@ def four_beam_covariance(config: Config) -> Array:
     geometry = BeamGeometry.create(
         dvl.layout, dvl.beam_angle_deg or PAPER_BEAM_ANGLE_DEG, dvl.convex is not False
     )
-    return ls_covariance(geometry.matrix, np.ones(4, dtype=bool), np.full(4, dvl.beam_sigma_m_s))
+    return geometry.covariance(np.full(4, dvl.beam_sigma_m_s))
 
 
 def four_beam_sigma(config: Config) -> float:

@@ -47,7 +47,7 @@ from dvlbridge.repair.base import (
 )
 from dvlbridge.repair.manifest import MANIFEST, Manifest, read_manifest
 from dvlbridge.repair.registry import REGISTRY, Kind, LoadContext, order_problems
-from dvlbridge.repair.shadow import ShadowScorer, ShadowSettings, age_bucket
+from dvlbridge.repair.shadow import ShadowScorer, ShadowSettings
 from dvlbridge.resources import models_dir as shipped_models_dir
 
 log = structlog.get_logger(__name__)
@@ -129,9 +129,6 @@ class RepairChain:
         self._priors = dict(priors or {})
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
-        # the trust rule's verdicts per (pair, age bucket), valid while shadow.rounds is this
-        self._verdicts: dict[tuple[tuple[int, int], int], frozenset[str]] = {}
-        self._verdicts_at = -1
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
         #: trusted and its covariance comes from the manifest).
         self.shadow = (
@@ -215,21 +212,11 @@ class RepairChain:
         )
 
     def _trust(self, request: RepairRequest, time_s: float | None) -> tuple[frozenset[str], float]:
-        """(stages untrusted for this request, its outage age in s; NaN without shadow).
-
-        The verdict changes only when the scorer records a round, so it is kept per
-        (pair, age bucket) until the next one: during a dropout, when no round is recorded,
-        a repair costs no trust computation."""
+        """(stages untrusted for this request, its outage age in s; NaN without shadow)."""
         if self.shadow is None or time_s is None:
             return frozenset(), math.nan
         age = self.shadow.age(time_s)
-        if self._verdicts_at != self.shadow.rounds:
-            self._verdicts.clear()
-            self._verdicts_at = self.shadow.rounds
-        key = (request.missing, age_bucket(age))
-        if key not in self._verdicts:
-            self._verdicts[key] = self.shadow.untrusted(request.missing, age)
-        return self._verdicts[key], age
+        return self.shadow.untrusted(request.missing, age), age
 
     def _sigma(self, stage: Estimator, request: RepairRequest, age_s: float) -> float:
         if self.shadow is None or math.isnan(age_s):

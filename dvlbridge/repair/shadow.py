@@ -50,7 +50,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -181,24 +181,30 @@ class _ShadowOutage:
 
 
 class ShadowRound:
-    """The shadow work of one measured ensemble: one stage call per :meth:`step`."""
+    """The shadow work of one measured ensemble: one stage call per :meth:`step`, then
+    the trust verdicts the next repair will want (:meth:`ShadowScorer.prepare`).
+
+    Each call's request is built in its step, so that observing an ensemble costs
+    its caller almost nothing: the histories a round reads change only when it is
+    recorded, at its end."""
 
     def __init__(
         self,
         scorer: ShadowScorer,
         time_s: float,
         beams: Array,
-        targets: Sequence[tuple[_Target, Sequence[RepairRequest]]],
+        targets: Sequence[tuple[_Target, Sequence[Iterable[Array]]]],
     ) -> None:
         self._scorer = scorer
         self.time_s = time_s
         self.beams = beams
         self.targets = tuple(t for t, _ in targets)
         self._jobs = deque(
-            (t, stage, request)
-            for t, (_, requests) in enumerate(targets)
-            for stage, request in enumerate(requests)
+            (t, stage, history)
+            for t, (_, histories) in enumerate(targets)
+            for stage, history in enumerate(histories)
         )
+        self._prepare = bool(self._jobs)
         #: Mean squared error of the two estimated beams, per target and stage (NaN: none).
         self.errors = np.full((len(self.targets), len(scorer.names)), np.nan)
         #: (target, stage) -> the stage's shadow-history row (its repair of the masked pair).
@@ -206,30 +212,37 @@ class ShadowRound:
 
     @property
     def pending(self) -> int:
-        return len(self._jobs)
+        return len(self._jobs) + self._prepare
 
     def step(self) -> bool:
-        """Run the next stage call; ``False`` once the round is complete (and recorded)."""
+        """Run the next stage call (or, after the last, prepare the verdicts); ``False``
+        once the round is complete (and recorded)."""
         if not self._jobs:
+            if self._prepare:
+                self._prepare = False
+                self._scorer.prepare()
             return False
-        target, stage, request = self._jobs.popleft()
-        out = self._scorer.call(stage, request)
+        target, stage, history = self._jobs.popleft()
+        pair = PAIRS[self.targets[target].pair]
+        out = self._scorer.call(stage, _masked(np.array(history), self.beams, pair))
         if out is not None:
-            missing = list(request.missing)
+            missing = list(pair)
             self.errors[target, stage] = np.mean(np.square(out[missing] - self.beams[missing]))
             row = self.beams.copy()
             row[missing] = out[missing]
             self.rows[(target, stage)] = row
         if not self._jobs:
             self._scorer.record(self)
-        return bool(self._jobs)
+        return True
 
     def run(self) -> None:
         while self.step():
             pass
 
     def abandon(self) -> None:
-        """Drop the rest of the round (a real repair is waiting): the shadow outages restart."""
+        """Drop the rest of the round (a real repair is waiting): the shadow outages restart
+        (unless only the verdicts were left to prepare)."""
+        self._prepare = False
         if self._jobs:
             self._jobs.clear()
             self._scorer.restart()
@@ -270,6 +283,11 @@ class ShadowScorer:
         #: Rounds recorded; the cells (and so the trust rule's verdicts) change only when it grows.
         self.rounds = 0
         self.abandoned = 0
+        self._interval_s = math.inf  # between the last two measured ensembles
+        # the trust rule's verdicts per (pair, age bucket), and every pair's cells pooled per
+        # bucket: both hold until the next round is recorded
+        self._verdicts: dict[tuple[tuple[int, int], int], frozenset[str]] = {}
+        self._pooled_cells: dict[int, _Cell] = {}
 
     # -- observing -------------------------------------------------------------------------
 
@@ -286,22 +304,24 @@ class ShadowScorer:
             self.interrupt()
             previous = None
         self._last_time = self.last_measured_s = time_s
-        targets: list[tuple[_Target, list[RepairRequest]]] = []
+        targets: list[tuple[_Target, Sequence[Iterable[Array]]]] = []
         if len(self._measured) == HISTORY and previous is not None:
+            self._interval_s = time_s - previous
             pair = self._turn % len(PAIRS)
             self._turn += 1
-            request = _masked(np.array(self._measured), beams, PAIRS[pair])
-            targets.append((_Target(pair, time_s - previous, None), [request] * len(self._stages)))
-            targets += self._outage_targets(time_s, previous, beams)
+            measured = np.array(self._measured)
+            targets.append((_Target(pair, time_s - previous, None), [measured] * len(self._stages)))
+            targets += self._outage_targets(time_s, previous)
         self._measured.append(beams.copy())
         self._open = ShadowRound(self, time_s, beams.copy(), targets)
         return self._open
 
     def _outage_targets(
-        self, time_s: float, previous: float, beams: Array
-    ) -> list[tuple[_Target, list[RepairRequest]]]:
-        """One step of each pair's shadow outage (restarting those that have run their length)."""
-        out = []
+        self, time_s: float, previous: float
+    ) -> list[tuple[_Target, Sequence[Iterable[Array]]]]:
+        """One step of each pair's shadow outage (restarting those that have run their length):
+        the target and each stage's history."""
+        out: list[tuple[_Target, Sequence[Iterable[Array]]]] = []
         for p, running in enumerate(self._outages):
             outage = running
             if outage is None or time_s - outage.start_s > self.settings.outage_s:
@@ -309,8 +329,7 @@ class ShadowScorer:
                     previous, [deque(self._measured, maxlen=HISTORY) for _ in self._stages]
                 )
                 self._outages[p] = outage
-            requests = [_masked(np.array(h), beams, PAIRS[p]) for h in outage.histories]
-            out.append((_Target(p, time_s - outage.start_s, p), requests))
+            out.append((_Target(p, time_s - outage.start_s, p), outage.histories))
         return out
 
     def call(self, index: int, request: RepairRequest) -> Array | None:
@@ -330,6 +349,8 @@ class ShadowScorer:
         if not finished.targets:
             return
         self.rounds += 1
+        self._verdicts.clear()
+        self._pooled_cells.clear()
         for t, target in enumerate(finished.targets):
             cell = self._cells[target.pair][age_bucket(target.age_s)]
             cell.add(finished.time_s, finished.errors[t], self.settings.forget_s)
@@ -383,19 +404,34 @@ class ShadowScorer:
         i = self.names.index(stage)
         out = []
         for bucket in range(len(BUCKET_LABELS)):
-            moments = _pooled([row[bucket] for row in self._cells]).squared
+            moments = self._pooled_at(bucket).squared
             out.append(math.sqrt(moments.s1[i] / moments.w[i]) if moments.w[i] > 0 else math.nan)
         return tuple(out)
+
+    def prepare(self) -> None:
+        """Work out the verdicts for a dropout starting at the next ensemble (its age is the
+        last interval), so that its first repair finds them ready."""
+        for pair in PAIRS:
+            self.untrusted(pair, self._interval_s)
 
     def untrusted(self, pair: tuple[int, int], age_s: float) -> frozenset[str]:
         """Stages worse than a later stage that would answer in their place (see the module
         doc): by the shadow evidence where it is significant, else by the priors.
 
         The evidence is this pair's; where it holds fewer than ``min_samples`` effective
-        samples, that of every pair at this outage age."""
+        samples, that of every pair at this outage age. A verdict holds until the next
+        round is recorded: during a dropout, when none is, it is worked out once per pair
+        and age bucket."""
         bucket = age_bucket(age_s)
+        key = (pair, bucket)
+        verdict = self._verdicts.get(key)
+        if verdict is None:
+            verdict = self._verdicts[key] = self._untrusted(pair, bucket)
+        return verdict
+
+    def _untrusted(self, pair: tuple[int, int], bucket: int) -> frozenset[str]:
         cell = self._cells[PAIRS.index(pair)][bucket]
-        pooled = _pooled([row[bucket] for row in self._cells])
+        pooled = self._pooled_at(bucket)
         own, every = cell.paired.evidence(), pooled.paired.evidence()
         thin = own[2] < self.settings.min_samples
         mean, se, n = (np.where(thin, b, a) for a, b in zip(own, every, strict=True))
@@ -411,6 +447,13 @@ class ShadowScorer:
             else:
                 answering.append(i)
         return frozenset(out)
+
+    def _pooled_at(self, bucket: int) -> _Cell:
+        """Every pair's cell at this age bucket, pooled."""
+        pooled = self._pooled_cells.get(bucket)
+        if pooled is None:
+            pooled = self._pooled_cells[bucket] = _pooled([row[bucket] for row in self._cells])
+        return pooled
 
     def _worse(self, mean: Array, se: Array, n: Array, mse: Array, bucket: int) -> Array:
         """[i, j]: stage i is worse than stage j, by the paired shadow evidence (mean, standard

@@ -20,7 +20,6 @@ import numpy as np
 from dvlbridge.config import DvlConfig
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest, pair_label
-from dvlbridge.velocity import ls_covariance
 from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
 from dvlbridge_lab.training.dataset import Recording
 
@@ -79,7 +78,7 @@ def repair_row(
     velocity = geometry.least_squares(out)
     sigma = np.full(4, measured_sigma)
     sigma[missing] = beam_sigma
-    covariance = ls_covariance(geometry.matrix, np.ones(4, dtype=bool), sigma)
+    covariance = geometry.covariance(sigma)
     error = velocity - truth
     clean = geometry.matrix[missing] @ truth
     return velocity, truth, out[missing] - clean, float(error @ np.linalg.solve(covariance, error))

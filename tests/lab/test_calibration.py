@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from dvlbridge.geometry import paper_geometry
-from dvlbridge.velocity import ls_covariance
 from dvlbridge_lab.evaluation.protocols import MEASURED_SIGMA, collect, repair_row
 
 
@@ -28,13 +27,9 @@ def test_calibration_of_independent_beam_errors(
     ]
     repairs = collect(rows)
     # E[e^T C^-1 e] = tr(C^-1 C_true), C the claimed velocity covariance
-    full = np.ones(4, dtype=bool)
     claimed_sigma = sigma.copy()
     claimed_sigma[list(pair)] = claimed
-    ratio = np.linalg.solve(
-        ls_covariance(geometry.matrix, full, claimed_sigma),
-        ls_covariance(geometry.matrix, full, sigma),
-    )
+    ratio = np.linalg.solve(geometry.covariance(claimed_sigma), geometry.covariance(sigma))
     expected = float(np.sqrt(np.trace(ratio) / 3.0))
     assert (abs(expected - 1.0) < 1e-9) is (claimed == true_sigma)
     assert repairs.calibration() == pytest.approx(expected, rel=0.05)

@@ -212,7 +212,8 @@ def test_round_steps_one_call_each_and_can_be_abandoned() -> None:
 
     scorer = ShadowScorer([Offset("a", 0.01), Offset("b", 0.02)], call=call)
     for k in range(4):
-        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 14)
+        # 7 targets (a one-step and six outages) x 2 stages, then the verdicts
+        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 15)
     round_ = scorer.observe(4.0, BEAMS.copy())  # the unfinished round before it is abandoned
     assert scorer.abandoned == 1 and calls == []
     assert round_.step() and len(calls) == 1
@@ -220,6 +221,32 @@ def test_round_steps_one_call_each_and_can_be_abandoned() -> None:
     assert scorer.abandoned == 2 and scorer.rounds == 0
     scorer.observe(5.0, BEAMS.copy()).run()
     assert scorer.rounds == 1
+
+
+def test_a_round_prepares_the_verdicts_of_the_next_dropout() -> None:
+    priors = {"a": (0.03,) * 4, "b": (0.01,) * 4}
+    scorer = ShadowScorer([Offset("a", 0.03), Offset("b", 0.01)], priors=priors)
+    worked_out: list[tuple[tuple[int, int], int]] = []
+    untrusted = scorer._untrusted
+
+    def counting(pair: tuple[int, int], bucket: int) -> frozenset[str]:
+        worked_out.append((pair, bucket))
+        return untrusted(pair, bucket)
+
+    scorer._untrusted = counting  # type: ignore[method-assign]
+    feed(scorer, 3)
+    round_ = scorer.observe(3.0, BEAMS.copy())
+    while round_.pending > 1:
+        round_.step()
+    assert worked_out == []  # the stage calls first
+    assert not round_.step() and round_.pending == 0
+    assert worked_out == [(pair, 0) for pair in PAIRS]  # the age of the next ensemble: 1 s
+    assert {scorer.untrusted(pair, 1.0) for pair in PAIRS} == {frozenset({"a"})}
+    assert scorer.untrusted(PAIRS[0], 20.0) == frozenset({"a"})
+    assert scorer.untrusted(PAIRS[0], 21.0) == frozenset({"a"})  # the same bucket: kept
+    assert len(worked_out) == 7
+    scorer.observe(4.0, BEAMS.copy()).run()  # new evidence: worked out again
+    assert len(worked_out) == 13
 
 
 def test_failing_stage_is_counted_not_fatal_and_gaps_restart() -> None:
