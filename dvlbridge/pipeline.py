@@ -22,10 +22,11 @@ stages keep their own deadline). ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
 monotonic clock, for the attitude's age and the distance sensor's boot time.
 
-With shadow scoring (``[repair] shadow``), each measured ensemble's outputs
-carry a :class:`~dvlbridge.repair.shadow.ShadowRound`: the caller runs it
-after the messages are sent, one stage call per ``step()``, and abandons it
-when the next ensemble arrives, so it never delays a real repair. The shadow
+With shadow scoring (``[repair] shadow``), each measured or repaired
+ensemble's outputs carry a :class:`~dvlbridge.repair.shadow.ShadowRound`: the
+caller runs it after the messages are sent, one step (a stage call, or the
+trust verdict the next repair will want) at a time, and abandons it when the
+next ensemble arrives, so it never delays a real repair. The shadow
 clock is the ensemble's own time (the DVL's RTC, in seconds), the same
 ``time_s`` the chain gets with a repair.
 """
@@ -129,7 +130,8 @@ class Outputs:
     #: For a two-beam ensemble: what the chain was asked, and what it answered.
     request: RepairRequest | None = None
     repair: RepairResult | RepairFailure | None = None
-    #: For a measured ensemble, with shadow scoring: the work to run after sending.
+    #: For a measured or a repaired ensemble, with shadow scoring: the work to run after
+    #: sending.
     shadow: ShadowRound | None = None
 
 
@@ -315,14 +317,21 @@ class Pipeline:
             estimate=estimate,
             request=request,
             repair=repair,
-            shadow=self._shadow(ensemble, step),
+            shadow=self._shadow(ensemble, step, request),
         )
 
-    def _shadow(self, ensemble: Ensemble, body: BodyVelocity) -> ShadowRound | None:
-        """The shadow work a measured (four-beam) ensemble brings."""
-        if self.chain.shadow is None or body.stage != MEASURED:
+    def _shadow(
+        self, ensemble: Ensemble, body: BodyVelocity, request: RepairRequest | None
+    ) -> ShadowRound | None:
+        """The shadow work a measured (four-beam) or a repaired (``request``) ensemble brings."""
+        shadow = self.chain.shadow
+        if shadow is None:
             return None
-        return self.chain.shadow.observe(ensemble_time_s(ensemble), body.beams)
+        if body.stage == MEASURED:
+            return shadow.observe(ensemble_time_s(ensemble), body.beams)
+        if request is not None:
+            return shadow.after_repair(request.missing, ensemble_time_s(ensemble))
+        return None
 
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
         self.stats.no_velocity[reason.value] += 1

@@ -181,12 +181,15 @@ class _ShadowOutage:
 
 
 class ShadowRound:
-    """The shadow work of one measured ensemble: one stage call per :meth:`step`, then
-    the trust verdicts the next repair will want (:meth:`ShadowScorer.prepare`).
+    """The shadow work of one ensemble: one stage call per :meth:`step`, then the trust
+    verdicts the next repair will want.
 
+    A measured ensemble's round (:meth:`ShadowScorer.observe`) has the stage calls
+    and then the verdicts of the six pairs; a repaired one's
+    (:meth:`ShadowScorer.after_repair`) only the verdict of the dropout's next repair.
     Each call's request is built in its step, so that observing an ensemble costs
     its caller almost nothing: the histories a round reads change only when it is
-    recorded, at its end."""
+    recorded, at the end of its calls."""
 
     def __init__(
         self,
@@ -194,7 +197,9 @@ class ShadowRound:
         time_s: float,
         beams: Array,
         targets: Sequence[tuple[_Target, Sequence[Iterable[Array]]]],
+        verdicts: Sequence[tuple[tuple[int, int], float]] = (),
     ) -> None:
+        """``verdicts``: the (pair, outage age) whose verdicts the round works out last."""
         self._scorer = scorer
         self.time_s = time_s
         self.beams = beams
@@ -204,7 +209,7 @@ class ShadowRound:
             for t, (_, histories) in enumerate(targets)
             for stage, history in enumerate(histories)
         )
-        self._prepare = bool(self._jobs)
+        self._verdicts = deque(verdicts)
         #: Mean squared error of the two estimated beams, per target and stage (NaN: none).
         self.errors = np.full((len(self.targets), len(scorer.names)), np.nan)
         #: (target, stage) -> the stage's shadow-history row (its repair of the masked pair).
@@ -212,16 +217,16 @@ class ShadowRound:
 
     @property
     def pending(self) -> int:
-        return len(self._jobs) + self._prepare
+        return len(self._jobs) + len(self._verdicts)
 
     def step(self) -> bool:
-        """Run the next stage call (or, after the last, prepare the verdicts); ``False``
-        once the round is complete (and recorded)."""
+        """Run the next stage call, or after the last, work out the next verdict; ``False``
+        once nothing was left to do (the calls are recorded after the last of them)."""
         if not self._jobs:
-            if self._prepare:
-                self._prepare = False
-                self._scorer.prepare()
-            return False
+            if not self._verdicts:
+                return False
+            self._scorer.untrusted(*self._verdicts.popleft())
+            return True
         target, stage, history = self._jobs.popleft()
         pair = PAIRS[self.targets[target].pair]
         out = self._scorer.call(stage, _masked(np.array(history), self.beams, pair))
@@ -241,8 +246,8 @@ class ShadowRound:
 
     def abandon(self) -> None:
         """Drop the rest of the round (a real repair is waiting): the shadow outages restart
-        (unless only the verdicts were left to prepare)."""
-        self._prepare = False
+        (unless only the verdicts were left to work out)."""
+        self._verdicts.clear()
         if self._jobs:
             self._jobs.clear()
             self._scorer.restart()
@@ -313,8 +318,16 @@ class ShadowScorer:
             targets.append((_Target(pair, time_s - previous, None), [measured] * len(self._stages)))
             targets += self._outage_targets(time_s, previous)
         self._measured.append(beams.copy())
-        self._open = ShadowRound(self, time_s, beams.copy(), targets)
+        # a dropout starting with the next ensemble: its age would be the last interval
+        verdicts = [(pair, self._interval_s) for pair in PAIRS] if targets else []
+        self._open = ShadowRound(self, time_s, beams.copy(), targets, verdicts)
         return self._open
+
+    def after_repair(self, pair: tuple[int, int], time_s: float) -> ShadowRound:
+        """The work a repair of ``pair`` at ``time_s`` brings: the verdict for the next
+        ensemble of the dropout, one interval older."""
+        age = self.age(time_s) + self._interval_s
+        return ShadowRound(self, time_s, np.full(4, np.nan), [], [(pair, age)])
 
     def _outage_targets(
         self, time_s: float, previous: float
@@ -407,12 +420,6 @@ class ShadowScorer:
             moments = self._pooled_at(bucket).squared
             out.append(math.sqrt(moments.s1[i] / moments.w[i]) if moments.w[i] > 0 else math.nan)
         return tuple(out)
-
-    def prepare(self) -> None:
-        """Work out the verdicts for a dropout starting at the next ensemble (its age is the
-        last interval), so that its first repair finds them ready."""
-        for pair in PAIRS:
-            self.untrusted(pair, self._interval_s)
 
     def untrusted(self, pair: tuple[int, int], age_s: float) -> frozenset[str]:
         """Stages worse than a later stage that would answer in their place (see the module

@@ -37,12 +37,18 @@ class SerialSource:
             raise TransportError(f"cannot open {self.url}: {err}") from err
 
     def read(self) -> bytes:
+        """What has arrived, waiting up to :data:`READ_TIMEOUT_S` for the first byte.
+
+        A read that had to wait takes, with the byte that woke it, the bytes that came
+        with it: an ensemble written at once arrives in one read, not two."""
         port = self._port
         if port is None:
             raise TransportError(f"{self.url} is not open")
         try:
             waiting = port.in_waiting
             data: bytes = port.read(min(max(1, waiting), READ_MAX))
+            if not waiting and data and (more := port.in_waiting):
+                data += port.read(min(more, READ_MAX - len(data)))
         except (serial.SerialException, OSError, TypeError, AttributeError) as err:
             # TypeError/AttributeError: pyserial touching a descriptor closed under it
             raise TransportError(f"{self.url}: {err}") from err

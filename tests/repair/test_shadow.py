@@ -212,8 +212,8 @@ def test_round_steps_one_call_each_and_can_be_abandoned() -> None:
 
     scorer = ShadowScorer([Offset("a", 0.01), Offset("b", 0.02)], call=call)
     for k in range(4):
-        # 7 targets (a one-step and six outages) x 2 stages, then the verdicts
-        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 15)
+        # 7 targets (a one-step and six outages) x 2 stages, then the six pairs' verdicts
+        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 20)
     round_ = scorer.observe(4.0, BEAMS.copy())  # the unfinished round before it is abandoned
     assert scorer.abandoned == 1 and calls == []
     assert round_.step() and len(calls) == 1
@@ -236,10 +236,11 @@ def test_a_round_prepares_the_verdicts_of_the_next_dropout() -> None:
     scorer._untrusted = counting  # type: ignore[method-assign]
     feed(scorer, 3)
     round_ = scorer.observe(3.0, BEAMS.copy())
-    while round_.pending > 1:
+    while round_.pending > len(PAIRS):
         round_.step()
     assert worked_out == []  # the stage calls first
-    assert not round_.step() and round_.pending == 0
+    round_.run()
+    assert round_.pending == 0
     assert worked_out == [(pair, 0) for pair in PAIRS]  # the age of the next ensemble: 1 s
     assert {scorer.untrusted(pair, 1.0) for pair in PAIRS} == {frozenset({"a"})}
     assert scorer.untrusted(PAIRS[0], 20.0) == frozenset({"a"})
@@ -247,6 +248,13 @@ def test_a_round_prepares_the_verdicts_of_the_next_dropout() -> None:
     assert len(worked_out) == 7
     scorer.observe(4.0, BEAMS.copy()).run()  # new evidence: worked out again
     assert len(worked_out) == 13
+    # a dropout: each repair works out the verdict of the next, one interval older
+    for k in (5.0, 6.0, 7.0):  # next ages 2, 3 and 4 s: one bucket
+        scorer.after_repair(PAIRS[2], k).run()
+        assert worked_out[-1] == (PAIRS[2], 1)
+    assert len(worked_out) == 14
+    assert scorer.untrusted(PAIRS[2], 3.0) == frozenset({"a"})
+    assert len(worked_out) == 14
 
 
 def test_failing_stage_is_counted_not_fatal_and_gaps_restart() -> None:
@@ -312,7 +320,8 @@ def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None
         outputs.shadow.run()
     assert chain.shadow is not None and chain.shadow.rounds == 200 - HISTORY
     repaired = pipeline.handle(_ensemble(201, drop=(0, 3)), 201_000_000, 201.0)
-    assert repaired.shadow is None and isinstance(repaired.repair, RepairResult)
+    assert isinstance(repaired.repair, RepairResult)
+    assert repaired.shadow is not None and repaired.shadow.pending == 1  # the next verdict
     assert [a.outcome for a in repaired.repair.attempts] == [Outcome.UNTRUSTED, Outcome.OK]
     assert repaired.estimate is not None
     assert repaired.estimate.body.beam_sigma == pytest.approx(0.01)  # good's shadow RMSE

@@ -36,6 +36,35 @@ def test_serial_source_on_a_pty_and_its_hangup() -> None:
         SerialSource("/dev/does-not-exist", 115_200).open()
 
 
+class ArrivingPort:
+    """pyserial's side of a port on which ``burst`` arrives while a read waits."""
+
+    def __init__(self, burst: bytes) -> None:
+        self.burst = b""
+        self._arriving = burst
+        self.reads: list[int] = []
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self.burst)
+
+    def read(self, size: int) -> bytes:
+        self.reads.append(size)
+        if not self.burst:  # the read waits: the burst arrives
+            self.burst, self._arriving = self._arriving, b""
+        out, self.burst = self.burst[:size], self.burst[size:]
+        return out
+
+
+def test_a_read_that_waited_takes_what_came_with_its_first_byte() -> None:
+    source = SerialSource("/dev/ttyUSB0", 115_200)
+    port = ArrivingPort(bytes(range(237)))
+    source._port = port
+    assert source.read() == bytes(range(237))
+    assert port.reads == [1, 236]
+    assert source.read() == b""  # nothing more came: the timeout
+
+
 def test_serial_source_writes_and_breaks_only_where_a_line_can() -> None:
     master, slave = pty.openpty()
     tty.setraw(slave)
