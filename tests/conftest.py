@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 
 import pytest
+import structlog
 from hypothesis import HealthCheck, settings
 
 from dvlbridge.pd0 import split_ensembles
@@ -28,6 +29,13 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 REPO = Path(__file__).resolve().parent.parent
 TEST_DATA = Path(__file__).resolve().parent / "data"
 REAL_PD0 = REPO / "data" / "pd0" / "vmdas02_os.ENR"
+
+
+@pytest.fixture(autouse=True)
+def _fresh_logging() -> None:
+    """Each test starts from structlog's defaults: a command run by an earlier test
+    (``main([...])``) configures logging, at its level, for the whole process."""
+    structlog.reset_defaults()
 
 
 @pytest.fixture(scope="session")
