@@ -47,7 +47,7 @@ from dvlbridge.repair.base import (
 )
 from dvlbridge.repair.manifest import MANIFEST, Manifest, read_manifest
 from dvlbridge.repair.registry import REGISTRY, Kind, LoadContext, order_problems
-from dvlbridge.repair.shadow import ShadowScorer, ShadowSettings
+from dvlbridge.repair.shadow import ShadowPriors, ShadowScorer, ShadowSettings
 from dvlbridge.resources import models_dir as shipped_models_dir
 
 log = structlog.get_logger(__name__)
@@ -109,7 +109,7 @@ class RepairChain:
         max_beam_speed: float = DEFAULT_MAX_BEAM_SPEED,
         reserve_s: float = DEFAULT_RESERVE_S,
         shadow: ShadowSettings | None = None,
-        priors: Mapping[str, Sequence[float]] | None = None,
+        priors: ShadowPriors | Mapping[str, Sequence[float]] | None = None,
     ) -> None:
         if not stages:
             raise ConfigError(["the repair chain needs at least one stage"])
@@ -126,7 +126,7 @@ class RepairChain:
         self._clock = clock
         self._max_beam_speed = max_beam_speed
         self._reserve_s = reserve_s
-        self._priors = dict(priors or {})
+        self._priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
@@ -306,8 +306,9 @@ def load_stages(
 
 def load_chain_stages(
     order: Sequence[str], models_dir: Path | None = None, geometry: BeamGeometry | None = None
-) -> tuple[list[Estimator | UnavailableStage], dict[str, tuple[float, ...]]]:
-    """(:func:`load_stages`, the shadow priors of the manifest: its ``age_beam_rmse``)."""
+) -> tuple[list[Estimator | UnavailableStage], ShadowPriors]:
+    """(:func:`load_stages`, the shadow priors of the manifest: its ``age_beam_rmse`` and
+    ``age_beam_rmse_by_interval``)."""
     if problems := order_problems(order):
         raise ConfigError(problems)
     directory = shipped_models_dir() if models_dir is None else models_dir
@@ -332,7 +333,7 @@ def load_chain_stages(
                 reason=str(err),
             )
             stages.append(UnavailableStage(name, str(err)))
-    return stages, {} if manifest is None else manifest.age_priors()
+    return stages, ShadowPriors() if manifest is None else manifest.shadow_priors()
 
 
 def build_chain(

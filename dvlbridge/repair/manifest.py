@@ -19,8 +19,11 @@ and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train`
 
 ``age_beam_rmse`` (optional, any stage) is the stage's validation beam RMSE in each
 outage-age bucket of shadow scoring (:data:`~dvlbridge.repair.shadow.BUCKET_LABELS`):
-the shadow scorer's priors. It was added within format 2: a reader that does not
-know it ignores it, and a manifest without it still parses.
+the shadow scorer's priors. ``age_beam_rmse_by_interval`` (optional) holds the same
+per sampling interval of the validation recordings, keyed by the interval in seconds
+(``{"0.5": {"1": ..., ...}, "1": {...}, "2": {...}}``). Both were added within format
+2: a reader that does not know them ignores them, and a manifest without them still
+parses.
 
 The whole file must parse for any stage to load. One stage's entry that does
 not (a missing or invalid field) disables that stage only: :meth:`Manifest.stage`
@@ -40,7 +43,7 @@ import numpy as np
 
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import Array
-from dvlbridge.repair.shadow import BUCKET_LABELS
+from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowPriors
 from dvlbridge.repair.stages.constrained import convex_weights
 
 MANIFEST = "manifest.json"
@@ -106,15 +109,16 @@ class StageEntry:
     weights: tuple[float, ...] = ()  # ... and their weights (each >= 0, at most 1 in total)
     details: Mapping[str, Any] = field(default_factory=dict)
     age_beam_rmse: Mapping[str, float] = field(default_factory=dict)
+    age_beam_rmse_by_interval: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.beam_sigma, int | float) and self.beam_sigma > 0):
             raise ModelError(f"invalid beam_sigma {self.beam_sigma!r}")
-        ages = self.age_beam_rmse
-        if ages and (
-            set(ages) != set(BUCKET_LABELS) or not all(_positive(v) for v in ages.values())
-        ):
-            raise ModelError(f"invalid age_beam_rmse {dict(ages)!r} (buckets {BUCKET_LABELS})")
+        _check_ages("age_beam_rmse", self.age_beam_rmse)
+        for interval, ages in self.age_beam_rmse_by_interval.items():
+            if not _positive(_seconds(interval)) or not ages:
+                raise ModelError(f"invalid age_beam_rmse_by_interval key {interval!r}")
+            _check_ages(f"age_beam_rmse_by_interval[{interval}]", ages)
         members, weights = list(self.members), list(self.weights)
         if (weights and not members) or len(set(members)) != len(members):
             raise ModelError(f"invalid blend members {members}")
@@ -141,6 +145,13 @@ class StageEntry:
         out |= {"beam_sigma": self.beam_sigma, "validation": dict(self.validation)}
         if self.age_beam_rmse:
             out["age_beam_rmse"] = {b: self.age_beam_rmse[b] for b in BUCKET_LABELS}
+        if self.age_beam_rmse_by_interval:
+            out["age_beam_rmse_by_interval"] = {
+                interval: {b: ages[b] for b in BUCKET_LABELS}
+                for interval, ages in sorted(
+                    self.age_beam_rmse_by_interval.items(), key=lambda kv: _seconds(kv[0])
+                )
+            }
         if self.details:
             out["details"] = dict(self.details)
         return out
@@ -171,6 +182,12 @@ class StageEntry:
                 weights=_numbers(data.get("weights", []), "blend weights"),
                 details=_mapping(data.get("details", {}), "details"),
                 age_beam_rmse=_mapping(data.get("age_beam_rmse", {}), "age_beam_rmse"),
+                age_beam_rmse_by_interval={
+                    interval: _mapping(ages, "age_beam_rmse_by_interval")
+                    for interval, ages in _mapping(
+                        data.get("age_beam_rmse_by_interval", {}), "age_beam_rmse_by_interval"
+                    ).items()
+                },
             )
         except KeyError as err:
             raise ModelError(f"no {err.args[0]}") from err
@@ -207,13 +224,22 @@ class Manifest:
             raise ModelError(f"the manifest's entry for {name}: {entry}")
         return entry
 
-    def age_priors(self) -> dict[str, tuple[float, ...]]:
-        """Every stage's ``age_beam_rmse``, in bucket order (stages without one left out)."""
-        return {
-            name: tuple(e.age_beam_rmse[b] for b in BUCKET_LABELS)
-            for name, e in self.stages.items()
-            if isinstance(e, StageEntry) and e.age_beam_rmse
-        }
+    def shadow_priors(self) -> ShadowPriors:
+        """Every stage's ``age_beam_rmse`` and ``age_beam_rmse_by_interval``, in bucket order
+        (stages without them left out)."""
+        entries = {n: e for n, e in self.stages.items() if isinstance(e, StageEntry)}
+        intervals = {i for e in entries.values() for i in e.age_beam_rmse_by_interval}
+        return ShadowPriors(
+            pooled={n: _by_bucket(e.age_beam_rmse) for n, e in entries.items() if e.age_beam_rmse},
+            by_interval={
+                _seconds(i): {
+                    n: _by_bucket(e.age_beam_rmse_by_interval[i])
+                    for n, e in entries.items()
+                    if i in e.age_beam_rmse_by_interval
+                }
+                for i in sorted(intervals, key=_seconds)
+            },
+        )
 
     def to_json(self) -> dict[str, Any]:
         broken = [name for name, e in self.stages.items() if isinstance(e, ModelError)]
@@ -315,6 +341,25 @@ def _mapping(value: object, what: str) -> Mapping[str, Any]:
     if not isinstance(value, dict):
         raise TypeError(f"{what} is not a table")
     return value
+
+
+def _check_ages(what: str, ages: Mapping[str, float]) -> None:
+    """An empty table (unknown), or one positive RMSE per age bucket."""
+    if ages and (set(ages) != set(BUCKET_LABELS) or not all(_positive(v) for v in ages.values())):
+        raise ModelError(f"invalid {what} {dict(ages)!r} (buckets {BUCKET_LABELS})")
+
+
+def _by_bucket(ages: Mapping[str, float]) -> tuple[float, ...]:
+    return tuple(ages[b] for b in BUCKET_LABELS)
+
+
+def _seconds(interval: str) -> float:
+    """A sampling interval key of ``age_beam_rmse_by_interval`` ("0.5", "1", ...), NaN if
+    it is not a number."""
+    try:
+        return float(interval)
+    except ValueError:
+        return float("nan")
 
 
 def _positive(value: object) -> bool:

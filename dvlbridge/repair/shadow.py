@@ -19,7 +19,14 @@ scores follow the vehicle, the bottom and the sea state.
 (``priors``: the manifest's ``age_beam_rmse``, the same quantity the cells hold,
 measured on the validation recordings). Until a cell holds
 :attr:`ShadowSettings.prior_samples` shadow samples, a stage's error there is that
-prior (or, without one, its age-blind ``beam_sigma``).
+prior (or, without one, its age-blind ``beam_sigma``). The priors may also come per
+sampling interval (:class:`ShadowPriors`, the manifest's
+``age_beam_rmse_by_interval``): a network degrades per sample while the buckets are
+in seconds, so a stage's error at an age depends on how often the vehicle samples.
+Once the scorer knows the vehicle's interval (the median of the last
+:data:`INTERVALS_KEPT` intervals between measured ensembles), it takes the priors of
+the nearest interval measured, on a log scale; until then, those of every interval
+pooled.
 
 **The trust rule** (:meth:`ShadowScorer.untrusted`). Walking the chain
 backwards, each stage is compared with every later stage that is itself
@@ -49,6 +56,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import statistics
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -66,6 +74,29 @@ BUCKET_EDGES_S = (1.5, 5.5, 10.5)
 def age_bucket(age_s: float) -> int:
     """Index into :data:`BUCKET_LABELS` of an outage age (s)."""
     return bisect.bisect_left(BUCKET_EDGES_S, age_s)
+
+
+#: Intervals between measured ensembles whose median is the vehicle's sampling interval.
+INTERVALS_KEPT = 9
+
+
+@dataclass(frozen=True)
+class ShadowPriors:
+    """Each stage's validation beam RMSE per age bucket (stage -> one value per bucket):
+    every sampling interval pooled, and per sampling interval measured (seconds -> ...)."""
+
+    pooled: Mapping[str, Sequence[float]] = field(default_factory=dict)
+    by_interval: Mapping[float, Mapping[str, Sequence[float]]] = field(default_factory=dict)
+
+    def nearest(self, interval_s: float | None) -> float | None:
+        """The measured interval nearest to ``interval_s`` on a log scale (None: the pooled
+        priors apply, the interval being unknown or no interval measured)."""
+        if interval_s is None or not self.by_interval or not 0.0 < interval_s < math.inf:
+            return None
+        return min(self.by_interval, key=lambda k: abs(math.log(k / interval_s)))
+
+    def at(self, key: float | None) -> Mapping[str, Sequence[float]]:
+        return self.pooled if key is None else self.by_interval[key]
 
 
 @dataclass(frozen=True)
@@ -261,18 +292,24 @@ class ShadowScorer:
         stages: Sequence[Estimator],
         settings: ShadowSettings | None = None,
         *,
-        priors: Mapping[str, Sequence[float]] | None = None,
+        priors: ShadowPriors | Mapping[str, Sequence[float]] | None = None,
         call: StageCall = direct_call,
     ) -> None:
         self.settings = settings or ShadowSettings()
         self._stages = tuple(stages)
         self.names = tuple(s.name for s in self._stages)
+        self.priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
+        self._prior_tables = {
+            key: _prior_table(self.names, self.priors.at(key))
+            for key in (None, *self.priors.by_interval)
+        }
+        self._sigma = np.array([[s.beam_sigma] for s in self._stages], dtype=np.float64)
+        #: The sampling interval whose priors are in use (None: the pooled priors).
+        self.prior_interval_s: float | None = None
         #: (stage, bucket): the validation beam RMSE, NaN where the stage has no prior.
-        self._prior_rmse = _prior_table(self.names, priors or {})
-        sigma = np.array([[s.beam_sigma] for s in self._stages], dtype=np.float64)
+        self._prior_rmse = self._prior_tables[None]
         #: (stage, bucket): the error until the shadow has samples: the prior, else beam_sigma.
-        known = np.isfinite(self._prior_rmse)
-        self._prior_mse = np.square(np.where(known, self._prior_rmse, sigma))
+        self._prior_mse = _prior_mse(self._prior_rmse, self._sigma)
         self._call = call
         # [pair][bucket]
         self._cells = [[_Cell(len(self._stages)) for _ in BUCKET_LABELS] for _ in PAIRS]
@@ -288,7 +325,8 @@ class ShadowScorer:
         #: Rounds recorded; the cells (and so the trust rule's verdicts) change only when it grows.
         self.rounds = 0
         self.abandoned = 0
-        self._interval_s = math.inf  # between the last two measured ensembles
+        self._interval_s = math.inf  # the vehicle's sampling interval (median of the last ones)
+        self._intervals: deque[float] = deque(maxlen=INTERVALS_KEPT)
         # the trust rule's verdicts per (pair, age bucket), and every pair's cells pooled per
         # bucket: both hold until the next round is recorded
         self._verdicts: dict[tuple[tuple[int, int], int], frozenset[str]] = {}
@@ -310,8 +348,11 @@ class ShadowScorer:
             previous = None
         self._last_time = self.last_measured_s = time_s
         targets: list[tuple[_Target, Sequence[Iterable[Array]]]] = []
+        if previous is not None:
+            self._intervals.append(time_s - previous)
+            self._interval_s = statistics.median(self._intervals)
+            self._use_priors(self.priors.nearest(self._interval_s))
         if len(self._measured) == HISTORY and previous is not None:
-            self._interval_s = time_s - previous
             pair = self._turn % len(PAIRS)
             self._turn += 1
             measured = np.array(self._measured)
@@ -328,6 +369,15 @@ class ShadowScorer:
         ensemble of the dropout, one interval older."""
         age = self.age(time_s) + self._interval_s
         return ShadowRound(self, time_s, np.full(4, np.nan), [], [(pair, age)])
+
+    def _use_priors(self, key: float | None) -> None:
+        """Take the priors of sampling interval ``key`` (None: every interval pooled)."""
+        if key == self.prior_interval_s:
+            return
+        self.prior_interval_s = key
+        self._prior_rmse = self._prior_tables[key]
+        self._prior_mse = _prior_mse(self._prior_rmse, self._sigma)
+        self._verdicts.clear()
 
     def _outage_targets(
         self, time_s: float, previous: float
@@ -473,6 +523,12 @@ class ShadowScorer:
             by_prior = prior[:, None] > s.margin * prior[None, :]  # NaN (no prior): False
         out: Array = np.where(significant, by_shadow, by_prior)
         return out
+
+
+def _prior_mse(prior_rmse: Array, sigma: Array) -> Array:
+    """(stage, bucket) squared error until the shadow has samples: the prior, else sigma."""
+    out: Array = np.square(np.where(np.isfinite(prior_rmse), prior_rmse, sigma))
+    return out
 
 
 def _prior_table(names: Sequence[str], priors: Mapping[str, Sequence[float]]) -> Array:

@@ -27,7 +27,7 @@ evaluated.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -43,7 +43,7 @@ from dvlbridge.repair.chain import (
     RepairResult,
     UnavailableStage,
 )
-from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge_lab.evaluation.protocols import (
     OUTAGE_DURATIONS,
     Repairs,
@@ -73,7 +73,7 @@ class ChainFailedError(Exception):
 
 def chain_factory(
     stages: Sequence[Estimator | UnavailableStage],
-    priors: Mapping[str, Sequence[float]],
+    priors: ShadowPriors,
     settings: ShadowSettings | None = None,
 ) -> Callable[[], RepairChain]:
     """Fresh chains of ``stages`` with shadow scoring and ``priors``, each with its own shadow

@@ -27,10 +27,10 @@ import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, Estimator
-from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
-from dvlbridge_lab.training.priors import BucketRmse, Tail, age_priors, tail_rmse
+from dvlbridge_lab.training.priors import Tail, shadow_priors, tail_rmse
 
 Priors = Literal["loro", "none"]
 #: The chain's target: at most this times the best single stage, per recording.
@@ -49,15 +49,14 @@ def calibration(report: StageReport) -> dict[str, float | None]:
     return {"paper": report.calibration} | dict(report.outage_calibration)
 
 
-def loro_priors(stages: Sequence[Estimator], tails: Sequence[Tail]) -> list[dict[str, BucketRmse]]:
+def loro_priors(stages: Sequence[Estimator], tails: Sequence[Tail]) -> list[ShadowPriors]:
     """For each tail, the priors measured on the tails of the other trajectories."""
     per_tail = [tail_rmse(stages, tail) for tail in tails]
-    return [
-        age_priors(
-            [rmse for other, rmse in zip(tails, per_tail, strict=True) if other.number != t.number]
-        )
-        for t in tails
-    ]
+    out = []
+    for t in tails:
+        others = [(o, r) for o, r in zip(tails, per_tail, strict=True) if o.number != t.number]
+        out.append(shadow_priors([o for o, _ in others], [r for _, r in others]))
+    return out
 
 
 def chain_reports(
@@ -65,7 +64,7 @@ def chain_reports(
     tails: Sequence[Tail],
     geometry: BeamGeometry,
     settings: ShadowSettings,
-    priors: Sequence[Mapping[str, BucketRmse]],
+    priors: Sequence[ShadowPriors],
 ) -> list[StageReport]:
     """The chain of ``stages`` on each tail, with that tail's priors."""
 
@@ -175,7 +174,9 @@ def validate(
     priors: Priors,
 ) -> list[TailScores]:
     """Every tail's scores: the chain of ``chain_stages`` against each of ``stages``."""
-    tail_priors = loro_priors(chain_stages, tails) if priors == "loro" else [{} for _ in tails]
+    tail_priors = (
+        loro_priors(chain_stages, tails) if priors == "loro" else [ShadowPriors() for _ in tails]
+    )
     chains = chain_reports(chain_stages, tails, geometry, settings, tail_priors)
     singles = stage_reports(stages, tails, geometry)
     return [tail_scores(*row) for row in zip(tails, chains, singles, strict=True)]

@@ -8,10 +8,12 @@ mean squared estimated-beam error is pooled over the six pairs in each age bucke
 A stage's prior in a bucket is the geometric mean over the tails of that RMSE (a tail
 with no sample in the bucket is left out): every recording weighs the same, as in
 the epoch-selection score, and the ratio of two stages' priors is the geometric mean
-of their ratios on the recordings.
+of their ratios on the recordings. The priors are taken over every tail, and over
+the tails of each sampling interval (:func:`shadow_priors`).
 
-:func:`write_age_priors` stores them in the manifest (``age_beam_rmse``), leaving
-the model files and every other field as they are.
+:func:`write_age_priors` stores them in the manifest (``age_beam_rmse`` and
+``age_beam_rmse_by_interval``), leaving the model files and every other field as
+they are.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ from typing import TextIO
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry, paper_geometry
-from dvlbridge.repair.base import Estimator
+from dvlbridge.repair.base import Array, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
 from dvlbridge.repair.registry import REGISTRY
-from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowScorer, ShadowSettings
+from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowPriors, ShadowScorer, ShadowSettings
 from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
 from dvlbridge_lab.training.dataset import (
     INTERVALS,
@@ -46,7 +48,8 @@ DESCRIPTION = (
     "per outage-age bucket of shadow scoring: geometric mean over the validation tails (the "
     "last 20% of each trajectory, as recorded and resampled at 0.5 s and 2 s) of the "
     "estimated-beam RMSE of the stage's shadow one-step and 30 s shadow-outage repairs, "
-    "the six pairs pooled"
+    "the six pairs pooled; age_beam_rmse_by_interval: the same over the tails of each "
+    "sampling interval"
 )
 
 #: One stage's RMSE per age bucket (NaN: no sample in that bucket).
@@ -102,6 +105,15 @@ def tail_rmse(stages: Sequence[Estimator], tail: Tail) -> dict[str, BucketRmse]:
 def age_priors(per_tail: Sequence[Mapping[str, BucketRmse]]) -> dict[str, BucketRmse]:
     """The geometric mean over tails of each stage's RMSE per bucket (stages with a bucket
     no tail has a sample in are left out)."""
+    return {
+        name: tuple(float(x) for x in row)
+        for name, row in _geometric_means(per_tail).items()
+        if np.all(np.isfinite(row))
+    }
+
+
+def _geometric_means(per_tail: Sequence[Mapping[str, BucketRmse]]) -> dict[str, Array]:
+    """Each stage's geometric mean over tails per bucket (NaN: no tail has a sample)."""
     names = {name for rmse in per_tail for name in rmse}
     out = {}
     for name in sorted(names):
@@ -109,18 +121,51 @@ def age_priors(per_tail: Sequence[Mapping[str, BucketRmse]]) -> dict[str, Bucket
         with np.errstate(divide="ignore", invalid="ignore"):
             logs = np.log(rows)
         known = np.isfinite(logs)
-        if np.all(known.any(axis=0)):
-            total = np.where(known, logs, 0.0).sum(axis=0)
-            out[name] = tuple(float(x) for x in np.exp(total / known.sum(axis=0)))
+        with np.errstate(invalid="ignore"):
+            out[name] = np.exp(np.where(known, logs, 0.0).sum(axis=0) / known.sum(axis=0))
     return out
 
 
-def with_age_priors(manifest: Manifest, priors: Mapping[str, BucketRmse]) -> Manifest:
-    """``manifest`` with each stage's ``age_beam_rmse`` set from ``priors``."""
+def shadow_priors(
+    tails: Sequence[Tail], per_tail: Sequence[Mapping[str, BucketRmse]]
+) -> ShadowPriors:
+    """The priors over every tail, and over the tails of each sampling interval. A bucket
+    that no tail of an interval reaches (at 2 s, no sample is 1 s old) takes the pooled
+    prior: the vehicle does not meet that age either."""
+    pooled = age_priors(per_tail)
+    by_interval: dict[float, dict[str, BucketRmse]] = {}
+    for interval in sorted({t.interval_s for t in tails}):
+        rows = [r for t, r in zip(tails, per_tail, strict=True) if t.interval_s == interval]
+        by_interval[interval] = {
+            name: tuple(float(x) for x in np.where(np.isfinite(row), row, pooled[name]))
+            for name, row in _geometric_means(rows).items()
+            if name in pooled
+        }
+    return ShadowPriors(pooled=pooled, by_interval=by_interval)
+
+
+def with_age_priors(manifest: Manifest, priors: ShadowPriors) -> Manifest:
+    """``manifest`` with each stage's ``age_beam_rmse`` and ``age_beam_rmse_by_interval``
+    set from ``priors``."""
+
+    def by_bucket(values: Sequence[float]) -> dict[str, float]:
+        return dict(zip(BUCKET_LABELS, values, strict=True))
+
+    def entry_with(name: str, entry: StageEntry) -> StageEntry:
+        pooled = priors.pooled.get(name)
+        return replace(
+            entry,
+            age_beam_rmse=entry.age_beam_rmse if pooled is None else by_bucket(pooled),
+            age_beam_rmse_by_interval={
+                f"{interval:g}": by_bucket(table[name])
+                for interval, table in priors.by_interval.items()
+                if name in table
+            }
+            or entry.age_beam_rmse_by_interval,
+        )
+
     stages = {
-        name: replace(entry, age_beam_rmse=dict(zip(BUCKET_LABELS, priors[name], strict=True)))
-        if isinstance(entry, StageEntry) and name in priors
-        else entry
+        name: entry_with(name, entry) if isinstance(entry, StageEntry) else entry
         for name, entry in manifest.stages.items()
     }
     return replace(
@@ -143,10 +188,14 @@ def write_age_priors(
         per_tail.append(tail_rmse(stages, tail))
         progress.write(f"age priors: trajectory {tail.number} at {tail.variant} done\n")
         progress.flush()
-    priors = age_priors(per_tail)
+    priors = shadow_priors(tails, per_tail)
     updated = with_age_priors(manifest, priors)
     write_manifest(directory, updated)
-    for name, values in priors.items():
-        rounded = ", ".join(f"{b} {v:.4f}" for b, v in zip(BUCKET_LABELS, values, strict=True))
-        progress.write(f"{name}: {rounded}\n")
+    tables = {"every interval": priors.pooled} | {
+        f"{i:g} s": table for i, table in priors.by_interval.items()
+    }
+    for label, table in tables.items():
+        for name, values in table.items():
+            rounded = ", ".join(f"{b} {v:.4f}" for b, v in zip(BUCKET_LABELS, values, strict=True))
+            progress.write(f"{name} ({label}): {rounded}\n")
     return updated

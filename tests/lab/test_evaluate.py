@@ -12,7 +12,7 @@ from dvlbridge.cli import main
 from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.registry import STAGE_NAMES
-from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.snapir import BeamModel
@@ -179,7 +179,8 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
     stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
     priors = loro_priors(stages, tails)
-    assert priors[0] == age_priors([tail_rmse(stages, tails[1])])  # only the other trajectory's
+    other = age_priors([tail_rmse(stages, tails[1])])  # only the other trajectory's
+    assert priors[0] == ShadowPriors(other, {1.0: other})
     scores = validate(
         stages[:1], stages, tails, paper_geometry(), settings=ShadowSettings(), priors="loro"
     )

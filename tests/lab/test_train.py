@@ -57,7 +57,7 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     for name in ("average", "constrained"):
         assert manifest.stage(name).beam_sigma > 0
     # every stage has its shadow priors, one validation beam RMSE per outage-age bucket
-    assert manifest.age_priors().keys() == manifest.stages.keys()
+    assert manifest.shadow_priors().pooled.keys() == manifest.stages.keys()
     assert read_manifest(out) == manifest  # the writer and the parser agree
 
     chain = build_chain(
@@ -148,9 +148,16 @@ def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path
     assert main(["train", "--priors-only", "--trajectories", "1", "--out", str(tmp_path)]) == 0
     after = read_manifest(tmp_path)
     for name, entry in entries.items():
-        assert replace(after.stage(name), age_beam_rmse={}) == entry
+        measured = replace(after.stage(name), age_beam_rmse={}, age_beam_rmse_by_interval={})
+        assert measured == entry
     assert replace(after, stages=stages, training={}) == before
     assert "age_beam_rmse" in after.training
-    constrained = after.age_priors()["constrained"]
+    priors = after.shadow_priors()
+    constrained = priors.pooled["constrained"]
     assert len(constrained) == len(BUCKET_LABELS)
     assert constrained[-1] > constrained[0]  # it drifts in long outages
+    # per sampling interval too; at 2 s no sample is 1 s old: that bucket is the pooled one's
+    assert set(priors.by_interval) == {0.5, 1.0, 2.0}
+    assert priors.by_interval[1.0]["constrained"] != constrained
+    assert priors.by_interval[2.0]["constrained"][0] == constrained[0]
+    assert priors.by_interval[2.0]["constrained"][1] != constrained[1]

@@ -106,8 +106,26 @@ def test_age_priors_are_optional_within_format_2(tmp_path: Path) -> None:
     }
     manifest = Manifest.from_json(data)
     assert manifest.stage("average").age_beam_rmse == {}
-    priors = manifest.age_priors()
+    priors = manifest.shadow_priors().pooled
     assert "average" not in priors
     assert priors["constrained"] == (0.1, 0.2, 0.3, 0.4)  # in bucket order, however written
     write_manifest(tmp_path, manifest)
     assert "age_beam_rmse" not in json.loads((tmp_path / MANIFEST).read_text())["stages"]["average"]
+
+
+def test_age_priors_by_sampling_interval_round_trip_and_are_checked(tmp_path: Path) -> None:
+    data = shipped()
+    ages = {"1": 0.1, "2-5": 0.2, "6-10": 0.3, "11-30": 0.4}
+    for entry in data["stages"].values():
+        entry.pop("age_beam_rmse_by_interval", None)
+    data["stages"]["constrained"]["age_beam_rmse_by_interval"] = {"2": ages, "0.5": ages}
+    manifest = Manifest.from_json(data)
+    priors = manifest.shadow_priors()
+    assert list(priors.by_interval) == [0.5, 2.0]  # sorted, however written
+    assert priors.by_interval[2.0]["constrained"] == (0.1, 0.2, 0.3, 0.4)
+    write_manifest(tmp_path, manifest)
+    assert read_manifest(tmp_path).shadow_priors() == priors
+    for bad in ({"fast": ages}, {"-1": ages}, {"2": {"1": 0.1}}, {"2": {**ages, "1": -0.1}}):
+        data["stages"]["constrained"]["age_beam_rmse_by_interval"] = bad
+        with pytest.raises(ModelError, match="age_beam_rmse_by_interval"):
+            Manifest.from_json(data).stage("constrained")

@@ -16,7 +16,13 @@ from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Pipeline
 from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, Outcome, RepairRequest
 from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
-from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowScorer, ShadowSettings, age_bucket
+from dvlbridge.repair.shadow import (
+    BUCKET_LABELS,
+    ShadowPriors,
+    ShadowScorer,
+    ShadowSettings,
+    age_bucket,
+)
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,29 @@ def test_age_priors_give_sigma_and_trust_before_any_sample() -> None:
     assert scorer.untrusted(PAIRS[0], 8.0) == {"net"}
     assert scorer.untrusted(PAIRS[0], 20.0) == {"net"}
     assert scorer.untrusted(PAIRS[0], math.inf) == {"net"}  # no measured ensemble yet
+
+
+def test_the_priors_of_the_nearest_sampling_interval_once_it_is_known() -> None:
+    # at 2 s the network drifts from the first sample on; at 0.5 s it holds to 10 s
+    slow = {"net": (0.1, 0.2, 0.2, 0.3), "model": (0.05,) * 4}
+    fast = {"net": (0.01, 0.02, 0.03, 0.2), "model": (0.05,) * 4}
+    priors = ShadowPriors(PRIORS, {0.5: fast, 2.0: slow})
+    scorer = ShadowScorer([Offset("net", 0.01), Offset("model", -0.01)], priors=priors)
+    assert scorer.prior_interval_s is None  # no interval yet: every interval pooled
+    assert scorer.untrusted(PAIRS[0], 8.0) == {"net"}
+    assert scorer.rmse("net", PAIRS[0], 8.0) == pytest.approx(0.05)
+    for k in range(4):  # samples 0.6 s apart: nearer 0.5 s than 2 s
+        scorer.observe(0.6 * k, BEAMS.copy())
+    assert scorer.prior_interval_s == 0.5
+    assert scorer.untrusted(PAIRS[0], 8.0) == frozenset()  # a verdict of the new priors
+    assert scorer.rmse("net", PAIRS[0], 8.0) == pytest.approx(0.03)
+    for k in range(1, 10):  # the vehicle now samples every 1.5 s
+        scorer.observe(1.8 + 1.5 * k, BEAMS.copy())
+    assert scorer.prior_interval_s == 2.0
+    assert scorer.untrusted(PAIRS[0], 1.0) == {"net"}
+    scorer.observe(13.5 + 4.0, BEAMS.copy())  # one late ensemble does not move the median
+    assert scorer.prior_interval_s == 2.0
+    assert ShadowPriors(PRIORS).nearest(1.0) is None  # no interval measured: the pooled ones
 
 
 def test_the_prior_decides_while_the_shadow_cannot_tell_the_stages_apart() -> None:
