@@ -168,6 +168,8 @@ class BridgeLog:
     sent: list[int] = field(default_factory=list)  # ensemble numbers with a velocity sent
     sent_usec: dict[int, int] = field(default_factory=dict)  # message time_usec -> ensemble
     sent_stage: dict[int, str] = field(default_factory=dict)  # ensemble -> stage that answered
+    #: ensemble -> its steps through the daemon's processor, µs (the ensemble.timing event)
+    timing: dict[int, dict[str, float | None]] = field(default_factory=dict)
     none: dict[int, str] = field(default_factory=dict)  # ensemble number -> reason
     no_history: set[int] = field(default_factory=set)  # repairs failed with a short history
     dropped: dict[int, str] = field(default_factory=dict)  # dropped as stale -> why
@@ -318,6 +320,10 @@ class BridgeProcess:
                 out.sent.append(ensemble)
                 out.sent_usec[int(item["usec"])] = ensemble
                 out.sent_stage[ensemble] = str(item["stage"])
+            elif event == "ensemble.timing":
+                out.timing[int(item["ensemble"])] = {
+                    k: None if v is None else float(v) for k, v in item.items() if k.endswith("_us")
+                }
             elif event == "velocity.none":
                 out.none[int(item["ensemble"])] = str(item.get("reason"))
             elif event == "repair.failed":

@@ -150,6 +150,8 @@ class LatencyRun:
     load: int
     scheduling: str
     load_average: list[float]
+    #: matched ensemble -> its steps through the daemon's processor (µs, the daemon's log)
+    daemon_steps: list[tuple[str, dict[str, float | None]]]
 
     def summary(self) -> dict[str, Any]:
         repaired = sum(n for stage, n in self.stages.items() if stage in STAGE_NAMES)
@@ -168,6 +170,7 @@ class LatencyRun:
             "matched": len(self.latency_s),
             "repaired_share": round(repaired / max(1, len(self.latency_s)), 3),
             "stages": dict(self.stages),
+            "daemon_us": daemon_us(self.daemon_steps),
             "load_processes": self.load,
             "scheduling": self.scheduling,
             "load_average_end": self.load_average,
@@ -192,6 +195,19 @@ class ClockOffset:
                 best = cls(real - (before + after) // 2, after - before)
         assert best is not None
         return best
+
+
+def daemon_us(steps: list[tuple[str, dict[str, float | None]]]) -> dict[str, dict[str, Any]]:
+    """p50 / p99 / max (µs) of each step through the daemon's processor, for the measured and
+    the repaired (two-beam) ensembles apart (a step an ensemble did not take is left out)."""
+    kinds = {"measured": {"measured"}, "repaired": set(STAGE_NAMES)}
+    out: dict[str, dict[str, Any]] = {}
+    for kind, stages in kinds.items():
+        rows = [s for stage, s in steps if stage in stages]
+        names = dict.fromkeys(k for row in rows for k in row)
+        values = {k: [v / 1e6 for row in rows if (v := row.get(k)) is not None] for k in names}
+        out[kind] = {"ensembles": len(rows)} | {k: percentiles(v) for k, v in values.items() if v}
+    return out
 
 
 def match(
@@ -298,6 +314,11 @@ def latency_run(
         load=load,
         scheduling=how,
         load_average=run.load_average,
+        daemon_steps=[
+            (run.bridge.sent_stage[e], run.bridge.timing[e])
+            for e in ensembles
+            if e in run.bridge.timing
+        ],
     )
 
 

@@ -10,6 +10,10 @@ the inference thread (the chain's network stages on
 never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
 business; after it, the ensemble's shadow round runs, one stage call at a time,
 abandoned as soon as another ensemble waits.
+
+Each ensemble's way through is timed on CLOCK_MONOTONIC (:class:`Timing`) and,
+once its messages are sent, logged at debug as ``ensemble.timing``: the time
+each hand-over and step took, which ``dvlbridge bench`` reports.
 """
 
 from __future__ import annotations
@@ -41,6 +45,35 @@ INFERENCE_DRAIN_S = 0.5
 
 
 @dataclass
+class Timing:
+    """CLOCK_MONOTONIC (ns) at each step of one ensemble through the processor."""
+
+    queued: int
+    dequeued: int = 0
+    received: int = 0  # the pipeline solved it, or asked for a repair
+    repaired: int | None = None  # the chain's answer is back in the loop
+    completed: int | None = None  # the pipeline made the repaired ensemble's messages
+    sent: int = 0  # the outlet has sent them
+
+    def fields(self) -> dict[str, float | None]:
+        """The steps in µs: waiting in the queue, the pipeline, the repair (the hand-over
+        to the repair thread and back included), the repaired ensemble's messages, the
+        send (``None``: no repair)."""
+
+        def us(a: int | None, b: int | None) -> float | None:
+            return None if a is None or b is None else round((b - a) / 1e3, 1)
+
+        solved = self.received if self.completed is None else self.completed
+        return {
+            "queue_us": us(self.queued, self.dequeued),
+            "pipeline_us": us(self.dequeued, self.received),
+            "repair_us": us(self.received, self.repaired),
+            "finish_us": us(self.repaired, self.completed),
+            "send_us": us(solved, self.sent),
+        }
+
+
+@dataclass
 class ProcessorStats:
     """What the runtime counts (the pipeline counts the rest)."""
 
@@ -64,7 +97,7 @@ class Processor:
         self._runner = runner
         self._outlet = outlet
         self._inference = DaemonExecutor("repair")
-        self._queue: asyncio.Queue[tuple[Ensemble, int]] = asyncio.Queue(QUEUE_SIZE)
+        self._queue: asyncio.Queue[tuple[Ensemble, int, Timing]] = asyncio.Queue(QUEUE_SIZE)
 
     @property
     def waiting(self) -> bool:
@@ -74,9 +107,9 @@ class Processor:
     def put(self, ensemble: Ensemble, arrival_us: int) -> None:
         """Queue an ensemble that arrived at ``arrival_us``; a full queue drops its oldest."""
         if self._queue.full():
-            oldest, _ = self._queue.get_nowait()
+            oldest, _, _ = self._queue.get_nowait()
             self._drop_stale(oldest, "queue_full")
-        self._queue.put_nowait((ensemble, arrival_us))
+        self._queue.put_nowait((ensemble, arrival_us, Timing(time.monotonic_ns())))
 
     async def load_chain(self, config: Config) -> RepairChain:
         """The chain ``config`` names, built on the inference thread (its models load there)."""
@@ -94,12 +127,13 @@ class Processor:
 
     async def run(self) -> None:
         while True:
-            ensemble, arrival_us = await self._queue.get()
+            ensemble, arrival_us, timing = await self._queue.get()
+            timing.dequeued = time.monotonic_ns()
             if wall_us() - arrival_us > MAX_AGE_US:
                 self._drop_stale(ensemble, "too_old")
                 continue
             try:
-                outputs = await self._process(ensemble, arrival_us)
+                outputs = await self._process(ensemble, arrival_us, timing)
             except asyncio.CancelledError:
                 raise
             except Exception:  # one bad ensemble must not stop the bridge
@@ -107,17 +141,25 @@ class Processor:
                 log.exception("ensemble.failed", ensemble=ensemble.variable.ensemble_number)
                 continue
             self._outlet.processed(ensemble, outputs)
+            timing.sent = time.monotonic_ns()
+            stage = None if outputs.estimate is None else outputs.estimate.body.stage
+            number = outputs.ensemble_number
+            log.debug("ensemble.timing", ensemble=number, stage=stage, **timing.fields())
             if outputs.shadow is not None:
                 await self._shadow(outputs.shadow)
 
-    async def _process(self, ensemble: Ensemble, arrival_us: int) -> Outputs:
+    async def _process(self, ensemble: Ensemble, arrival_us: int, timing: Timing) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
+        timing.received = time.monotonic_ns()
         if isinstance(step, RepairNeeded):
             chain = self.pipeline.chain
             result = await asyncio.get_running_loop().run_in_executor(
                 self._inference, chain.repair, step.request, step.time_s
             )
-            return self.pipeline.complete(step, result, time.monotonic())
+            timing.repaired = time.monotonic_ns()
+            outputs = self.pipeline.complete(step, result, time.monotonic())
+            timing.completed = time.monotonic_ns()
+            return outputs
         return step
 
     async def _shadow(self, work: ShadowRound) -> None:

@@ -126,6 +126,14 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
         assert entry["stages"].get("missbeamnet", 0) > 0
         assert 0.0 < entry["repaired_share"] < 1.0
         assert entry["load_processes"] == load
+        # the daemon's own account of each matched ensemble: every step of it, for each kind
+        steps = entry["daemon_us"]
+        repaired = round(entry["repaired_share"] * entry["matched"])
+        assert steps["repaired"]["ensembles"] == repaired
+        assert steps["measured"]["ensembles"] + repaired == entry["matched"]
+        assert set(steps["measured"]) == {"ensembles", "queue_us", "pipeline_us", "send_us"}
+        assert set(steps["repaired"]) == set(steps["measured"]) | {"repair_us", "finish_us"}
+        assert 0.0 < steps["repaired"]["repair_us"]["p50"] <= steps["repaired"]["repair_us"]["max"]
     assert latency["bytes_per_ensemble"] > 0
     for diff in d["stages"]["torch_vs_onnx_max_abs_diff_m_s"].values():
         assert diff <= bench.TORCH_TOLERANCE

@@ -17,7 +17,7 @@ import pytest
 from dvlbridge.pd0 import decode_all
 from dvlbridge_lab.bench import BenchError
 from dvlbridge_lab.harness import _kv_line
-from dvlbridge_lab.latency import BAUD, ClockOffset, match, pty_wakeup_s, wire_ms
+from dvlbridge_lab.latency import BAUD, ClockOffset, daemon_us, match, pty_wakeup_s, wire_ms
 
 
 def test_wire_time_of_an_ensemble() -> None:
@@ -80,3 +80,17 @@ def test_simulator_logs_each_write_with_its_ensemble_and_monotonic_times(tmp_pat
     assert [b for b, _ in times] == sorted(b for b, _ in times)
     sizes = out.stat().st_size / len(writes)
     assert statistics.mean(int(kv["bytes"]) for kv in writes) == sizes
+
+
+Steps = dict[str, float | None]
+
+
+def test_daemon_steps_are_summarised_per_kind_of_ensemble() -> None:
+    measured: Steps = {"queue_us": 50.0, "pipeline_us": 500.0, "repair_us": None}
+    repaired: Steps = {"queue_us": 60.0, "pipeline_us": 150.0, "repair_us": 1500.0}
+    steps = [("measured", measured)] * 3 + [("missbeamnet", repaired), ("three_beam", measured)]
+    out = daemon_us(steps)
+    assert out["measured"]["ensembles"] == 3 and out["repaired"]["ensembles"] == 1
+    assert "repair_us" not in out["measured"]  # a step no measured ensemble takes
+    assert out["repaired"]["repair_us"] == {"p50": 1500.0, "p99": 1500.0, "max": 1500.0}
+    assert out["measured"]["pipeline_us"]["p50"] == 500.0

@@ -643,3 +643,22 @@ def test_daemon_keeps_running_while_peer_refuses(tmp_path: Path) -> None:
     assert bridge.pipeline.stats.velocities_sent == 8
     assert len([m for m in received if m.get_type() == "VISION_SPEED_ESTIMATE"]) == 3
     assert threading.active_count() < 20
+
+
+def test_an_ensembles_steps_are_timed_in_microseconds() -> None:
+    measured = processor.Timing(queued=0, dequeued=40_000, received=540_000, sent=640_000)
+    assert measured.fields() == {
+        "queue_us": 40.0,
+        "pipeline_us": 500.0,
+        "repair_us": None,
+        "finish_us": None,
+        "send_us": 100.0,
+    }
+    repaired = processor.Timing(0, 50_000, 200_000, 1_700_000, 2_200_000, 2_300_000)
+    assert repaired.fields() == {
+        "queue_us": 50.0,
+        "pipeline_us": 150.0,
+        "repair_us": 1500.0,
+        "finish_us": 500.0,
+        "send_us": 100.0,
+    }
