@@ -328,7 +328,15 @@ class Pipeline:
         if shadow is None:
             return None
         if body.stage == MEASURED:
-            return shadow.observe(ensemble_time_s(ensemble), body.beams)
+            priors = shadow.prior_interval_s
+            work = shadow.observe(ensemble_time_s(ensemble), body.beams)
+            if shadow.prior_interval_s != priors:
+                log.info(
+                    "repair.priors_interval",
+                    priors_s=shadow.prior_interval_s,
+                    sampling_s=round(shadow.sampling_interval_s, 3),
+                )
+            return work
         if request is not None:
             return shadow.after_repair(request.missing, ensemble_time_s(ensemble))
         return None

@@ -436,6 +436,11 @@ class ShadowScorer:
 
     # -- using the scores ------------------------------------------------------------------
 
+    @property
+    def sampling_interval_s(self) -> float:
+        """The vehicle's sampling interval as the scorer sees it (infinite until it knows)."""
+        return self._interval_s
+
     def age(self, time_s: float) -> float:
         """Outage age at ``time_s``: the time since the last measured ensemble (infinite when
         none was seen, which takes the longest-outage bucket)."""

@@ -8,6 +8,7 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
+from structlog.testing import capture_logs
 
 from dvlbridge import config as config_module
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
@@ -357,3 +358,23 @@ def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None
     pipeline.mark_discontinuity()  # the shadows restart with the history
     after = pipeline.handle(_ensemble(202), 202_000_000, 202.0)
     assert after.shadow is not None and after.shadow.pending == 0
+
+
+def test_the_pipeline_says_which_interval_s_priors_it_uses() -> None:
+    config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
+    table = {"bad": (0.05,) * 4, "good": (0.01,) * 4}
+    chain = RepairChain(
+        [Offset("bad", 0.05), Offset("good", 0.01)],
+        0.01,
+        InlineStageRunner(),
+        clock=lambda: 0.0,
+        shadow=ShadowSettings(),
+        priors=ShadowPriors(table, {0.5: table, 1.0: table}),
+    )
+    pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
+    with capture_logs() as logs:
+        for n in range(1, 6):  # ensembles 1 s apart
+            pipeline.handle(_ensemble(n), n * 1_000_000, float(n))
+    said = [e for e in logs if e["event"] == "repair.priors_interval"]
+    assert len(said) == 1  # once, when the interval became known
+    assert said[0]["sampling_s"] == 1.0 and said[0]["priors_s"] == 1.0
