@@ -126,7 +126,7 @@ class RepairChain:
         self._clock = clock
         self._max_beam_speed = max_beam_speed
         self._reserve_s = reserve_s
-        self._priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
+        self._priors = priors  # as given: the scorer reads them
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is

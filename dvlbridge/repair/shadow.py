@@ -88,10 +88,10 @@ class ShadowPriors:
     pooled: Mapping[str, Sequence[float]] = field(default_factory=dict)
     by_interval: Mapping[float, Mapping[str, Sequence[float]]] = field(default_factory=dict)
 
-    def nearest(self, interval_s: float | None) -> float | None:
+    def nearest(self, interval_s: float) -> float | None:
         """The measured interval nearest to ``interval_s`` on a log scale (None: the pooled
-        priors apply, the interval being unknown or no interval measured)."""
-        if interval_s is None or not self.by_interval or not 0.0 < interval_s < math.inf:
+        priors apply, the interval being unknown (infinite) or no interval measured)."""
+        if not self.by_interval or not 0.0 < interval_s < math.inf:
             return None
         return min(self.by_interval, key=lambda k: abs(math.log(k / interval_s)))
 
@@ -298,10 +298,10 @@ class ShadowScorer:
         self.settings = settings or ShadowSettings()
         self._stages = tuple(stages)
         self.names = tuple(s.name for s in self._stages)
-        self.priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
+        self._priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
         self._prior_tables = {
-            key: _prior_table(self.names, self.priors.at(key))
-            for key in (None, *self.priors.by_interval)
+            key: _prior_table(self.names, self._priors.at(key))
+            for key in (None, *self._priors.by_interval)
         }
         self._sigma = np.array([[s.beam_sigma] for s in self._stages], dtype=np.float64)
         #: The sampling interval whose priors are in use (None: the pooled priors).
@@ -351,7 +351,7 @@ class ShadowScorer:
         if previous is not None:
             self._intervals.append(time_s - previous)
             self._interval_s = statistics.median(self._intervals)
-            self._use_priors(self.priors.nearest(self._interval_s))
+            self._use_priors(self._priors.nearest(self._interval_s))
         if len(self._measured) == HISTORY and previous is not None:
             pair = self._turn % len(PAIRS)
             self._turn += 1
