@@ -817,16 +817,23 @@ def run_bench(
     quick: bool = False,
     models: Path | None = None,
     progress: Callable[[str], None] = lambda line: None,
+    *,
+    budget_ms: float | None = None,
 ) -> dict[str, Any]:
-    """Every measurement, in one run; the JSON document of ``dvlbridge bench --json``."""
+    """Every measurement, in one run; the JSON document of ``dvlbridge bench --json``.
+    ``budget_ms`` replaces the in-process chain's configured repair budget."""
     sizes = Sizes.for_run(quick)
     models = shipped_models_dir() if models is None else models
-    config = Config(repair=dataclasses.replace(Config().repair, models_dir=str(models)))
+    repair = dataclasses.replace(Config().repair, models_dir=str(models))
+    if budget_ms is not None:
+        repair = dataclasses.replace(repair, budget_ms=budget_ms)
+    config = Config(repair=repair)
     details: dict[str, Any] = {
         "quick": quick,
         "cpus": os.cpu_count(),
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "models": str(models),
+        "chain_budget_ms": config.repair.budget_ms,
     }
     progress("decoder")
     decode = _bench_decoder(sizes, details)

@@ -22,6 +22,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--models", type=Path, default=None, help="models folder (default: the shipped models)"
     )
+    parser.add_argument(
+        "--budget-ms",
+        type=float,
+        default=None,
+        help="the in-process chain's per-ensemble repair budget (default: the configured "
+        "default, [repair] budget_ms)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         result = run_bench(
             quick=args.quick,
             models=args.models,
+            budget_ms=args.budget_ms,
             progress=lambda step: print(f"bench: {step}", file=sys.stderr, flush=True),
         )
     except BenchError as err:

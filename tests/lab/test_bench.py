@@ -39,10 +39,19 @@ def _check_percentiles(entry: dict[str, float], keys: tuple[str, ...]) -> None:
         assert entry["p99"] <= entry["max"]
 
 
+#: The in-process chain's budget in the quick run. With the default 10 ms, MissBeamNet is
+#: given 2 ms (four later stages keep 2 ms each); beside two busy processes, 29 of 200
+#: repairs timed out and the bench rightly refused its figure. These tests check what the
+#: run did, not how fast: a budget no stage gets near keeps them off the scheduler.
+QUICK_BUDGET_MS = "1000"
+
+
 @pytest.fixture(scope="module")
 def quick_result() -> dict[str, Any]:
+    budget = ["--budget-ms", QUICK_BUDGET_MS]
+    command = ["bench", "--json", "--quick", "--models", str(MODELS), *budget]
     proc = subprocess.run(
-        [sys.executable, "-m", "dvlbridge.cli", "bench", "--json", "--quick", "--models", MODELS],
+        [sys.executable, "-m", "dvlbridge.cli", *command],
         capture_output=True,
         text=True,
         timeout=600,
@@ -97,6 +106,7 @@ def test_quick_run_has_the_documented_shape(quick_result: dict[str, Any]) -> Non
 @needs_models
 def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None:
     d = quick_result["details"]
+    assert d["chain_budget_ms"] == float(QUICK_BUDGET_MS)
     # every timed repair was answered by the first stage the trust rule left, but a few, and
     # often enough by the first stage of the default chain
     chain = d["chain"]
