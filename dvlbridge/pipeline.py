@@ -277,6 +277,7 @@ class Pipeline:
             )
             step = self.solver.repair_failed()
         else:
+            step = self.solver.finish(pending, result.beams, result.stage, result.beam_sigma)
             log.debug(
                 "repair.done",
                 ensemble=number,
@@ -284,8 +285,8 @@ class Pipeline:
                 missing=pending.request.missing,
                 latency_ms=round(result.latency_s * 1e3, 3),
                 attempts=attempts,
+                beam_sigma=step.beam_sigma,
             )
-            step = self.solver.finish(pending, result.beams, result.stage, result.beam_sigma)
         return self._finish(
             pending.ensemble, step, needed.arrival_us, now_s, needed=needed, repair=result
         )

@@ -265,7 +265,10 @@ class VelocitySolver:
     def finish(
         self, pending: PendingRepair, beams: Array, stage: str, beam_sigma: float
     ) -> BodyVelocity:
-        """Velocity from a repaired beam vector (estimated beams with ``beam_sigma``)."""
+        """Velocity from a repaired beam vector (estimated beams with ``beam_sigma``, never
+        less than a measured beam's: an estimate is not surer than the measurement it
+        stands in for)."""
+        beam_sigma = max(beam_sigma, self.config.beam_sigma_m_s)
         sigma = np.full(4, self.config.beam_sigma_m_s)
         sigma[list(pending.request.missing)] = beam_sigma
         return self._solved(

@@ -102,6 +102,20 @@ def test_two_beams_go_to_repair_with_the_history() -> None:
     np.testing.assert_allclose(solver.history[-1], repaired)  # the outage protocol
 
 
+def test_a_repaired_beam_is_never_surer_than_a_measured_one() -> None:
+    """A stage whose shadow RMSE is below the instrument's noise is given the noise."""
+    solver = VelocitySolver(DvlConfig(beam_sigma_m_s=0.002))
+    for n in range(1, 5):
+        solver.begin(ensemble(n, beams_of(V)))
+    step = solver.begin(ensemble(5, beams_of(V, drop=(1, 2))))
+    assert isinstance(step, PendingRepair)
+    repaired = step.request.beams.copy()
+    repaired[[1, 2]] = step.request.history[-1, [1, 2]]
+    out = solver.finish(step, repaired, "libeamsnet", 0.0005)
+    assert out.beam_sigma == 0.002
+    np.testing.assert_allclose(out.covariance, PAPER.covariance(np.full(4, 0.002)), rtol=1e-9)
+
+
 def test_short_history_is_passed_as_is() -> None:
     solver = VelocitySolver(DvlConfig())
     solver.begin(ensemble(1, beams_of(V)))

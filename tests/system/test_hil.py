@@ -20,7 +20,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.sockets import free_port
 
-from dvlbridge.geometry import body_to_ned
+from dvlbridge.geometry import body_to_ned, paper_geometry
 from dvlbridge.snapir import Trajectory, load_trajectory
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
 
@@ -36,6 +36,7 @@ DROPS = ["--drop", "1,2@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
 #: Four measured beams against the recording rotated by its attitude (m/s, per axis):
 #: the simulator's beam noise and bias are 1 mm/s each, PD0 quantizes to 1 mm/s.
 MEASURED_TOLERANCE = 0.012
+MEASURED_BEAM_SIGMA = 0.002  # the bridge's default [dvl] beam_sigma_m_s
 
 
 def window(trajectory: Trajectory, span: tuple[float, float]) -> set[int]:
@@ -128,7 +129,7 @@ def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None
     for m in run.of_type("HEARTBEAT"):
         assert m.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and m.get_srcComponent() == 197
 
-    measured_var = []
+    measured_var = []  # trace of the covariance: the same in every frame
     for m in vse:
         e = sent[m.usec]
         k = e["ensemble"] - 1
@@ -159,17 +160,24 @@ def check_dropouts(
     lost = window(trajectory, NO_VELOCITY)
     one = window(trajectory, ONE_BEAM)
     by_ensemble = {e["ensemble"]: (e, m) for m in vse for e in [sent[m.usec]]}
-    repairs = {e["ensemble"]: e["attempts"] for e in run.logged("repair.done")}
+    done = {e["ensemble"]: e for e in run.logged("repair.done")}
     for n in two:
         e, m = by_ensemble[n]
         # the first available stage answers, unless shadow scoring showed it worse than a
         # later one for this pair and outage age: then it is skipped as untrusted, nothing else
-        *skipped, (answered, outcome, _) = repairs[n]
-        assert repairs[n][0][0] == available[0] and outcome == "ok", repairs[n]
-        assert all(o == "untrusted" for _, o, _ in skipped) and answered == e["stage"], repairs[n]
+        *skipped, (answered, outcome, _) = attempts = done[n]["attempts"]
+        assert attempts[0][0] == available[0] and outcome == "ok", attempts
+        assert all(o == "untrusted" for _, o, _ in skipped) and answered == e["stage"], attempts
         assert e["n_valid"] == 2, e
+        # the covariance carries the answering stage's beam sigma (its shadow RMSE, which
+        # depends on how many shadow rounds the machine had time for) on the two repaired
+        # beams, never less than a measured beam's, so it is never less than measured
+        sigma = np.full(4, MEASURED_BEAM_SIGMA)
+        sigma[list(done[n]["missing"])] = beam_sigma = done[n]["beam_sigma"]
+        assert beam_sigma >= MEASURED_BEAM_SIGMA, done[n]
         var = m.covariance[0] + m.covariance[4] + m.covariance[8]
-        assert var > 3 * measured_var  # the covariance grows with the repair
+        np.testing.assert_allclose(var, np.trace(paper_geometry().covariance(sigma)), rtol=1e-5)
+        assert var >= measured_var * (1 - 1e-6)
         k = n - 1
         ref = body_to_ned(
             trajectory.velocity[k], trajectory.roll[k], trajectory.pitch[k], trajectory.yaw[k]
