@@ -69,6 +69,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "without each recording in turn, score every stage on it, write the scores (JSON) here",
     )
     parser.add_argument(
+        "--chain",
+        action="store_true",
+        help="with --loro: also score the default chain, shadow scoring and all, on each "
+        "held-out trajectory's validation tails, its networks the fold's",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="with --loro: folds trained at once, each in its own process (default 1)",
+    )
+    parser.add_argument(
         "--update",
         action="store_true",
         help="train only --networks and update their entries and the blend in the manifest "
@@ -147,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         update=args.update,
     )
     if args.loro is not None:
-        return _leave_one_out(config, args.loro)
+        return _leave_one_out(config, args.loro, chain=args.chain, jobs=args.jobs)
     if args.update:
         try:
             read_manifest(out)
@@ -202,17 +214,23 @@ def _rollout_config(default: RolloutConfig, args: argparse.Namespace) -> Rollout
     return replace(out, augmentation=None) if args.no_augmentation else out
 
 
-def _leave_one_out(config: TrainConfig, path: Path) -> int:
+def _leave_one_out(config: TrainConfig, path: Path, *, chain: bool, jobs: int) -> int:
     from dvlbridge_lab.training.loro import leave_one_out  # noqa: PLC0415 (needs torch)
 
     if len(config.trajectories) < 3:
         sys.stderr.write("--loro needs at least three trajectories\n")
         return 2
-    result = leave_one_out(config)
+    if jobs < 1:
+        sys.stderr.write("--jobs must be at least 1\n")
+        return 2
+    result = leave_one_out(config, chain=chain, jobs=jobs)
     path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    shown = {"relative_to_constrained": result["relative_to_constrained"]}
+    if chain:
+        shown["chain_within_1.05"] = {k: v["within"] for k, v in result["chain_summary"].items()}
     sys.stderr.write(
         f"wrote {path}; vector RMSE relative to constrained, mean over held-out recordings:\n"
-        + json.dumps(result["relative_to_constrained"], indent=1)
+        + json.dumps(shown, indent=1)
         + "\n"
     )
     return 0

@@ -59,6 +59,24 @@ def loro_priors(stages: Sequence[Estimator], tails: Sequence[Tail]) -> list[Shad
     return out
 
 
+def held_out(
+    stages: Sequence[Estimator],
+    tails: Sequence[Tail],
+    number: int,
+    geometry: BeamGeometry,
+    settings: ShadowSettings,
+) -> list[TailScores]:
+    """The chain of ``stages`` and each of them on trajectory ``number``'s tails, the
+    chain's priors measured on the other trajectories' tails (leave-one-recording-out
+    with networks that never saw ``number``)."""
+    held = [t for t in tails if t.number == number]
+    others = [t for t in tails if t.number != number]
+    priors = shadow_priors(others, [tail_rmse(stages, t) for t in others])
+    chains = chain_reports(stages, held, geometry, settings, [priors] * len(held))
+    singles = stage_reports(stages, held, geometry)
+    return [tail_scores(*row) for row in zip(held, chains, singles, strict=True)]
+
+
 def chain_reports(
     stages: Sequence[Estimator],
     tails: Sequence[Tail],

@@ -12,22 +12,32 @@ same.
 
 from __future__ import annotations
 
+import multiprocessing
 import sys
-from collections.abc import Sequence
-from typing import Any, TextIO
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
+from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Normalisation
+from dvlbridge.repair.registry import DEFAULT_ORDER
+from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
+from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
+from dvlbridge_lab.evaluation.validation import held_out, summary
 from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
+from dvlbridge_lab.training.priors import validation_tails
 from dvlbridge_lab.training.rollout import protocol_rmse
-from dvlbridge_lab.training.trainer import TrainConfig, fit_network_on
+from dvlbridge_lab.training.trainer import TrainConfig, export, fit_network_on
 
 Scores = dict[str, float]
 
@@ -40,14 +50,16 @@ def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Sc
     return {"paper": report.mean.vector_rmse} | outage
 
 
-def _fold(
-    held: Recording,
-    others: Sequence[Recording],
-    config: TrainConfig,
-    geometry: BeamGeometry,
-    progress: TextIO,
-) -> dict[str, dict[str, Scores]]:
-    parts = [split(rec, config.validation_fraction) for rec in others]
+def _fold(number: int, config: TrainConfig, chain: bool) -> dict[str, Any]:
+    """One fold: trajectory ``number`` held out. Seeded by (seed, number) alone, so a fold's
+    scores do not depend on the folds run before it or beside it."""
+    torch.set_num_threads(1)
+    torch.manual_seed(int(np.random.SeedSequence([config.seed, number]).generate_state(1)[0]))
+    progress = sys.stderr
+    geometry = paper_geometry()
+    recs = snapir_recordings(config.trajectories, geometry, config.beam_model, config.seed)
+    held = next(r for r in recs if r.number == number)
+    parts = [split(rec, config.validation_fraction) for rec in recs if rec is not held]
     data = ([head for head, _ in parts], [tail for _, tail in parts])
     train_windows = windows(data[0], config.history)
     norm = Normalisation.fit(train_windows.history, train_windows.current)
@@ -56,43 +68,76 @@ def _fold(
         "constrained": ConstrainedEstimator(geometry, 1.0),
         "average": AverageEstimator(1.0, config.history),
     }
-    out = {
+    out: dict[str, Any] = {
         name: {v: stage_scores(stage, rec, geometry) for v, rec in scored.items()}
         for name, stage in model_based.items()
     }
     rng = np.random.default_rng([config.seed, held.number])
-    for name in config.networks:
-        label = f"{name} without {held.number}"
-        result = fit_network_on(
-            name,
-            label,
-            norm=norm,
-            geometry=geometry,
-            data=data,
-            config=config,
-            rng=rng,
-            progress=progress,
-        )
-        out[name] = {v: protocol_rmse(result.net, [rec], geometry) for v, rec in scored.items()}
-        progress.write(f"{label}: {out[name]['1s']}\n")
-        progress.flush()
+    with tempfile.TemporaryDirectory() as exported:
+        trained: dict[str, Estimator] = {}
+        for name in config.networks:
+            label = f"{name} without {held.number}"
+            result = fit_network_on(
+                name,
+                label,
+                norm=norm,
+                geometry=geometry,
+                data=data,
+                config=config,
+                rng=rng,
+                progress=progress,
+            )
+            out[name] = {v: protocol_rmse(result.net, [rec], geometry) for v, rec in scored.items()}
+            progress.write(f"{label}: {out[name]['1s']}\n")
+            progress.flush()
+            if chain:
+                path = Path(exported) / f"{name}.onnx"
+                export(result.net, path, config.history)
+                session = open_session(path)
+                trained[name] = OnnxEstimator(name, result.best_val_rmse, config.history, session)
+        if chain:
+            out["chain"] = _chain_fold(number, trained, config, geometry)
+            progress.write(f"chain without {held.number}: {out['chain']['ratio']}\n")
     return out
 
 
-def leave_one_out(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[str, Any]:
-    """Every fold's scores, their means over the folds, and the means relative to the
-    constrained stage's (below 1: better than constrained)."""
-    torch.set_num_threads(1)
-    torch.manual_seed(config.seed)
-    geometry = paper_geometry()
-    recs = snapir_recordings(config.trajectories, geometry, config.beam_model, config.seed)
-    folds = {
-        str(held.number): _fold(
-            held, [r for r in recs if r is not held], config, geometry, progress
-        )
-        for held in recs
+def _chain_fold(
+    number: int, trained: dict[str, Estimator], config: TrainConfig, geometry: BeamGeometry
+) -> dict[str, Any]:
+    """The default chain, its networks this fold's (the stages it did not train are the
+    shipped ones), on trajectory ``number``'s validation tails (:func:`held_out`)."""
+    shipped = [n for n in DEFAULT_ORDER if n not in trained]
+    loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
+    stages = [trained.get(n) or loaded[n] for n in DEFAULT_ORDER if n in trained or n in loaded]
+    tails = validation_tails(
+        config.trajectories, geometry=geometry, model=config.beam_model, seed=config.seed
+    )
+    scores = held_out(stages, tails, number, geometry, ShadowSettings())
+    return {
+        "order": [s.name for s in stages],
+        "shipped": [n for n in shipped if n in loaded],
+        "tails": [t.as_json() for t in scores],
+        "ratio": {t.variant: t.ratio for t in scores},
+        "scores": scores,
     }
-    stages = list(next(iter(folds.values())))
+
+
+def leave_one_out(config: TrainConfig, *, chain: bool = False, jobs: int = 1) -> dict[str, Any]:
+    """Every fold's scores, their means over the folds, and the means relative to the
+    constrained stage's (below 1: better than constrained). With ``chain``, also the
+    default chain on each held-out trajectory's validation tails, and their summary.
+    ``jobs`` folds run at once, each in its own process."""
+    numbers = list(config.trajectories)
+    fold = partial(_fold, config=config, chain=chain)
+    if jobs == 1:
+        results = [fold(n) for n in numbers]
+    else:
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+            results = list(pool.map(fold, numbers))
+    scores = [s for r in results if "chain" in r for s in r["chain"].pop("scores")]
+    folds = dict(zip(map(str, numbers), results, strict=True))
+    stages = [name for name in results[0] if name != "chain"]
     mean = {
         stage: {
             v: {p: float(np.mean([f[stage][v][p] for f in folds.values()])) for p in PROTOCOLS}
@@ -110,4 +155,5 @@ def leave_one_out(config: TrainConfig, progress: TextIO = sys.stderr) -> dict[st
         }
         for stage, by_variant in mean.items()
     }
-    return {"folds": folds, "mean": mean, "relative_to_constrained": relative}
+    out = {"folds": folds, "mean": mean, "relative_to_constrained": relative}
+    return out | ({"chain_summary": summary(scores)} if chain else {})
