@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,13 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.chain import CHAIN
-from dvlbridge_lab.evaluation.validation import loro_priors, markdown, summary, validate
+from dvlbridge_lab.evaluation.validation import (
+    held_out,
+    loro_priors,
+    markdown,
+    summary,
+    validate,
+)
 from dvlbridge_lab.training.dataset import recording
 from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse
 
@@ -191,3 +198,16 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     total = summary(scores)["1s"]
     assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
     assert "| within 1.05 | 2 of 2" in markdown(scores)
+
+
+def test_a_held_out_trajectory_is_scored_with_the_other_trajectories_priors() -> None:
+    """held_out gives what the leave-one-out validation gives that trajectory's tails: the
+    chain's priors come from the other trajectories only (kept as the sigma throughout, so
+    that every number depends on them)."""
+    tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0), _tail(3, 200, 1.0)]
+    stages: list[Estimator] = [AverageEstimator(1.0), ConstrainedEstimator(paper_geometry(), 1.0)]
+    settings = ShadowSettings(prior_samples=math.inf)
+    held = held_out(stages, tails, 2, paper_geometry(), settings)
+    assert [s.number for s in held] == [2]
+    every = validate(stages, stages, tails, paper_geometry(), settings=settings, priors="loro")
+    assert held[0].as_json() == every[1].as_json()

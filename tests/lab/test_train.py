@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -161,3 +162,28 @@ def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path
     assert priors.by_interval[1.0]["constrained"] != constrained
     assert priors.by_interval[2.0]["constrained"][0] == constrained[0]
     assert priors.by_interval[2.0]["constrained"][1] != constrained[1]
+
+
+def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(tmp_path: Path) -> None:
+    """Two folds at once, each in its own process: every stage and the chain scored on
+    each held-out trajectory, the chain with that fold's network."""
+    out = tmp_path / "loro.json"
+    argv = ["train", "--loro", str(out), "--chain", "--jobs", "2", "--networks", "libeamsnet"]
+    assert main([*argv, "--epochs", "1", "--max-steps", "2", "--trajectories", "1,2,3"]) == 0
+    result = json.loads(out.read_text())
+    assert list(result["folds"]) == ["1", "2", "3"]
+    for number, fold in result["folds"].items():
+        assert {"constrained", "average", "libeamsnet", "chain"} <= fold.keys()
+        chain = fold["chain"]
+        assert chain["order"][:2] == ["missbeamnet", "libeamsnet"]
+        assert "libeamsnet" not in chain["shipped"] and "missbeamnet" in chain["shipped"]
+        assert [t["trajectory"] for t in chain["tails"]] == [int(number)] * 3
+        assert all(r is not None and r > 0 for v in chain["ratio"].values() for r in v.values())
+    summary = result["chain_summary"]["1s"]
+    assert summary["recordings"]["paper"] == 3
+    assert set(summary["mean_vector_rmse"]) == {"chain", *chain["order"]}
+
+
+def test_leave_one_out_refuses_no_jobs(tmp_path: Path) -> None:
+    argv = ["train", "--loro", str(tmp_path / "loro.json"), "--jobs", "0"]
+    assert main([*argv, "--trajectories", "1,2,3"]) == 2
