@@ -82,12 +82,19 @@ def test_three_beams_rdi_solution_fills_history() -> None:
     np.testing.assert_allclose(solver.history[-1], three.beams)
 
 
-def test_two_beams_go_to_repair_with_the_history() -> None:
+def pending_after_four(drop: tuple[int, int]) -> tuple[VelocitySolver, PendingRepair]:
+    """A solver (measured beam sigma 2 mm/s) that saw four complete ensembles, and the
+    repair the fifth, missing ``drop``, asks for."""
     solver = VelocitySolver(DvlConfig(beam_sigma_m_s=0.002))
     for n in range(1, 5):
         solver.begin(ensemble(n, beams_of(V)))
-    step = solver.begin(ensemble(5, beams_of(V, drop=(0, 3))))
+    step = solver.begin(ensemble(5, beams_of(V, drop=drop)))
     assert isinstance(step, PendingRepair)
+    return solver, step
+
+
+def test_two_beams_go_to_repair_with_the_history() -> None:
+    solver, step = pending_after_four((0, 3))
     assert step.request.missing == (0, 3)
     assert step.request.history.shape == (3, 4)  # the last three, oldest first
     repaired = step.request.beams.copy()
@@ -104,11 +111,7 @@ def test_two_beams_go_to_repair_with_the_history() -> None:
 
 def test_a_repaired_beam_is_never_surer_than_a_measured_one() -> None:
     """A stage whose shadow RMSE is below the instrument's noise is given the noise."""
-    solver = VelocitySolver(DvlConfig(beam_sigma_m_s=0.002))
-    for n in range(1, 5):
-        solver.begin(ensemble(n, beams_of(V)))
-    step = solver.begin(ensemble(5, beams_of(V, drop=(1, 2))))
-    assert isinstance(step, PendingRepair)
+    solver, step = pending_after_four((1, 2))
     repaired = step.request.beams.copy()
     repaired[[1, 2]] = step.request.history[-1, [1, 2]]
     out = solver.finish(step, repaired, "libeamsnet", 0.0005)
