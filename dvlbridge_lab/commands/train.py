@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from dvlbridge import logs
 from dvlbridge.errors import ModelError
 from dvlbridge.repair.manifest import read_manifest
 from dvlbridge.repair.registry import NETWORKS as TRAINED_NETWORKS
@@ -73,6 +74,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="with --loro: also score the default chain, shadow scoring and all, on each "
         "held-out trajectory's validation tails, its networks the fold's",
+    )
+    parser.add_argument(
+        "--loro-models",
+        type=Path,
+        default=None,
+        help="with --loro --chain: keep each fold's networks (ONNX) here, in without-N/",
     )
     parser.add_argument(
         "--jobs",
@@ -159,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
         update=args.update,
     )
     if args.loro is not None:
-        return _leave_one_out(config, args.loro, chain=args.chain, jobs=args.jobs)
+        return _leave_one_out(
+            config, args.loro, chain=args.chain, jobs=args.jobs, keep=args.loro_models
+        )
     if args.update:
         try:
             read_manifest(out)
@@ -214,7 +223,9 @@ def _rollout_config(default: RolloutConfig, args: argparse.Namespace) -> Rollout
     return replace(out, augmentation=None) if args.no_augmentation else out
 
 
-def _leave_one_out(config: TrainConfig, path: Path, *, chain: bool, jobs: int) -> int:
+def _leave_one_out(
+    config: TrainConfig, path: Path, *, chain: bool, jobs: int, keep: Path | None
+) -> int:
     from dvlbridge_lab.training.loro import leave_one_out  # noqa: PLC0415 (needs torch)
 
     if len(config.trajectories) < 3:
@@ -223,7 +234,8 @@ def _leave_one_out(config: TrainConfig, path: Path, *, chain: bool, jobs: int) -
     if jobs < 1:
         sys.stderr.write("--jobs must be at least 1\n")
         return 2
-    result = leave_one_out(config, chain=chain, jobs=jobs)
+    logs.configure("auto", "warning")  # the chain's own log: warnings only, on stderr
+    result = leave_one_out(config, chain=chain, jobs=jobs, keep=keep)
     path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     shown = {"relative_to_constrained": result["relative_to_constrained"]}
     if chain:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dvlbridge import logs
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
@@ -50,9 +51,10 @@ def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Sc
     return {"paper": report.mean.vector_rmse} | outage
 
 
-def _fold(number: int, config: TrainConfig, chain: bool) -> dict[str, Any]:
+def _fold(number: int, config: TrainConfig, chain: bool, keep: Path | None) -> dict[str, Any]:
     """One fold: trajectory ``number`` held out. Seeded by (seed, number) alone, so a fold's
-    scores do not depend on the folds run before it or beside it."""
+    scores do not depend on the folds run before it or beside it. With ``chain``, its
+    networks are exported to ONNX for the chain, into ``keep``/without-NUMBER if given."""
     torch.set_num_threads(1)
     torch.manual_seed(int(np.random.SeedSequence([config.seed, number]).generate_state(1)[0]))
     progress = sys.stderr
@@ -73,7 +75,9 @@ def _fold(number: int, config: TrainConfig, chain: bool) -> dict[str, Any]:
         for name, stage in model_based.items()
     }
     rng = np.random.default_rng([config.seed, held.number])
-    with tempfile.TemporaryDirectory() as exported:
+    with tempfile.TemporaryDirectory() as temporary:
+        exported = Path(temporary) if keep is None else keep / f"without-{number}"
+        exported.mkdir(parents=True, exist_ok=True)
         trained: dict[str, Estimator] = {}
         for name in config.networks:
             label = f"{name} without {held.number}"
@@ -91,7 +95,7 @@ def _fold(number: int, config: TrainConfig, chain: bool) -> dict[str, Any]:
             progress.write(f"{label}: {out[name]['1s']}\n")
             progress.flush()
             if chain:
-                path = Path(exported) / f"{name}.onnx"
+                path = exported / f"{name}.onnx"
                 export(result.net, path, config.history)
                 session = open_session(path)
                 trained[name] = OnnxEstimator(name, result.best_val_rmse, config.history, session)
@@ -122,18 +126,22 @@ def _chain_fold(
     }
 
 
-def leave_one_out(config: TrainConfig, *, chain: bool = False, jobs: int = 1) -> dict[str, Any]:
+def leave_one_out(
+    config: TrainConfig, *, chain: bool = False, jobs: int = 1, keep: Path | None = None
+) -> dict[str, Any]:
     """Every fold's scores, their means over the folds, and the means relative to the
     constrained stage's (below 1: better than constrained). With ``chain``, also the
     default chain on each held-out trajectory's validation tails, and their summary.
-    ``jobs`` folds run at once, each in its own process."""
+    ``jobs`` folds run at once, each in its own process; ``keep``: where each fold's
+    networks are kept (ONNX, one folder per fold)."""
     numbers = list(config.trajectories)
-    fold = partial(_fold, config=config, chain=chain)
+    fold = partial(_fold, config=config, chain=chain, keep=keep)
     if jobs == 1:
         results = [fold(n) for n in numbers]
     else:
         spawn = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+        quiet = ("auto", "warning")  # a worker's log as the command's own: warnings, on stderr
+        with ProcessPoolExecutor(jobs, spawn, logs.configure, quiet) as pool:
             results = list(pool.map(fold, numbers))
     scores = [s for r in results if "chain" in r for s in r["chain"].pop("scores")]
     folds = dict(zip(map(str, numbers), results, strict=True))

@@ -164,9 +164,12 @@ def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path
     assert priors.by_interval[2.0]["constrained"][1] != constrained[1]
 
 
-def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(tmp_path: Path) -> None:
+def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
     """Two folds at once, each in its own process: every stage and the chain scored on
-    each held-out trajectory, the chain with that fold's network."""
+    each held-out trajectory, the chain with that fold's network; the chain's debug log
+    stays out of the output, in the workers too."""
     out = tmp_path / "loro.json"
     argv = ["train", "--loro", str(out), "--chain", "--jobs", "2", "--networks", "libeamsnet"]
     assert main([*argv, "--epochs", "1", "--max-steps", "2", "--trajectories", "1,2,3"]) == 0
@@ -179,6 +182,8 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(tmp_path: P
         assert "libeamsnet" not in chain["shipped"] and "missbeamnet" in chain["shipped"]
         assert [t["trajectory"] for t in chain["tails"]] == [int(number)] * 3
         assert all(r is not None and r > 0 for v in chain["ratio"].values() for r in v.values())
+    printed = capfd.readouterr()
+    assert "velocity.sent" not in printed.out + printed.err
     summary = result["chain_summary"]["1s"]
     assert summary["recordings"]["paper"] == 3
     assert set(summary["mean_vector_rmse"]) == {"chain", *chain["order"]}
