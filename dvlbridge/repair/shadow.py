@@ -105,7 +105,8 @@ class ShadowSettings:
     forget_s: float = 600.0  # time constant of the exponential forgetting
     prior_samples: float = 5.0  # shadow samples before they replace the prior error
     min_samples: float = 20.0  # effective samples before the shadow evidence can decide
-    z: float = 3.0  # standard errors of the paired difference: significant shadow evidence
+    z: float = 1.0  # standard errors of the paired difference: significant shadow evidence
+    # (chosen by leave-one-recording-out, networks retrained per fold: docs/repair.md)
     margin: float = 1.2  # RMSE ratio a stage must exceed to be untrusted (tuned on validation)
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
 

@@ -9,6 +9,7 @@ beam count and ``usec``) and joins it to the messages by ``usec``.
 from __future__ import annotations
 
 import itertools
+import re
 import socket
 import time
 from dataclasses import dataclass, field
@@ -188,21 +189,27 @@ def check_dropouts(
     assert not lost & set(by_ensemble), "a message was sent for an ensemble with one beam"
     assert {e["ensemble"] for e in none} == lost
     assert {e["reason"] for e in none} == {"too_few_beams"}
-    texts = [m.text for m in run.of_type("STATUSTEXT")]
-    # shadow scoring may hand the dropout to a later stage: each such hand-over is said too
+    sent_texts = [re.sub(r" \(x\d+\)$", "", m.text) for m in run.of_type("STATUSTEXT")]
+    # Which stage answers depends on the shadow rounds the machine had time for before the
+    # dropout, and shadow scoring may hand the dropout on: the first answer is said, and
+    # hand-overs after it, each naming a stage that answered. The status limiter lets five
+    # texts through at once, then one per 2 s, and counts the changes of one kind that come
+    # faster (a lost lock then regained is sent as "regained (x2)"): at 20 times real time
+    # the last texts of a busy dropout may still be waiting when the stream ends, so what is
+    # checked is that what was sent came in order, beginning with the first answer.
+    first = by_ensemble[min(two)][0]["stage"]
     answering = {e["stage"] for n in two for e in [by_ensemble[n][0]]}
-    handovers = {f"DVL: repair starting, stage {s}" for s in answering - {available[0]}}
-    handovers |= {f"DVL: stage {s} untrusted" for s in available}
-    texts = [text for text in texts if text not in handovers]
-    expected = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
-    expected += [
-        f"DVL: repair starting, stage {available[0]}",
-        "DVL: too few beams, 1 valid",
-        "DVL: bottom lock lost (too_few_beams)",
-        "DVL: bottom lock regained",
-    ]
-    assert texts[: len(expected)] == expected
-    assert set(texts[len(expected) :]) <= {"DVL: port lost"}  # the simulator hangs up
+    starts = [t for t in sent_texts if t.startswith("DVL: repair starting, stage ")]
+    assert starts[0] == f"DVL: repair starting, stage {first}", sent_texts
+    assert {t.removeprefix("DVL: repair starting, stage ") for t in starts} <= answering
+    said = {f"DVL: stage {s} untrusted" for s in available} | set(starts) | {"DVL: port lost"}
+    kept = sent_texts.index(starts[0])
+    texts = [t for i, t in enumerate(sent_texts) if i == kept or t not in said]
+    head = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
+    head += [f"DVL: repair starting, stage {first}", "DVL: too few beams, 1 valid"]
+    lock = ["DVL: bottom lock lost (too_few_beams)", "DVL: bottom lock regained"]
+    orders = (head + lock, [*head, lock[1]])
+    assert len(texts) >= len(head) - 1 and any(texts == o[: len(texts)] for o in orders), sent_texts
     after = by_ensemble[max(lost) + 1][1]
     assert after.reset_counter == vse[0].reset_counter + 1  # the outage is a discontinuity
 
