@@ -72,9 +72,7 @@ def held_out(
     held = [t for t in tails if t.number == number]
     others = [t for t in tails if t.number != number]
     priors = shadow_priors(others, [tail_rmse(stages, t) for t in others])
-    chains = chain_reports(stages, held, geometry, settings, [priors] * len(held))
-    singles = stage_reports(stages, held, geometry)
-    return [tail_scores(*row) for row in zip(held, chains, singles, strict=True)]
+    return _scored(stages, stages, held, geometry, settings=settings, priors=[priors] * len(held))
 
 
 def chain_reports(
@@ -195,7 +193,20 @@ def validate(
     tail_priors = (
         loro_priors(chain_stages, tails) if priors == "loro" else [ShadowPriors() for _ in tails]
     )
-    chains = chain_reports(chain_stages, tails, geometry, settings, tail_priors)
+    return _scored(chain_stages, stages, tails, geometry, settings=settings, priors=tail_priors)
+
+
+def _scored(
+    chain_stages: Sequence[Estimator],
+    stages: Sequence[Estimator],
+    tails: Sequence[Tail],
+    geometry: BeamGeometry,
+    *,
+    settings: ShadowSettings,
+    priors: Sequence[ShadowPriors],
+) -> list[TailScores]:
+    """Each tail's chain (with that tail's priors) against each single stage."""
+    chains = chain_reports(chain_stages, tails, geometry, settings, priors)
     singles = stage_reports(stages, tails, geometry)
     return [tail_scores(*row) for row in zip(tails, chains, singles, strict=True)]
 

@@ -34,7 +34,7 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
-from dvlbridge_lab.evaluation.validation import held_out, summary
+from dvlbridge_lab.evaluation.validation import TailScores, held_out, summary
 from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
 from dvlbridge_lab.training.priors import validation_tails
 from dvlbridge_lab.training.rollout import protocol_rmse
@@ -51,10 +51,13 @@ def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Sc
     return {"paper": report.mean.vector_rmse} | outage
 
 
-def _fold(number: int, config: TrainConfig, chain: bool, keep: Path | None) -> dict[str, Any]:
-    """One fold: trajectory ``number`` held out. Seeded by (seed, number) alone, so a fold's
-    scores do not depend on the folds run before it or beside it. With ``chain``, its
-    networks are exported to ONNX for the chain, into ``keep``/without-NUMBER if given."""
+def _fold(
+    number: int, config: TrainConfig, chain: bool, keep: Path | None
+) -> tuple[dict[str, Any], list[TailScores]]:
+    """One fold: trajectory ``number`` held out; its scores, and with ``chain`` the chain's
+    on each of its tails. Seeded by (seed, number) alone, so a fold's scores do not depend
+    on the folds run before it or beside it. With ``chain``, its networks are exported to
+    ONNX for the chain, into ``keep``/without-NUMBER if given."""
     torch.set_num_threads(1)
     torch.manual_seed(int(np.random.SeedSequence([config.seed, number]).generate_state(1)[0]))
     progress = sys.stderr
@@ -75,9 +78,9 @@ def _fold(number: int, config: TrainConfig, chain: bool, keep: Path | None) -> d
         for name, stage in model_based.items()
     }
     rng = np.random.default_rng([config.seed, held.number])
+    scores: list[TailScores] = []
     with tempfile.TemporaryDirectory() as temporary:
         exported = Path(temporary) if keep is None else keep / f"without-{number}"
-        exported.mkdir(parents=True, exist_ok=True)
         trained: dict[str, Estimator] = {}
         for name in config.networks:
             label = f"{name} without {held.number}"
@@ -95,21 +98,23 @@ def _fold(number: int, config: TrainConfig, chain: bool, keep: Path | None) -> d
             progress.write(f"{label}: {out[name]['1s']}\n")
             progress.flush()
             if chain:
+                exported.mkdir(parents=True, exist_ok=True)
                 path = exported / f"{name}.onnx"
                 export(result.net, path, config.history)
                 session = open_session(path)
                 trained[name] = OnnxEstimator(name, result.best_val_rmse, config.history, session)
         if chain:
-            out["chain"] = _chain_fold(number, trained, config, geometry)
+            out["chain"], scores = _chain_fold(number, trained, config, geometry)
             progress.write(f"chain without {held.number}: {out['chain']['ratio']}\n")
-    return out
+    return out, scores
 
 
 def _chain_fold(
     number: int, trained: dict[str, Estimator], config: TrainConfig, geometry: BeamGeometry
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], list[TailScores]]:
     """The default chain, its networks this fold's (the stages it did not train are the
-    shipped ones), on trajectory ``number``'s validation tails (:func:`held_out`)."""
+    shipped ones), on trajectory ``number``'s validation tails (:func:`held_out`): what
+    the fold reports of it, and its scores."""
     shipped = [n for n in DEFAULT_ORDER if n not in trained]
     loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
     stages = [trained.get(n) or loaded[n] for n in DEFAULT_ORDER if n in trained or n in loaded]
@@ -117,13 +122,13 @@ def _chain_fold(
         config.trajectories, geometry=geometry, model=config.beam_model, seed=config.seed
     )
     scores = held_out(stages, tails, number, geometry, ShadowSettings())
-    return {
+    report = {
         "order": [s.name for s in stages],
         "shipped": [n for n in shipped if n in loaded],
         "tails": [t.as_json() for t in scores],
         "ratio": {t.variant: t.ratio for t in scores},
-        "scores": scores,
     }
+    return report, scores
 
 
 def leave_one_out(
@@ -143,9 +148,9 @@ def leave_one_out(
         quiet = ("auto", "warning")  # a worker's log as the command's own: warnings, on stderr
         with ProcessPoolExecutor(jobs, spawn, logs.configure, quiet) as pool:
             results = list(pool.map(fold, numbers))
-    scores = [s for r in results if "chain" in r for s in r["chain"].pop("scores")]
-    folds = dict(zip(map(str, numbers), results, strict=True))
-    stages = [name for name in results[0] if name != "chain"]
+    folds = {str(n): out for n, (out, _) in zip(numbers, results, strict=True)}
+    scores = [s for _, fold_scores in results for s in fold_scores]
+    stages = [name for name in results[0][0] if name != "chain"]
     mean = {
         stage: {
             v: {p: float(np.mean([f[stage][v][p] for f in folds.values()])) for p in PROTOCOLS}

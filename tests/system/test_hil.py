@@ -21,6 +21,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.sockets import free_port
 
+from dvlbridge.config import DvlConfig
 from dvlbridge.geometry import body_to_ned, paper_geometry
 from dvlbridge.snapir import Trajectory, load_trajectory
 from dvlbridge_lab.harness import BridgeProcess, MavlinkListener, SimProcess
@@ -37,7 +38,7 @@ DROPS = ["--drop", "1,2@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
 #: Four measured beams against the recording rotated by its attitude (m/s, per axis):
 #: the simulator's beam noise and bias are 1 mm/s each, PD0 quantizes to 1 mm/s.
 MEASURED_TOLERANCE = 0.012
-MEASURED_BEAM_SIGMA = 0.002  # the bridge's default [dvl] beam_sigma_m_s
+MEASURED_BEAM_SIGMA = DvlConfig().beam_sigma_m_s  # the bridge runs with the default
 
 
 def window(trajectory: Trajectory, span: tuple[float, float]) -> set[int]:
