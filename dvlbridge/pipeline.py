@@ -14,13 +14,18 @@ steps so that the caller decides where the repair runs::
     if isinstance(step, RepairNeeded):
         result = pipeline.chain.repair(step.request, step.time_s)
         step = pipeline.complete(step, result, now_s)
-    # send step.messages; then, while no ensemble waits: step.shadow.step()
+    # send step.messages; then, while no ensemble waits: pipeline.chain.prepare(step.ahead)
+    # and step.shadow.step()
 
 :meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
 runs the ``chain.repair`` call on its inference thread instead (the chain's
 stages keep their own deadline). ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
 monotonic clock, for the attitude's age and the distance sensor's boot time.
+
+Each output's ``ahead`` is the beam history a repair of the next ensemble would
+start from: the caller hands it to :meth:`RepairChain.prepare` after sending, so
+that the networks' history parts are ready if the next ensemble needs a repair.
 
 With shadow scoring (``[repair] shadow``), each measured or repaired
 ensemble's outputs carry a :class:`~dvlbridge.repair.shadow.ShadowRound`: the
@@ -41,7 +46,7 @@ import structlog
 
 from dvlbridge.config import Config
 from dvlbridge.frames import Ensemble
-from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, BeamGeometry
+from dvlbridge.geometry import PAPER_BEAM_ANGLE_DEG, Array, BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.repair.base import RepairRequest, StageRunner
 from dvlbridge.repair.chain import RepairChain, RepairFailure, RepairResult, build_chain
@@ -133,6 +138,9 @@ class Outputs:
     #: For a measured or a repaired ensemble, with shadow scoring: the work to run after
     #: sending.
     shadow: ShadowRound | None = None
+    #: The beam history a repair of the next ensemble would start from (``None``: empty),
+    #: for :meth:`RepairChain.prepare` after sending.
+    ahead: Array | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -305,7 +313,9 @@ class Pipeline:
         request = None if needed is None else needed.request
         if isinstance(step, NoVelocity):
             messages = self._no_velocity(number, step)
-            return Outputs(number, messages, reason=step, request=request, repair=repair)
+            return Outputs(
+                number, messages, reason=step, request=request, repair=repair, ahead=self._ahead()
+            )
         usec, jump = self._clock.map(ensemble.variable.time, arrival_us)
         if jump:
             log.info("clock.rtc_discontinuity", ensemble=number)
@@ -319,7 +329,12 @@ class Pipeline:
             request=request,
             repair=repair,
             shadow=self._shadow(ensemble, step, request),
+            ahead=self._ahead(),
         )
+
+    def _ahead(self) -> Array | None:
+        history = self.solver.history
+        return history if len(history) else None
 
     def _shadow(
         self, ensemble: Ensemble, body: BodyVelocity, request: RepairRequest | None

@@ -12,7 +12,11 @@ What is measured:
   (default order, two beams missing, stages on the daemon's
   :class:`~dvlbridge.runtime.threads.ThreadedStageRunner`) -> NED -> MAVLink bytes.
   The asyncio hand-offs of the daemon are not in it (the end-to-end run is).
-  Shadow scoring runs as in the daemon, after each ensemble's messages: the
+  As in the daemon, after each ensemble's messages the chain prepares the
+  next repair (:meth:`~dvlbridge.repair.chain.RepairChain.prepare`: the split
+  MissBeamNet's LSTM on the history the next repair will have; its CPU time is
+  ``details.chain.prepare_cpu_us`` and how often a repair found its history
+  prepared ``details.chain.prepared``), and shadow scoring runs: the
   chain's :class:`~dvlbridge.repair.shadow.ShadowScorer` observes the
   simulator's complete beams of that ensemble and its round runs to the end,
   on the same thread, before the next ensemble; the chain's repairs consult
@@ -22,7 +26,9 @@ What is measured:
   shadow scoring takes at 10 ensembles/s.
 * ``stage_latency_us``: each estimator's ``estimate`` alone, on the requests
   of the chain run; the stages are timed in turn on each request, so a burst
-  of load on the machine hits all of them alike and their ratios hold.
+  of load on the machine hits all of them alike and their ratios hold. A split
+  network runs both its parts here; ``details.stages.prepared_us`` times it
+  with its history part prepared beforehand, as the chain runs it.
 * ``torch_eager_us``: MissBeamNet and LiBeamsNet built from the training code
   (:mod:`dvlbridge_lab.training.networks`) with the weights read from the shipped
   ONNX files' initializers (the training code saves no state dict), run in
@@ -62,7 +68,7 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -80,7 +86,7 @@ from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
 from dvlbridge.repair.manifest import Manifest, read_manifest
 from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
-from dvlbridge.repair.stages.onnx import network_inputs, with_missing
+from dvlbridge.repair.stages.onnx import OnnxEstimator, network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
 from dvlbridge.runtime.threads import ThreadedStageRunner
@@ -219,17 +225,21 @@ class ChainRun:
     stages: Counter[str]
     requests: list[RepairRequest]
     shadow_cpu_s: list[float]  # CPU time of each ensemble's shadow round, after its messages
+    prepare_cpu_s: list[float]  # CPU time of each ensemble's prepare of the next repair, before
     outcomes: Counter[str]  # "stage:outcome" of every attempt
     by_stage_s: dict[str, list[float]]  # latency_s by the stage that answered
     #: Repairs answered past a stage that failed (not one the trust rule skipped).
     fallbacks: int = 0
+    #: Per split network: its calls that found their history prepared, and the others.
+    prepared: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 def bench_chain(
     config: Config, frames: Sequence[bytes], complete: Sequence[Array], warmup: int
 ) -> ChainRun:
     """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline;
-    after each, a shadow round on its ``complete`` beams."""
+    after each, as the daemon does, the chain prepares the next repair, then a shadow round
+    runs on its ``complete`` beams."""
     runner = ThreadedStageRunner()
     try:
         mav = config.mavlink
@@ -244,7 +254,7 @@ def bench_chain(
         shadow = pipeline.chain.shadow
         if shadow is None:
             raise BenchError("the configured chain has no shadow scoring")
-        run = ChainRun([], [], Counter(), [], [], Counter(), {})
+        run = ChainRun([], [], Counter(), [], [], [], Counter(), {})
         for i, data in enumerate(frames):
             began, began_cpu = time.perf_counter(), time.process_time()
             decoder.feed(data)
@@ -253,6 +263,10 @@ def bench_chain(
                 raise BenchError(f"frame {i} did not decode: {event!r}")
             outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
             elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
+            prepare_began = time.process_time()
+            if outputs.ahead is not None:
+                pipeline.chain.prepare(outputs.ahead)
+            prepare_cpu = time.process_time() - prepare_began
             shadow_began = time.process_time()
             shadow.observe(ensemble_time_s(event), complete[i]).run()
             shadow_cpu = time.process_time() - shadow_began
@@ -268,10 +282,16 @@ def bench_chain(
                 run.stages[result.stage] += 1
                 run.requests.append(request)
                 run.shadow_cpu_s.append(shadow_cpu)
+                run.prepare_cpu_s.append(prepare_cpu)
                 run.outcomes.update(f"{a.stage}:{a.outcome}" for a in result.attempts)
                 run.by_stage_s.setdefault(result.stage, []).append(elapsed)
                 skipped = result.attempts[:-1]
                 run.fallbacks += any(a.outcome is not Outcome.UNTRUSTED for a in skipped)
+        run.prepared = {
+            s.name: {"ready_used": s.part.ready_used, "computed": s.part.computed}
+            for s in pipeline.chain.preparing
+            if isinstance(s, OnnxEstimator) and s.part is not None
+        }
         return run
     finally:
         runner.close()
@@ -316,6 +336,20 @@ def time_interleaved(
             result = call(request)
             out[name].append(clock() - began)
             _check_output(name, request, result)
+    return out
+
+
+def time_prepared(stage: OnnxEstimator, requests: Sequence[RepairRequest]) -> list[float]:
+    """A split network's ``estimate`` once its history part was prepared (untimed) for the
+    request, as the bridge has it after the previous ensemble; each output checked."""
+    out: list[float] = []
+    clock = time.perf_counter
+    for request in requests:
+        stage.prepare(request.history)
+        began = clock()
+        result = stage.estimate(request)
+        out.append(clock() - began)
+        _check_output(stage.name, request, result)
     return out
 
 
@@ -716,6 +750,8 @@ def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> Ch
         "fallbacks": chain.fallbacks,
         "attempts": dict(chain.outcomes),
         "shadow_cpu_us": percentiles(chain.shadow_cpu_s),
+        "prepare_cpu_us": percentiles(chain.prepare_cpu_s),
+        "prepared": chain.prepared,
     }
     if max(chain.shadow_cpu_s) <= 0.0:
         raise BenchError("the shadow rounds did no measurable work")
@@ -773,6 +809,11 @@ def _bench_stages(
     details["stages"] = {
         "requests": len(requests),
         "unavailable": unavailable,
+        "prepared_us": {
+            n: _p50_p99(time_prepared(s, requests))
+            for n, s in stages.items()
+            if isinstance(s, OnnxEstimator) and s.prepares
+        },
         "torch": torch_note,
         "torch_vs_onnx_max_abs_diff_m_s": diff,
     }

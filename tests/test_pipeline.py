@@ -199,3 +199,25 @@ def test_restore_forgets_a_what_if(tmp_path: Path) -> None:
         assert np.array_equal(a.estimate.velocity_ned, e.estimate.velocity_ned)
         assert np.array_equal(a.estimate.body.covariance, e.estimate.body.covariance)
     assert asked.reset_counter == plain.reset_counter and asked.velocity_ok is True
+
+
+def test_each_output_says_the_history_the_next_repair_starts_from(tmp_path: Path) -> None:
+    pipeline = make_pipeline(make_config(tmp_path))
+    sequence = [
+        *(ensemble(n) for n in range(1, 5)),
+        ensemble(5, drop=(0, 1)),  # repaired: the next repair starts from its repair
+        ensemble(6, drop=(0, 1)),
+        ensemble(7, drop=(0, 1, 2)),  # no velocity: the history is gone
+    ]
+    out = run(pipeline, *sequence[:1])
+    assert out[0].ahead is not None and len(out[0].ahead) == 1
+    for e in sequence[1:]:
+        ahead = out[-1].ahead
+        step = pipeline.receive(e, arrival_us(e.variable.ensemble_number), 0.0)
+        if isinstance(step, RepairNeeded):
+            assert ahead is not None
+            np.testing.assert_array_equal(step.request.history, ahead)
+            step = pipeline.complete(step, pipeline.chain.repair(step.request), 0.0)
+        out.append(step)
+    assert [o.estimate is not None for o in out] == [True] * 6 + [False]
+    assert out[-1].ahead is None

@@ -10,7 +10,7 @@ from __future__ import annotations
 import enum
 import itertools
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -112,6 +112,21 @@ class Estimator(Protocol):
     def estimate(self, request: RepairRequest) -> Array: ...
 
 
+@runtime_checkable
+class Preparing(Estimator, Protocol):
+    """A stage that can work out part of its next answer from the history alone.
+
+    ``prepare`` is called off the critical path with the history the next
+    repair will have; ``prepares`` says whether the stage has anything to work
+    out. An answer never depends on whether ``prepare`` ran, only its latency.
+    """
+
+    @property
+    def prepares(self) -> bool: ...
+
+    def prepare(self, history: Array) -> None: ...
+
+
 class StageTimeoutError(Exception):
     """A stage did not answer within the time it was given."""
 
@@ -128,6 +143,10 @@ class StageRunner(Protocol):
     """
 
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array: ...
+
+    def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
+        """Run ``stage``'s :meth:`Preparing.prepare` as its calls run, within ``timeout_s``."""
+        ...
 
 
 class NotEnoughHistoryError(Exception):

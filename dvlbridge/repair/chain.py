@@ -40,6 +40,7 @@ from dvlbridge.repair.base import (
     Estimator,
     NotEnoughHistoryError,
     Outcome,
+    Preparing,
     RepairRequest,
     StageBusyError,
     StageRunner,
@@ -95,6 +96,9 @@ class InlineStageRunner:
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
         return stage.estimate(request)
 
+    def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
+        stage.prepare(history)
+
 
 class RepairChain:
     """Stages in fallback order; :meth:`repair` returns the first acceptable answer."""
@@ -129,6 +133,10 @@ class RepairChain:
         self._priors = priors  # as given: the scorer reads them
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
+        #: The stages with work to do ahead of a repair (:meth:`prepare`), in order.
+        self._preparing = tuple(s for s in self._stages if isinstance(s, Preparing) and s.prepares)
+        #: stage -> how often its :meth:`prepare` call failed or overran.
+        self.prepare_failures: Counter[str] = Counter()
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
         #: trusted and its covariance comes from the manifest).
         self.shadow = (
@@ -160,6 +168,27 @@ class RepairChain:
         if stage.inline:
             return stage.estimate(request)
         return self._runner(stage, request, self._budget_s)
+
+    def prepare(self, history: Array) -> None:
+        """Work out ahead what the stages can of the next repair from ``history``, the rows
+        it will have: each split network's history part, in chain order. Called after an
+        ensemble's messages are sent, never on a repair's path. A stage whose call fails or
+        overruns the budget here is counted; one still busy is handed over by the next
+        repair, as after any overrun."""
+        for stage in self._preparing:
+            try:
+                self._runner.prepare(stage, history, self._budget_s)
+            except Exception as err:  # the repair will run the part itself
+                first = self.prepare_failures[stage.name] == 0
+                self.prepare_failures[stage.name] += 1
+                (log.warning if first else log.debug)(
+                    "repair.prepare_failed", stage=stage.name, error=repr(err)
+                )
+
+    @property
+    def preparing(self) -> tuple[Preparing, ...]:
+        """The stages :meth:`prepare` works for, in chain order."""
+        return self._preparing
 
     @property
     def names(self) -> tuple[str, ...]:

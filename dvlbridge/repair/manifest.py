@@ -11,7 +11,11 @@ and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train`
                                 "outputs": [{"name": "missing", "shape": ["batch", 2]}],
                                 "normalisation": {...}, "beam_sigma": ..., "validation": {...},
                                 "age_beam_rmse": {"1": ..., "2-5": ..., "6-10": ..., "11-30": ...},
-                                "details": {"parameters": ..., ...}},
+                                "details": {"parameters": ..., ...},
+                                "split": {"history_part": {"file": "missbeamnet_history.onnx",
+                                                           "sha256": "..."},
+                                          "rest": {"file": "missbeamnet_rest.onnx",
+                                                   "sha256": "..."}}},
                 "missbeamnet_projected": {"base": "missbeamnet", ...},
                 "blend": {"members": ["missbeamnet", ...], "weights": [...], ...},
                 "average": {"beam_sigma": ..., "validation": {...}, "age_beam_rmse": {...}},
@@ -24,6 +28,11 @@ per sampling interval of the validation recordings, keyed by the interval in sec
 (``{"0.5": {"1": ..., ...}, "1": {...}, "2": {...}}``). Both were added within format
 2: a reader that does not know them ignores them, and a manifest without them still
 parses.
+
+``split`` (optional, a network) names the same graph cut in two at the tensors that read
+only the history (:class:`SplitEntry`): the bridge runs the history part ahead of the
+repair that needs it, off the critical path, and loads the two parts instead of
+``file``, which stays the network of record (the same results, bit for bit).
 
 The whole file must parse for any stage to load. One stage's entry that does
 not (a missing or invalid field) disables that stage only: :meth:`Manifest.stage`
@@ -89,6 +98,46 @@ class Normalisation:
 
 
 @dataclass(frozen=True)
+class ModelFile:
+    """One ONNX file of a stage and its sha256."""
+
+    file: str
+    sha256: str
+
+    def to_json(self) -> dict[str, str]:
+        return {"file": self.file, "sha256": self.sha256}
+
+    @classmethod
+    def from_json(cls, data: object, what: str) -> ModelFile:
+        if not isinstance(data, dict):
+            raise ModelError(f"{what} is not a table")
+        return cls(
+            _str(data.get("file"), f"{what} file"), _str(data.get("sha256"), f"{what} sha256")
+        )
+
+
+@dataclass(frozen=True)
+class SplitEntry:
+    """A network cut in two: ``history_part`` maps ``history`` to the tensors that read only
+    the history, ``rest`` maps those, ``current`` and ``pair`` to ``missing``."""
+
+    history_part: ModelFile
+    rest: ModelFile
+
+    def to_json(self) -> dict[str, Any]:
+        return {"history_part": self.history_part.to_json(), "rest": self.rest.to_json()}
+
+    @classmethod
+    def from_json(cls, data: object) -> SplitEntry:
+        if not isinstance(data, dict):
+            raise ModelError("split is not a table")
+        return cls(
+            ModelFile.from_json(data.get("history_part"), "split history_part"),
+            ModelFile.from_json(data.get("rest"), "split rest"),
+        )
+
+
+@dataclass(frozen=True)
 class StageEntry:
     """One stage: its validated error, and its model file or the networks it is built from.
 
@@ -110,6 +159,7 @@ class StageEntry:
     details: Mapping[str, Any] = field(default_factory=dict)
     age_beam_rmse: Mapping[str, float] = field(default_factory=dict)
     age_beam_rmse_by_interval: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    split: SplitEntry | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.beam_sigma, int | float) and self.beam_sigma > 0):
@@ -154,6 +204,8 @@ class StageEntry:
             }
         if self.details:
             out["details"] = dict(self.details)
+        if self.split is not None:
+            out["split"] = self.split.to_json()
         return out
 
     @classmethod
@@ -188,6 +240,7 @@ class StageEntry:
                         data.get("age_beam_rmse_by_interval", {}), "age_beam_rmse_by_interval"
                     ).items()
                 },
+                split=None if data.get("split") is None else SplitEntry.from_json(data["split"]),
             )
         except KeyError as err:
             raise ModelError(f"no {err.args[0]}") from err

@@ -8,8 +8,10 @@ none), and its :meth:`Processor.run` task puts each one through the
 the inference thread (the chain's network stages on
 :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads), so inference
 never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
-business; after it, the ensemble's shadow round runs, one stage call at a time,
-abandoned as soon as another ensemble waits.
+business; after it, the chain prepares the next repair
+(:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the ensemble's shadow
+round runs, one stage call at a time, each abandoned as soon as another
+ensemble waits.
 
 Each ensemble's way through is timed on CLOCK_MONOTONIC (:class:`Timing`) and,
 once its messages are sent, logged at debug as ``ensemble.timing``: the time
@@ -29,7 +31,6 @@ from dvlbridge.config import Config
 from dvlbridge.frames import Ensemble
 from dvlbridge.pipeline import Outputs, Pipeline, RepairNeeded, configured_chain
 from dvlbridge.repair.chain import RepairChain
-from dvlbridge.repair.shadow import ShadowRound
 from dvlbridge.runtime.dvl_port import wall_us
 from dvlbridge.runtime.threads import DaemonExecutor, ThreadedStageRunner
 
@@ -145,8 +146,7 @@ class Processor:
             stage = None if outputs.estimate is None else outputs.estimate.body.stage
             number = outputs.ensemble_number
             log.debug("ensemble.timing", ensemble=number, stage=stage, **timing.fields())
-            if outputs.shadow is not None:
-                await self._shadow(outputs.shadow)
+            await self._after(outputs)
 
     async def _process(self, ensemble: Ensemble, arrival_us: int, timing: Timing) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
@@ -162,10 +162,16 @@ class Processor:
             return outputs
         return step
 
-    async def _shadow(self, work: ShadowRound) -> None:
-        """Shadow scoring after the messages are sent: one stage call at a time on the
-        inference thread, given up as soon as an ensemble is waiting."""
+    async def _after(self, outputs: Outputs) -> None:
+        """After the messages are sent, on the inference thread, each step given up as soon
+        as an ensemble is waiting: the chain prepares the next repair, then the shadow
+        round runs, one stage call at a time."""
         loop = asyncio.get_running_loop()
+        if outputs.ahead is not None and not self.waiting:
+            await loop.run_in_executor(self._inference, self.pipeline.chain.prepare, outputs.ahead)
+        work = outputs.shadow
+        if work is None:
+            return
         while work.pending:
             if self.waiting:
                 work.abandon()

@@ -12,11 +12,12 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
-from typing import ParamSpec, TypeVar
+from typing import Any, ParamSpec, TypeVar
 
 from dvlbridge.repair.base import (
     Array,
     Estimator,
+    Preparing,
     RepairRequest,
     StageBusyError,
     StageTimeoutError,
@@ -30,26 +31,26 @@ class _StageWorker:
     """One daemon thread per stage: a hung stage can be abandoned, never joined."""
 
     def __init__(self, name: str) -> None:
-        self._jobs: queue.SimpleQueue[tuple[Estimator, RepairRequest, Future[Array]] | None] = (
+        self._jobs: queue.SimpleQueue[tuple[Callable[[], object], Future[Any]] | None] = (
             queue.SimpleQueue()
         )
         self._thread = threading.Thread(target=self._loop, name=f"stage-{name}", daemon=True)
         self._thread.start()
-        self.pending: Future[Array] | None = None
+        self.pending: Future[Any] | None = None
 
     def _loop(self) -> None:
         while (job := self._jobs.get()) is not None:
-            stage, request, future = job
+            call, future = job
             if not future.set_running_or_notify_cancel():
                 continue
             try:
-                future.set_result(stage.estimate(request))
+                future.set_result(call())
             except BaseException as err:  # handed to the waiting caller
                 future.set_exception(err)
 
-    def submit(self, stage: Estimator, request: RepairRequest) -> Future[Array]:
-        future: Future[Array] = Future()
-        self._jobs.put((stage, request, future))
+    def submit(self, call: Callable[[], T]) -> Future[T]:
+        future: Future[T] = Future()
+        self._jobs.put((call, future))
         self.pending = future
         return future
 
@@ -61,25 +62,31 @@ class ThreadedStageRunner:
     """A :class:`~dvlbridge.repair.base.StageRunner` that enforces the deadline.
 
     Each stage runs on its own worker thread (onnxruntime releases the GIL
-    while it computes). A stage that overruns is abandoned for this frame
-    and reported busy until it finishes, so a hung model costs one timeout,
-    then an immediate hand-over on every later frame.
+    while it computes), its :meth:`prepare` calls too. A stage that overruns
+    is abandoned for this frame and reported busy until it finishes, so a hung
+    model costs one timeout, then an immediate hand-over on every later frame.
     """
 
     def __init__(self) -> None:
         self._workers: dict[str, _StageWorker] = {}
 
-    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
+    def _run(self, stage: Estimator, call: Callable[[], T], timeout_s: float) -> T:
         worker = self._workers.get(stage.name)
         if worker is None:
             worker = self._workers[stage.name] = _StageWorker(stage.name)
         elif worker.pending is not None and not worker.pending.done():
             raise StageBusyError(stage.name)
-        future = worker.submit(stage, request)
+        future = worker.submit(call)
         try:
             return future.result(timeout=max(0.0, timeout_s))
         except FutureTimeoutError as err:
             raise StageTimeoutError(stage.name) from err
+
+    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
+        return self._run(stage, lambda: stage.estimate(request), timeout_s)
+
+    def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
+        self._run(stage, lambda: stage.prepare(history), timeout_s)
 
     def close(self) -> None:
         for worker in self._workers.values():

@@ -67,6 +67,7 @@ from dvlbridge_lab.training.networks import (
 )
 from dvlbridge_lab.training.priors import validation_tails, write_age_priors
 from dvlbridge_lab.training.rollout import BestWeights, RolloutConfig, descend, fit_rollout
+from dvlbridge_lab.training.split import split_network
 
 NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
     "missbeamnet": lambda norm, geometry, n: missbeamnet(norm, n),
@@ -517,6 +518,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
                 ),
                 "train_time_s": round(sum(r.time_s for r in results), 1),
             },
+            split=split_network(config.out / file),
         )
 
     constrained = ConstrainedEstimator(geometry, beam_sigma=1.0)

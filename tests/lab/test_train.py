@@ -60,6 +60,11 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     # every stage has its shadow priors, one validation beam RMSE per outage-age bucket
     assert manifest.shadow_priors().pooled.keys() == manifest.stages.keys()
     assert read_manifest(out) == manifest  # the writer and the parser agree
+    # MissBeamNet's LSTM is cut out to run ahead; LiBeamsNet's history part is not worth it
+    split = manifest.stage("missbeamnet").split
+    assert split is not None and manifest.stage("libeamsnet").split is None
+    for part in (split.history_part, split.rest):
+        assert part.sha256 == sha256_file(out / part.file)
 
     chain = build_chain(
         [*NETWORKS, *SEED_AVERAGED_STAGES],

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from support.stages import HungStage
+import structlog
+from support.stages import HungStage, PreparingStage
 
 from dvlbridge.errors import ConfigError, ModelError
 from dvlbridge.repair.base import (
@@ -198,6 +199,16 @@ class SteppedClock:
         return self.now
 
 
+class CallRunner(InlineStageRunner):
+    """An inline runner whose stage calls go through ``call``."""
+
+    def __init__(self, call: Callable[[Any, RepairRequest, float], Array]) -> None:
+        self._call = call
+
+    def __call__(self, stage: Any, request: RepairRequest, timeout_s: float) -> Array:
+        return self._call(stage, request, timeout_s)
+
+
 def test_exhausted_budget_fails_without_running_later_stages() -> None:
     clock = SteppedClock()
     calls: list[str] = []
@@ -208,7 +219,11 @@ def test_exhausted_budget_fails_without_running_later_stages() -> None:
         return np.full(4, np.nan)
 
     chain = RepairChain(
-        [FakeStage("first"), FakeStage("second")], BUDGET, runner, clock=clock, reserve_s=0.001
+        [FakeStage("first"), FakeStage("second")],
+        BUDGET,
+        CallRunner(runner),
+        clock=clock,
+        reserve_s=0.001,
     )
     result = chain.repair(make_request())
     assert isinstance(result, RepairFailure)
@@ -228,7 +243,7 @@ def test_each_stage_gets_the_remaining_budget_less_a_reserve() -> None:
     chain = RepairChain(
         [FakeStage("a"), FakeStage("b"), FakeStage("c")],
         BUDGET,
-        runner,
+        CallRunner(runner),
         clock=clock,
         reserve_s=0.001,
     )
@@ -255,7 +270,10 @@ def test_model_based_fallback_answers_inline_after_an_overrun() -> None:
         raise StageTimeoutError(stage.name)
 
     chain = RepairChain(
-        [FakeStage("slow"), AverageEstimator(beam_sigma=0.07)], BUDGET, late_runner, clock=clock
+        [FakeStage("slow"), AverageEstimator(beam_sigma=0.07)],
+        BUDGET,
+        CallRunner(late_runner),
+        clock=clock,
     )
     result = chain.repair(make_request())
     assert isinstance(result, RepairResult)
@@ -288,3 +306,49 @@ def test_the_manifests_age_priors_reach_the_trust_rule_and_the_sigma(tmp_path: P
     assert chain.counts[("constrained", Outcome.UNTRUSTED)] == 1
     fresh = chain.with_shadow(ShadowSettings()).repair(make_request(), 5.0)  # nothing measured
     assert isinstance(fresh, RepairResult) and fresh.stage == "average"
+
+
+def test_prepare_runs_each_preparing_stage_on_its_own_thread_in_order(
+    threaded: ThreadedStageRunner,
+) -> None:
+    first, second = PreparingStage("first"), PreparingStage("second")
+    chain = RepairChain(
+        [FakeStage("plain"), first, UnavailableStage("gone", "no file"), second],
+        GENEROUS_S,
+        threaded,
+    )
+    history = make_request().history
+    chain.prepare(history)
+    for stage in (first, second):
+        ((thread, seen),) = stage.prepared
+        assert thread == f"stage-{stage.name}"  # where its repairs run, under their deadline
+        np.testing.assert_array_equal(seen, history)
+    assert not chain.prepare_failures
+
+
+def test_a_hung_prepare_leaves_the_next_repair_to_the_next_stage(
+    threaded: ThreadedStageRunner,
+) -> None:
+    hung = PreparingStage("hung", hang=True)
+    chain = RepairChain([hung, AverageEstimator(beam_sigma=0.07)], 0.05, threaded)
+    with structlog.testing.capture_logs() as logs:
+        chain.prepare(make_request().history)  # returns once its deadline has passed
+        result = chain.repair(make_request())
+    assert chain.prepare_failures == {"hung": 1}
+    assert [e["log_level"] for e in logs if e["event"] == "repair.prepare_failed"] == ["warning"]
+    assert isinstance(result, RepairResult)
+    assert outcomes(result) == [("hung", "busy"), ("average", "ok")]
+    hung.release.set()
+
+
+def test_a_failing_prepare_is_counted_and_the_stage_still_answers() -> None:
+    failing = PreparingStage("failing", fail=True)
+    chain = RepairChain([failing], BUDGET, InlineStageRunner())
+    with structlog.testing.capture_logs() as logs:
+        for _ in range(2):
+            chain.prepare(make_request().history)
+    assert chain.prepare_failures == {"failing": 2}
+    levels = [e["log_level"] for e in logs if e["event"] == "repair.prepare_failed"]
+    assert levels == ["warning", "debug"]  # the first of a kind is a warning
+    result = chain.repair(make_request())
+    assert isinstance(result, RepairResult) and result.stage == "failing"

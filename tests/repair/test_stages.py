@@ -24,8 +24,9 @@ from dvlbridge.repair.stages.constrained import (
     ProjectedEstimator,
     constraint_line,
 )
-from dvlbridge.repair.stages.onnx import OnnxEstimator
+from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge.resources import models_dir
+from dvlbridge.snapir import load_trajectory
 
 GEOMETRY = paper_geometry()
 
@@ -202,10 +203,12 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
 
 
 def _copy_models(tmp_path: Path, name: str = "libeamsnet") -> dict[str, Any]:
-    """The shipped manifest as raw JSON, with stage ``name``'s model copied beside it."""
+    """The shipped manifest as raw JSON, with stage ``name``'s model files copied beside it."""
     manifest: dict[str, Any] = json.loads((models_dir() / MANIFEST).read_text())
     entry = manifest["stages"][name]
-    (tmp_path / entry["file"]).write_bytes((models_dir() / entry["file"]).read_bytes())
+    parts = [p["file"] for p in entry.get("split", {}).values()]
+    for file in (entry["file"], *parts):
+        (tmp_path / file).write_bytes((models_dir() / file).read_bytes())
     (tmp_path / MANIFEST).write_text(json.dumps(manifest))
     return manifest
 
@@ -365,3 +368,64 @@ def test_constrained_solves_with_the_geometry_of_the_request(pair: tuple[int, in
         RepairRequest(np.tile(beams, (3, 1)), partial, pair)
     )
     assert not np.allclose(wrong, beams, atol=1e-3)
+
+
+def _recorded_requests(count: int) -> list[RepairRequest]:
+    """Two-beam requests from trajectory 1's beams, every pair in turn."""
+    trajectory = load_trajectory(1)
+    beams = GEOMETRY.beams(trajectory.velocity[: count + 3].T).T
+    return [request(beams[k : k + 3], beams[k + 3], PAIRS[k % len(PAIRS)]) for k in range(count)]
+
+
+def test_a_split_network_answers_as_the_whole_bit_for_bit() -> None:
+    manifest = read_manifest(models_dir())
+    entry = manifest.stage("missbeamnet")
+    assert entry.split is not None and entry.file is not None
+    split = OnnxEstimator.load("missbeamnet", models_dir(), manifest)
+    assert split.part is not None
+    whole = OnnxEstimator("whole", 1.0, manifest.history, open_session(models_dir() / entry.file))
+    rng = np.random.default_rng(3)
+    noisy = [request(rng.normal(0, 1, (3, 4)), rng.normal(0, 1, 4), p) for p in PAIRS]
+    for req in [*_recorded_requests(60), *noisy]:
+        expected = whole.estimate(req)
+        np.testing.assert_array_equal(split.estimate(req), expected)
+        split.prepare(req.history)
+        np.testing.assert_array_equal(split.estimate(req), expected)
+
+
+def test_a_prepared_history_serves_only_that_history() -> None:
+    stage = OnnxEstimator.load("missbeamnet", models_dir(), read_manifest(models_dir()))
+    part = stage.part
+    assert part is not None
+    first, second = _recorded_requests(2)
+    fresh = stage.estimate(second)
+    assert (part.ready_used, part.computed) == (0, 1)
+    stage.prepare(first.history)
+    prepared = stage.estimate(first)
+    assert (part.ready_used, part.computed) == (1, 1)  # prepared, then served
+    np.testing.assert_array_equal(stage.estimate(second), fresh)  # another history: run again
+    assert (part.ready_used, part.computed) == (1, 2)
+    # a history longer than the network reads: its last rows are the ones prepared
+    longer = RepairRequest(np.vstack([np.ones(4), first.history]), first.beams, first.missing)
+    stage.prepare(np.ones((2, 4)))  # too short for the network: nothing to prepare
+    np.testing.assert_array_equal(stage.estimate(longer), prepared)
+    assert (part.ready_used, part.computed) == (2, 2)
+
+
+@pytest.mark.parametrize("which", ["history_part", "rest"])
+def test_a_missing_or_altered_split_part_disables_the_stage(tmp_path: Path, which: str) -> None:
+    manifest = _copy_models(tmp_path, "missbeamnet")
+    part = tmp_path / manifest["stages"]["missbeamnet"]["split"][which]["file"]
+    part.unlink()
+    (event,) = _disabled(tmp_path, "missbeamnet")
+    assert "No such file" in event["reason"] and part.name in event["reason"]
+    # the other part in its place: the sha256 is the manifest's, the graph is not this part
+    other = "rest" if which == "history_part" else "history_part"
+    entry = manifest["stages"]["missbeamnet"]["split"]
+    part.write_bytes((tmp_path / entry[other]["file"]).read_bytes())
+    entry[which]["sha256"] = sha256_file(part)
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    (event,) = _disabled(tmp_path, "missbeamnet")
+    assert event["reason"].startswith(
+        f"the {'history part' if which == 'history_part' else 'rest'}"
+    )

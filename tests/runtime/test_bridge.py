@@ -271,6 +271,9 @@ class SlowChain:
         beams[list(request.missing)] = PAPER.beams(V)[list(request.missing)]
         return RepairResult(beams, "slow", MAX_AGE_US / 3e6, 0.01, ())
 
+    def prepare(self, history: Any) -> None:
+        pass
+
 
 def test_stale_ensembles_are_dropped_oldest_first(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -662,3 +665,35 @@ def test_an_ensembles_steps_are_timed_in_microseconds() -> None:
         "finish_us": 500.0,
         "send_us": 100.0,
     }
+
+
+class PreparingChain:
+    """The bridge's chain, recording each :meth:`prepare`: how many velocities the autopilot
+    had received by then, and the history."""
+
+    def __init__(self, h: Harness) -> None:
+        self._chain = h.bridge.pipeline.chain
+        self._h = h
+        self.prepared: list[tuple[int, Any]] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._chain, name)
+
+    def prepare(self, history: Any) -> None:
+        self.prepared.append((len(self._h.of_type("VISION_SPEED_ESTIMATE")), history.copy()))
+
+
+def test_the_next_repair_is_prepared_after_the_messages_are_sent(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+    chain = PreparingChain(h)
+    h.bridge.pipeline.chain = chain  # type: ignore[assignment]
+
+    async def script(h: Harness) -> None:
+        await h.feed(*(pd0(n) for n in range(1, 4)), pd0(4, drop=(0, 1)), pd0(5, drop=(0, 1, 2)))
+
+    run_with(h, script)
+    # one prepare per ensemble with a velocity, each once its message was out; none after the
+    # ensemble without one (its history is gone)
+    assert [sent for sent, _ in chain.prepared] == [1, 2, 3, 4]
+    assert [len(history) for _, history in chain.prepared] == [1, 2, 3, 3]
+    np.testing.assert_allclose(chain.prepared[-1][1][-1], PAPER.beams(V), atol=0.01)

@@ -24,3 +24,30 @@ class HungStage:
         self.entered.set()
         self.release.wait()
         return AverageEstimator(self.beam_sigma).estimate(request)
+
+
+class PreparingStage:
+    """A stage with work to do ahead (:class:`~dvlbridge.repair.base.Preparing`): it records
+    each ``prepare`` call and the thread it ran on; with ``hang`` it blocks there until
+    released, with ``fail`` it raises. It answers like the average."""
+
+    beam_sigma = 0.01
+    inline = False
+    prepares = True
+
+    def __init__(self, name: str, *, hang: bool = False, fail: bool = False) -> None:
+        self.name = name
+        self.hang = hang
+        self.fail = fail
+        self.release = threading.Event()
+        self.prepared: list[tuple[str, Array]] = []
+
+    def prepare(self, history: Array) -> None:
+        self.prepared.append((threading.current_thread().name, history.copy()))
+        if self.fail:
+            raise RuntimeError("prepare exploded")
+        if self.hang:
+            self.release.wait()
+
+    def estimate(self, request: RepairRequest) -> Array:
+        return AverageEstimator(self.beam_sigma).estimate(request)

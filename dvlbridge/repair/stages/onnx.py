@@ -6,6 +6,14 @@ beams), ``pair`` (batch, 6, one-hot) and output ``missing`` (batch, 2). The
 session is created once, single-threaded on the CPU provider; the file's
 sha256 and the graph's inputs and outputs are checked against the manifest
 at load time.
+
+A network whose manifest entry has a ``split`` (MissBeamNet: its LSTM holds
+nearly all of its weights and reads only the history) is loaded as its two
+parts: :class:`HistoryPart` maps the history to the tensors the rest of the
+graph reads from it, and :meth:`OnnxEstimator.prepare` runs it ahead, with the
+history the next repair will have. A repair whose history is the prepared one
+then runs only the rest; any other runs both. The results are the same either
+way, bit for bit.
 """
 
 from __future__ import annotations
@@ -70,19 +78,102 @@ def open_session(path: Path) -> ort.InferenceSession:
         raise ModelError(f"{path}: onnxruntime cannot load it: {err}") from err
 
 
+def _check_split(part: ort.InferenceSession, rest: ort.InferenceSession, history: int) -> None:
+    """The history part reads ``history`` alone; the rest reads what it gives, ``current`` and
+    ``pair`` (and ``history`` if it wants) and gives ``missing``."""
+    wanted = expected_shapes(history)
+    given = {a.name for a in part.get_outputs()}
+    inputs = {a.name: a.shape for a in part.get_inputs()}
+    if list(inputs) != ["history"] or _fixed(inputs["history"]) != _fixed(wanted["history"]):
+        raise ModelError(f"the history part reads {inputs}, expected history only")
+    rest_inputs = {a.name: a.shape for a in rest.get_inputs()}
+    if unknown := set(rest_inputs) - given - set(INPUTS):
+        raise ModelError(f"the rest reads {sorted(unknown)}, which nothing gives")
+    for name in ("current", "pair"):
+        if name not in rest_inputs or _fixed(rest_inputs[name]) != _fixed(wanted[name]):
+            raise ModelError(f"the rest does not read {name} {wanted[name]}")
+    outputs = {a.name: a.shape for a in rest.get_outputs()}
+    if list(outputs) != [OUTPUT] or _fixed(outputs[OUTPUT]) != _fixed(wanted[OUTPUT]):
+        raise ModelError(f"the rest gives {outputs}, expected {OUTPUT} {wanted[OUTPUT]}")
+
+
+def _checked_session(path: Path, sha256: str) -> ort.InferenceSession:
+    try:
+        digest = sha256_file(path)
+    except OSError as err:
+        raise ModelError(f"{path}: {err.strerror or err}") from err
+    if digest != sha256:
+        raise ModelError(f"{path}: sha256 {digest} does not match the manifest")
+    return open_session(path)
+
+
+def history_rows(history: Array, rows: int) -> npt.NDArray[np.float32]:
+    """The networks' ``history`` input: the last ``rows`` rows, with a batch axis of 1."""
+    return np.ascontiguousarray(history[None, -rows:], dtype=np.float32)
+
+
+class HistoryPart:
+    """The part of a network that reads only the history, and its result for the history
+    last prepared.
+
+    Only the stage's own calls use it (one at a time, on its runner's thread).
+    ``ready_used`` and ``computed`` count the calls that found their history
+    prepared and those that ran the part themselves.
+    """
+
+    def __init__(self, session: ort.InferenceSession, rest: ort.InferenceSession) -> None:
+        self.session = session
+        self.names = tuple(a.name for a in session.get_outputs())
+        #: What the rest of the graph reads.
+        self.rest_inputs = tuple(a.name for a in rest.get_inputs())
+        self._ready: tuple[bytes, dict[str, npt.NDArray[np.float32]]] | None = None
+        self.ready_used = 0
+        self.computed = 0
+
+    def _run(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
+        return dict(
+            zip(self.names, self.session.run(list(self.names), {"history": rows}), strict=True)
+        )
+
+    def prepare(self, rows: npt.NDArray[np.float32]) -> None:
+        self._ready = (rows.tobytes(), self._run(rows))
+
+    def values(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
+        ready = self._ready
+        if ready is not None and ready[0] == rows.tobytes():
+            self.ready_used += 1
+            return ready[1]
+        self.computed += 1
+        return self._run(rows)
+
+
 @dataclass(frozen=True, eq=False)
 class OnnxEstimator:
-    """One exported network; build with :meth:`load`."""
+    """One exported network; build with :meth:`load`.
+
+    ``session`` is the whole graph, or with ``part`` the rest of a split one.
+    """
 
     name: str
     beam_sigma: float
     history: int
     session: ort.InferenceSession
+    part: HistoryPart | None = None
 
     @property
     def inline(self) -> bool:
         """A network: it runs through the chain's runner, under its deadline."""
         return False
+
+    @property
+    def prepares(self) -> bool:
+        """Whether the network is split, so that :meth:`prepare` has work to do."""
+        return self.part is not None
+
+    def prepare(self, history: Array) -> None:
+        """Run the history part on ``history``, the rows the next repair will have."""
+        if self.part is not None and len(history) >= self.history:
+            self.part.prepare(history_rows(history, self.history))
 
     @classmethod
     def load(cls, name: str, models_dir: Path, manifest: Manifest) -> OnnxEstimator:
@@ -90,23 +181,36 @@ class OnnxEstimator:
         entry = manifest.stage(name)
         if entry.file is None:
             raise ModelError(f"no model file named for {name}")
-        path = models_dir / entry.file
-        try:
-            digest = sha256_file(path)
-        except OSError as err:
-            raise ModelError(f"{path}: {err.strerror or err}") from err
-        if digest != entry.sha256:
-            raise ModelError(f"{path}: sha256 {digest} does not match the manifest")
-        session = open_session(path)
-        _check_graph(session, manifest.history)
+        if entry.sha256 is None:
+            raise ModelError(f"no sha256 for {entry.file}")
+        part = None
+        if entry.split is None:
+            session = _checked_session(models_dir / entry.file, entry.sha256)
+            _check_graph(session, manifest.history)
+        else:
+            split = entry.split
+            part_session = _checked_session(
+                models_dir / split.history_part.file, split.history_part.sha256
+            )
+            session = _checked_session(models_dir / split.rest.file, split.rest.sha256)
+            _check_split(part_session, session, manifest.history)
+            part = HistoryPart(part_session, session)
         return cls(
-            name=name, beam_sigma=entry.beam_sigma, history=manifest.history, session=session
+            name=name,
+            beam_sigma=entry.beam_sigma,
+            history=manifest.history,
+            session=session,
+            part=part,
         )
 
     def estimate(self, request: RepairRequest) -> Array:
         if len(request.history) < self.history:
             raise NotEnoughHistoryError(self.name, self.history, len(request.history))
-        (result,) = self.session.run([OUTPUT], network_inputs(request, self.history))
+        feeds: dict[str, npt.NDArray[np.float32]] = network_inputs(request, self.history)
+        if self.part is not None:
+            feeds |= self.part.values(feeds["history"])
+            feeds = {n: feeds[n] for n in self.part.rest_inputs}
+        (result,) = self.session.run([OUTPUT], feeds)
         return with_missing(request, result)
 
 
@@ -118,7 +222,7 @@ def network_inputs(request: RepairRequest, history: int) -> dict[str, npt.NDArra
     pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
     pair[0, PAIRS.index(request.missing)] = 1.0
     return {
-        "history": request.history[None, -history:].astype(np.float32),
+        "history": history_rows(request.history, history),
         "current": current[None],
         "pair": pair,
     }
