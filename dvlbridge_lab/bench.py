@@ -230,7 +230,7 @@ class ChainRun:
     by_stage_s: dict[str, list[float]]  # latency_s by the stage that answered
     #: Repairs answered past a stage that failed (not one the trust rule skipped).
     fallbacks: int = 0
-    #: Per split network: its calls that found their history prepared, and the others.
+    #: :attr:`RepairChain.prepared` at the end of the run.
     prepared: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
@@ -287,11 +287,7 @@ def bench_chain(
                 run.by_stage_s.setdefault(result.stage, []).append(elapsed)
                 skipped = result.attempts[:-1]
                 run.fallbacks += any(a.outcome is not Outcome.UNTRUSTED for a in skipped)
-        run.prepared = {
-            s.name: {"ready_used": s.part.ready_used, "computed": s.part.computed}
-            for s in pipeline.chain.preparing
-            if isinstance(s, OnnxEstimator) and s.part is not None
-        }
+        run.prepared = pipeline.chain.prepared
         return run
     finally:
         runner.close()

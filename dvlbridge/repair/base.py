@@ -124,6 +124,11 @@ class Preparing(Estimator, Protocol):
     @property
     def prepares(self) -> bool: ...
 
+    @property
+    def prepare_counts(self) -> dict[str, int]:
+        """``ready``: calls that found their history prepared; ``computed``: the others."""
+        ...
+
     def prepare(self, history: Array) -> None: ...
 
 

@@ -186,9 +186,14 @@ class RepairChain:
                 )
 
     @property
-    def preparing(self) -> tuple[Preparing, ...]:
-        """The stages :meth:`prepare` works for, in chain order."""
-        return self._preparing
+    def prepared(self) -> dict[str, dict[str, int]]:
+        """Per stage :meth:`prepare` works for: how many of its calls found their history
+        prepared (``ready``), ran the history part themselves (``computed``), and how many of
+        its prepare calls failed (``failed``)."""
+        return {
+            s.name: {**s.prepare_counts, "failed": self.prepare_failures[s.name]}
+            for s in self._preparing
+        }
 
     @property
     def names(self) -> tuple[str, ...]:

@@ -219,6 +219,7 @@ class Bridge:
             no_velocity=dict(p.no_velocity),
             budget_misses=p.budget_misses,
             repair_outcomes={f"{s}:{o}": n for (s, o), n in self.pipeline.chain.counts.items()},
+            repair_prepared=self.pipeline.chain.prepared,
             queue_dropped=s.queue_dropped,
             attitude_fallbacks=p.attitude_fallbacks,
             internal_errors=s.internal_errors,

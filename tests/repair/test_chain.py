@@ -323,7 +323,8 @@ def test_prepare_runs_each_preparing_stage_on_its_own_thread_in_order(
         ((thread, seen),) = stage.prepared
         assert thread == f"stage-{stage.name}"  # where its repairs run, under their deadline
         np.testing.assert_array_equal(seen, history)
-    assert not chain.prepare_failures
+    counts = {"ready": 0, "computed": 0, "failed": 0}
+    assert chain.prepared == {"first": counts, "second": counts}
 
 
 def test_a_hung_prepare_leaves_the_next_repair_to_the_next_stage(
@@ -335,6 +336,7 @@ def test_a_hung_prepare_leaves_the_next_repair_to_the_next_stage(
         chain.prepare(make_request().history)  # returns once its deadline has passed
         result = chain.repair(make_request())
     assert chain.prepare_failures == {"hung": 1}
+    assert chain.prepared["hung"]["failed"] == 1
     assert [e["log_level"] for e in logs if e["event"] == "repair.prepare_failed"] == ["warning"]
     assert isinstance(result, RepairResult)
     assert outcomes(result) == [("hung", "busy"), ("average", "ok")]

@@ -394,6 +394,7 @@ def test_a_split_network_answers_as_the_whole_bit_for_bit() -> None:
 
 
 def test_a_prepared_history_serves_only_that_history() -> None:
+    """A repair finds the history part ready only for the history it was prepared with."""
     stage = OnnxEstimator.load("missbeamnet", models_dir(), read_manifest(models_dir()))
     part = stage.part
     assert part is not None
@@ -410,6 +411,21 @@ def test_a_prepared_history_serves_only_that_history() -> None:
     stage.prepare(np.ones((2, 4)))  # too short for the network: nothing to prepare
     np.testing.assert_array_equal(stage.estimate(longer), prepared)
     assert (part.ready_used, part.computed) == (2, 2)
+
+
+def test_the_last_two_prepared_histories_are_kept() -> None:
+    stage = OnnxEstimator.load("missbeamnet", models_dir(), read_manifest(models_dir()))
+    part = stage.part
+    assert part is not None
+    requests = _recorded_requests(3)
+    for req in requests:
+        stage.prepare(req.history)
+    # the oldest went when the third came; each of the other two is served, as often as asked
+    answers = [stage.estimate(req) for req in (*requests[1:], *requests[1:], requests[0])]
+    assert (part.ready_used, part.computed) == (4, 1)
+    stage.prepare(requests[2].history)  # already prepared: kept, not run again
+    np.testing.assert_array_equal(stage.estimate(requests[2]), answers[1])
+    assert (part.ready_used, part.computed) == (5, 1)
 
 
 @pytest.mark.parametrize("which", ["history_part", "rest"])

@@ -263,6 +263,7 @@ class SlowChain:
 
     def __init__(self, wall: WallClock) -> None:
         self.counts: Counter[tuple[str, Outcome]] = Counter()
+        self.prepared: dict[str, dict[str, int]] = {}
         self.wall = wall
 
     def repair(self, request: Any, time_s: float | None = None) -> RepairResult | RepairFailure:

@@ -42,6 +42,10 @@ class PreparingStage:
         self.release = threading.Event()
         self.prepared: list[tuple[str, Array]] = []
 
+    @property
+    def prepare_counts(self) -> dict[str, int]:
+        return {"ready": 0, "computed": 0}
+
     def prepare(self, history: Array) -> None:
         self.prepared.append((threading.current_thread().name, history.copy()))
         if self.fail:

@@ -112,9 +112,14 @@ def history_rows(history: Array, rows: int) -> npt.NDArray[np.float32]:
     return np.ascontiguousarray(history[None, -rows:], dtype=np.float32)
 
 
+#: Prepared histories a network keeps: the next repair's, and the one before it, which the
+#: shadow round of a measured ensemble asks for after the next repair's was prepared.
+READY_KEPT = 2
+
+
 class HistoryPart:
-    """The part of a network that reads only the history, and its result for the history
-    last prepared.
+    """The part of a network that reads only the history, and its results for the last
+    :data:`READY_KEPT` histories prepared.
 
     Only the stage's own calls use it (one at a time, on its runner's thread).
     ``ready_used`` and ``computed`` count the calls that found their history
@@ -126,7 +131,7 @@ class HistoryPart:
         self.names = tuple(a.name for a in session.get_outputs())
         #: What the rest of the graph reads.
         self.rest_inputs = tuple(a.name for a in rest.get_inputs())
-        self._ready: tuple[bytes, dict[str, npt.NDArray[np.float32]]] | None = None
+        self._ready: dict[bytes, dict[str, npt.NDArray[np.float32]]] = {}
         self.ready_used = 0
         self.computed = 0
 
@@ -136,13 +141,20 @@ class HistoryPart:
         )
 
     def prepare(self, rows: npt.NDArray[np.float32]) -> None:
-        self._ready = (rows.tobytes(), self._run(rows))
+        key = rows.tobytes()
+        if key not in self._ready:
+            self._ready[key] = self._run(rows)
+            while len(self._ready) > READY_KEPT:
+                del self._ready[next(iter(self._ready))]  # the oldest
+
+    def counts(self) -> dict[str, int]:
+        return {"ready": self.ready_used, "computed": self.computed}
 
     def values(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
-        ready = self._ready
-        if ready is not None and ready[0] == rows.tobytes():
+        ready = self._ready.get(rows.tobytes())
+        if ready is not None:
             self.ready_used += 1
-            return ready[1]
+            return ready
         self.computed += 1
         return self._run(rows)
 
@@ -169,6 +181,11 @@ class OnnxEstimator:
     def prepares(self) -> bool:
         """Whether the network is split, so that :meth:`prepare` has work to do."""
         return self.part is not None
+
+    @property
+    def prepare_counts(self) -> dict[str, int]:
+        part = self.part
+        return {"ready": 0, "computed": 0} if part is None else part.counts()
 
     def prepare(self, history: Array) -> None:
         """Run the history part on ``history``, the rows the next repair will have."""
