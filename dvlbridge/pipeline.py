@@ -14,8 +14,8 @@ steps so that the caller decides where the repair runs::
     if isinstance(step, RepairNeeded):
         result = pipeline.chain.repair(step.request, step.time_s)
         step = pipeline.complete(step, result, now_s)
-    # send step.messages; then, while no ensemble waits: pipeline.chain.prepare(step.ahead)
-    # and step.shadow.step()
+    # send step.messages, then pipeline.flush_log(); then, while no ensemble waits:
+    # pipeline.chain.prepare(step.ahead) and step.shadow.step()
 
 :meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
 runs the ``chain.repair`` call on its inference thread instead (the chain's
@@ -41,6 +41,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import structlog
 
@@ -175,6 +176,7 @@ class Pipeline:
         #: A measurement time (µs) in the autopilot's clock, None until time sync has converged
         #: (the runtime sets its estimate here); ODOMETRY carries it.
         self.autopilot_time: Callable[[int], int | None] = lambda _usec: None
+        self._later: list[tuple[str, dict[str, Any]]] = []
         self._take(config, chain)
 
     def _take(self, config: Config, chain: RepairChain) -> None:
@@ -252,14 +254,29 @@ class Pipeline:
     # -- the sequence --------------------------------------------------------------
 
     def handle(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs:
-        """The whole sequence in the calling thread (the repair included)."""
+        """The whole sequence in the calling thread (the repair included), its debug lines
+        written."""
         step = self.receive(ensemble, arrival_us, now_s)
         if isinstance(step, RepairNeeded):
-            return self.complete(step, self.chain.repair(step.request, step.time_s), now_s)
+            step = self.complete(step, self.chain.repair(step.request, step.time_s), now_s)
+        self.flush_log()
         return step
+
+    def flush_log(self) -> None:
+        """Write the debug lines (``repair.done``, ``velocity.sent``, ``velocity.none``) held
+        back since the last flush: the caller flushes once the ensemble's messages are sent,
+        so that writing them never delays a message; the next :meth:`receive` flushes what
+        a caller left."""
+        later, self._later = self._later, []
+        for event, fields in later:
+            log.debug(event, **fields)
+
+    def _debug_later(self, event: str, **fields: Any) -> None:
+        self._later.append((event, fields))
 
     def receive(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs | RepairNeeded:
         """Solve what can be solved now; a two-beam ensemble comes back as :class:`RepairNeeded`."""
+        self.flush_log()
         self.stats.ensembles += 1
         step = self.solver.begin(ensemble)
         if isinstance(step, PendingRepair):
@@ -286,7 +303,7 @@ class Pipeline:
             step = self.solver.repair_failed()
         else:
             step = self.solver.finish(pending, result.beams, result.stage, result.beam_sigma)
-            log.debug(
+            self._debug_later(
                 "repair.done",
                 ensemble=number,
                 stage=result.stage,
@@ -359,7 +376,7 @@ class Pipeline:
 
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
         self.stats.no_velocity[reason.value] += 1
-        log.debug("velocity.none", ensemble=number, reason=reason.value)
+        self._debug_later("velocity.none", ensemble=number, reason=reason.value)
         if self.velocity_ok is not False:
             self.velocity_ok = False
             log.warning(
@@ -394,7 +411,7 @@ class Pipeline:
             if (distance := encoder.distance_sensor(estimate, boot_ms)) is not None:
                 messages.append(distance)
         v = estimate.velocity_ned
-        log.debug(
+        self._debug_later(
             "velocity.sent",
             ensemble=estimate.body.ensemble_number,
             stage=estimate.body.stage,

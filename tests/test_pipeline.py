@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import structlog
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from dvlbridge import config as config_module
@@ -221,3 +222,25 @@ def test_each_output_says_the_history_the_next_repair_starts_from(tmp_path: Path
         out.append(step)
     assert [o.estimate is not None for o in out] == [True] * 6 + [False]
     assert out[-1].ahead is None
+
+
+def test_debug_lines_are_written_once_the_caller_has_sent(tmp_path: Path) -> None:
+    pipeline = make_pipeline(make_config(tmp_path))
+    run(pipeline, *(ensemble(n) for n in range(1, 4)))
+
+    def events(logs: list[Any]) -> list[str]:
+        return [e["event"] for e in logs if e["log_level"] == "debug"]
+
+    with structlog.testing.capture_logs() as logs:
+        step = pipeline.receive(ensemble(4, drop=(0, 1)), arrival_us(4), 4.0)
+        assert isinstance(step, RepairNeeded)
+        out = pipeline.complete(step, pipeline.chain.repair(step.request), 4.0)
+        assert out.messages and events(logs) == []  # the messages first
+        pipeline.flush_log()
+        assert events(logs) == ["repair.done", "velocity.sent"]
+        pipeline.receive(ensemble(5), arrival_us(5), 5.0)  # a caller that did not flush
+        assert events(logs) == ["repair.done", "velocity.sent"]
+        pipeline.receive(ensemble(6, drop=(0, 1, 2)), arrival_us(6), 6.0)
+        assert events(logs)[2:] == ["velocity.sent"]  # the next receive wrote what was left
+        run(pipeline, ensemble(7))  # handle writes its own
+        assert events(logs)[3:] == ["velocity.none", "velocity.sent"]

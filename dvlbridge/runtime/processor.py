@@ -143,6 +143,7 @@ class Processor:
                 continue
             self._outlet.processed(ensemble, outputs)
             timing.sent = time.monotonic_ns()
+            self.pipeline.flush_log()
             stage = None if outputs.estimate is None else outputs.estimate.body.stage
             number = outputs.ensemble_number
             log.debug("ensemble.timing", ensemble=number, stage=stage, **timing.fields())
