@@ -146,7 +146,7 @@ class SoakResult:
         if failures:
             out.append(f"valid ensembles without a velocity: {failures}")
         else:  # repairs without history lose the velocity, and say so
-            expected_warnings |= {"velocity.lost", "repair.stage_failed"}
+            expected_warnings |= {"velocity.lost", "repair.stage_failed", "repair.prepare_failed"}
         growth = self.rss_growth_kb
         if growth is None or growth > MAX_RSS_GROWTH_KB:
             out.append(f"RSS growth {growth} kB (limit {MAX_RSS_GROWTH_KB} kB)")

@@ -253,6 +253,9 @@ def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
     assert {f.stat().st_uid for f in recordings} == {sandbox.Identity.of(UNIT).uid}
     assert sum(digest.final["stages"].get(n, 0) for n in network_names()) >= REPAIRS
     assert digest.errors == 0, digest.unparsed[:5]
-    # a stage over its budget on a busy machine is a counted outcome, not a sandbox refusal
-    allowed = EXPECTED_WARNINGS | {"repair.stage_failed"}
+    # a stage, or its prepare of the next repair, over its budget on a busy machine is a
+    # counted outcome, not a sandbox refusal (which would be an error, not a deadline)
+    allowed = EXPECTED_WARNINGS | {"repair.stage_failed", "repair.prepare_failed"}
     assert not digest.unexpected(allowed), digest.unexpected(allowed)
+    if (prepare := digest.first_lines.get("repair.prepare_failed")) is not None:
+        assert prepare["error"].startswith(("StageTimeoutError", "StageBusyError")), prepare
