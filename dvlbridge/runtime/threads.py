@@ -1,4 +1,4 @@
-"""Worker threads of the bridge: one per repair stage, and single-thread executors.
+"""Worker threads of the bridge: single-thread daemon executors, one per repair stage among them.
 
 All of them are daemon threads: a stage that hangs in a model, or a port open
 that blocks in the kernel, can be abandoned, never joined, so it never delays
@@ -25,73 +25,6 @@ from dvlbridge.repair.base import (
 
 P = ParamSpec("P")
 T = TypeVar("T")
-
-
-class _StageWorker:
-    """One daemon thread per stage: a hung stage can be abandoned, never joined."""
-
-    def __init__(self, name: str) -> None:
-        self._jobs: queue.SimpleQueue[tuple[Callable[[], object], Future[Any]] | None] = (
-            queue.SimpleQueue()
-        )
-        self._thread = threading.Thread(target=self._loop, name=f"stage-{name}", daemon=True)
-        self._thread.start()
-        self.pending: Future[Any] | None = None
-
-    def _loop(self) -> None:
-        while (job := self._jobs.get()) is not None:
-            call, future = job
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                future.set_result(call())
-            except BaseException as err:  # handed to the waiting caller
-                future.set_exception(err)
-
-    def submit(self, call: Callable[[], T]) -> Future[T]:
-        future: Future[T] = Future()
-        self._jobs.put((call, future))
-        self.pending = future
-        return future
-
-    def stop(self) -> None:
-        self._jobs.put(None)
-
-
-class ThreadedStageRunner:
-    """A :class:`~dvlbridge.repair.base.StageRunner` that enforces the deadline.
-
-    Each stage runs on its own worker thread (onnxruntime releases the GIL
-    while it computes), its :meth:`prepare` calls too. A stage that overruns
-    is abandoned for this frame and reported busy until it finishes, so a hung
-    model costs one timeout, then an immediate hand-over on every later frame.
-    """
-
-    def __init__(self) -> None:
-        self._workers: dict[str, _StageWorker] = {}
-
-    def _run(self, stage: Estimator, call: Callable[[], T], timeout_s: float) -> T:
-        worker = self._workers.get(stage.name)
-        if worker is None:
-            worker = self._workers[stage.name] = _StageWorker(stage.name)
-        elif worker.pending is not None and not worker.pending.done():
-            raise StageBusyError(stage.name)
-        future = worker.submit(call)
-        try:
-            return future.result(timeout=max(0.0, timeout_s))
-        except FutureTimeoutError as err:
-            raise StageTimeoutError(stage.name) from err
-
-    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
-        return self._run(stage, lambda: stage.estimate(request), timeout_s)
-
-    def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
-        self._run(stage, lambda: stage.prepare(history), timeout_s)
-
-    def close(self) -> None:
-        for worker in self._workers.values():
-            worker.stop()
-        self._workers.clear()
 
 
 class DaemonExecutor(Executor):
@@ -133,3 +66,43 @@ class DaemonExecutor(Executor):
     def join(self, timeout_s: float) -> None:
         """Wait at most ``timeout_s`` for the job in progress (after :meth:`shutdown`)."""
         self._thread.join(timeout_s)
+
+
+class ThreadedStageRunner:
+    """A :class:`~dvlbridge.repair.base.StageRunner` that enforces the deadline.
+
+    Each stage runs on its own worker thread (onnxruntime releases the GIL
+    while it computes), its :meth:`prepare` calls too. A stage that overruns
+    is abandoned for this frame and reported busy until it finishes, so a hung
+    model costs one timeout, then an immediate hand-over on every later frame.
+    """
+
+    def __init__(self) -> None:
+        self._workers: dict[str, DaemonExecutor] = {}
+        self._pending: dict[str, Future[Any]] = {}
+
+    def _run(self, stage: Estimator, call: Callable[[], T], timeout_s: float) -> T:
+        pending = self._pending.get(stage.name)
+        if pending is not None and not pending.done():
+            raise StageBusyError(stage.name)
+        worker = self._workers.get(stage.name)
+        if worker is None:
+            worker = self._workers[stage.name] = DaemonExecutor(f"stage-{stage.name}")
+        future = worker.submit(call)
+        self._pending[stage.name] = future
+        try:
+            return future.result(timeout=max(0.0, timeout_s))
+        except FutureTimeoutError as err:
+            raise StageTimeoutError(stage.name) from err
+
+    def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
+        return self._run(stage, lambda: stage.estimate(request), timeout_s)
+
+    def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
+        self._run(stage, lambda: stage.prepare(history), timeout_s)
+
+    def close(self) -> None:
+        for worker in self._workers.values():
+            worker.shutdown(wait=False)
+        self._workers.clear()
+        self._pending.clear()
