@@ -35,6 +35,8 @@ TWO_BEAM = (20.0, 10.0)  # beams 1,2 from 20 s for 10 s
 NO_VELOCITY = (40.0, 3.0)  # beams 1,2,3
 ONE_BEAM = (50.0, 3.0)  # beam 2
 DROPS = ["--drop", "1,2@20:10", "--drop", "1,2,3@40:3", "--drop", "2@50:3"]
+#: The last STATUSTEXT of a stream with DROPS: the lock regained after the 1,2,3 dropout.
+LOCK_REGAINED = "DVL: bottom lock regained"
 #: Four measured beams against the recording rotated by its attitude (m/s, per axis):
 #: the simulator's beam noise and bias are 1 mm/s each, PD0 quantizes to 1 mm/s.
 MEASURED_TOLERANCE = 0.012
@@ -74,10 +76,13 @@ def run_bridge_and_sim(
     port_arg: str,
     sim_args: list[str],
     extra: list[str] | None = None,
+    *,
+    last_text: str | None = None,
 ) -> Run:
     """Start the bridge, then the simulator on the test trajectory; listen; SIGTERM."""
     stream = ["--trajectory", str(TRAJECTORY), "--speed", SPEED, "--count", str(COUNT)]
-    return run_bridge(tmp_path, env, port_arg, [*stream, "--seed", "3", *sim_args], extra)
+    sim = [*stream, "--seed", "3", *sim_args]
+    return run_bridge(tmp_path, env, port_arg, sim, extra, last_text=last_text)
 
 
 def run_bridge(
@@ -88,8 +93,14 @@ def run_bridge(
     extra: list[str] | None = None,
     *,
     timeout: float = 30.0,
+    last_text: str | None = None,
 ) -> Run:
-    """Start the bridge, then ``firmware-sim SIM_ARGS``; listen until the simulator is done."""
+    """Start the bridge, then ``firmware-sim SIM_ARGS``; listen until the simulator is done.
+
+    The status limiter holds texts that come faster than it lets through and sends them
+    on its later ticks, so with ``last_text`` the listener also waits (on the messages,
+    up to 30 s) until a STATUSTEXT beginning with it has arrived.
+    """
     listener = MavlinkListener(keep_messages=True)
     args = ["--attitude", "dvl", "--budget-ms", "200", "--log-level", "debug", *(extra or [])]
     bridge = BridgeProcess(port_arg, listener.url, tmp_path / "bridge.log", args, env=env)
@@ -103,6 +114,8 @@ def run_bridge(
             assert time.monotonic() < deadline, "the simulator did not finish"
             listener.poll(0.1)
         listener.drain_quiet(1.0, timeout=30)
+        if last_text is not None:
+            assert listener.wait(lambda: _said(listener, last_text), timeout=30), "no " + last_text
     finally:
         if sim is not None:
             sim.stop()
@@ -112,6 +125,11 @@ def run_bridge(
     run.messages = listener.messages
     run.events = [e for e in bridge.log_lines() if isinstance(e, dict)]
     return run
+
+
+def _said(listener: MavlinkListener, text: str) -> bool:
+    assert listener.messages is not None
+    return any(m.get_type() == "STATUSTEXT" and m.text.startswith(text) for m in listener.messages)
 
 
 def check_stream(run: Run, trajectory: Trajectory, *, with_faults: bool) -> None:
@@ -195,9 +213,8 @@ def check_dropouts(
     # dropout, and shadow scoring may hand the dropout on: the first answer is said, and
     # hand-overs after it, each naming a stage that answered. The status limiter lets five
     # texts through at once, then one per 2 s, and counts the changes of one kind that come
-    # faster (a lost lock then regained is sent as "regained (x2)"): at 20 times real time
-    # the last texts of a busy dropout may still be waiting when the stream ends, so what is
-    # checked is that what was sent came in order, beginning with the first answer.
+    # faster: a lost lock still held when it is regained is sent as "regained (x2)". The run
+    # waited for the lock regained text, so every text is in.
     first = by_ensemble[min(two)][0]["stage"]
     answering = {e["stage"] for n in two for e in [by_ensemble[n][0]]}
     starts = [t for t in sent_texts if t.startswith("DVL: repair starting, stage ")]
@@ -208,23 +225,32 @@ def check_dropouts(
     texts = [t for i, t in enumerate(sent_texts) if i == kept or t not in said]
     head = [f"DVL: stage {name} disabled" for name in starting["unavailable"]]
     head += [f"DVL: repair starting, stage {first}", "DVL: too few beams, 1 valid"]
-    lock = ["DVL: bottom lock lost (too_few_beams)", "DVL: bottom lock regained"]
-    orders = (head + lock, [*head, lock[1]])
-    assert len(texts) >= len(head) - 1 and any(texts == o[: len(texts)] for o in orders), sent_texts
+    lost_text = "DVL: bottom lock lost (too_few_beams)"
+    assert texts in ([*head, lost_text, LOCK_REGAINED], [*head, LOCK_REGAINED]), sent_texts
     after = by_ensemble[max(lost) + 1][1]
     assert after.reset_counter == vse[0].reset_counter + 1  # the outage is a discontinuity
 
 
 def test_pty_with_dropouts(tmp_path: Path, clean_env: dict[str, str]) -> None:
     link = tmp_path / "dvl"
-    run = run_bridge_and_sim(tmp_path, clean_env, str(link), ["--pty", "--link", str(link), *DROPS])
+    run = run_bridge_and_sim(
+        tmp_path,
+        clean_env,
+        str(link),
+        ["--pty", "--link", str(link), *DROPS],
+        last_text=LOCK_REGAINED,
+    )
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
 
 
 def test_tcp_socket_url(tmp_path: Path, clean_env: dict[str, str]) -> None:
     port = free_port(socket.SOCK_STREAM)
     run = run_bridge_and_sim(
-        tmp_path, clean_env, f"socket://127.0.0.1:{port}", ["--tcp", f"127.0.0.1:{port}", *DROPS]
+        tmp_path,
+        clean_env,
+        f"socket://127.0.0.1:{port}",
+        ["--tcp", f"127.0.0.1:{port}", *DROPS],
+        last_text=LOCK_REGAINED,
     )
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)
 
@@ -250,7 +276,9 @@ def test_blend_first_through_the_environment(tmp_path: Path, clean_env: dict[str
     """The validation-chosen blend answers every two-beam ensemble when it is put first."""
     link = tmp_path / "dvl"
     env = {**clean_env, "DVLBRIDGE_REPAIR_ORDER": "blend,constrained,average"}
-    run = run_bridge_and_sim(tmp_path, env, str(link), ["--pty", "--link", str(link), *DROPS])
+    run = run_bridge_and_sim(
+        tmp_path, env, str(link), ["--pty", "--link", str(link), *DROPS], last_text=LOCK_REGAINED
+    )
     starting = run.logged("bridge.starting")[0]
     assert starting["stages"][0] == "blend" and "blend" not in starting["unavailable"]
     check_stream(run, load_trajectory(TRAJECTORY), with_faults=True)

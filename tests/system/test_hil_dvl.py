@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_hil import (
+    LOCK_REGAINED,
     MEASURED_TOLERANCE,
     NO_VELOCITY,
     TRAJECTORY,
@@ -62,6 +63,7 @@ def run_earth_janus_head(tmp_path: Path, env: dict[str, str]) -> Run:
         str(link),
         ["--pty", "--link", str(link), "--layout", "janus", "--coordinates", "earth", *JANUS_DROPS],
         extra=["--config", str(janus_config(tmp_path))],
+        last_text=LOCK_REGAINED,
     )
 
 
