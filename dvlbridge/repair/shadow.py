@@ -41,7 +41,7 @@ fewer than ``min_samples`` effective samples, in every pair's cells at this age)
   (``n (1 - rho) / (1 + rho)``: errors within a shadow outage are strongly
   correlated);
 * where it is, stage i is worse when ``d`` is positive and its shadow RMSE exceeds
-  the other's by the factor ``margin``;
+  the other's by the factor ``shadow_margin``;
 * where it is not, stage i is worse when its prior RMSE in this bucket exceeds the
   other's by the factor ``margin`` (no prior for either: not worse).
 
@@ -107,7 +107,8 @@ class ShadowSettings:
     min_samples: float = 20.0  # effective samples before the shadow evidence can decide
     z: float = 1.0  # standard errors of the paired difference: significant shadow evidence
     # (chosen by leave-one-recording-out, networks retrained per fold: docs/repair.md)
-    margin: float = 1.2  # RMSE ratio a stage must exceed to be untrusted (tuned on validation)
+    margin: float = 1.2  # prior RMSE ratio beyond which a stage is untrusted (validation)
+    shadow_margin: float = 1.2  # the same, for the shadow RMSE where its evidence is significant
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
 
 
@@ -524,7 +525,7 @@ class ShadowScorer:
         s = self.settings
         with np.errstate(invalid="ignore"):
             significant = (n >= s.min_samples) & (np.abs(mean) > s.z * se)
-            by_shadow = (mean > 0) & (mse[:, None] > s.margin**2 * mse[None, :])
+            by_shadow = (mean > 0) & (mse[:, None] > s.shadow_margin**2 * mse[None, :])
             prior = self._prior_rmse[:, bucket]
             by_prior = prior[:, None] > s.margin * prior[None, :]  # NaN (no prior): False
         out: Array = np.where(significant, by_shadow, by_prior)

@@ -106,6 +106,16 @@ def test_close_errors_stay_trusted() -> None:
     assert scorer.untrusted(PAIRS[0], 1.0) == frozenset()  # within the margin
 
 
+def test_the_shadow_margin_decides_on_shown_evidence_and_the_margin_on_priors() -> None:
+    stages = [Offset("a", 0.0115), Offset("b", 0.01)]  # a's shadow RMSE: 1.15 times b's
+    tight = ShadowScorer(stages, settings=ShadowSettings(shadow_margin=1.1))
+    feed(tight, 300)
+    assert tight.untrusted(PAIRS[0], 1.0) == {"a"}
+    loose = ShadowScorer(stages, settings=ShadowSettings(margin=1.1, shadow_margin=1.2))
+    feed(loose, 300)
+    assert loose.untrusted(PAIRS[0], 1.0) == frozenset()
+
+
 def test_compared_with_any_later_trusted_stage() -> None:
     first, middle, last = Offset("first", 0.03), Offset("middle", 0.06), Offset("last", 0.01)
     scorer = ShadowScorer([first, middle, last])
