@@ -108,7 +108,8 @@ class ShadowSettings:
     z: float = 1.0  # standard errors of the paired difference: significant shadow evidence
     # (chosen by leave-one-recording-out, networks retrained per fold: docs/repair.md)
     margin: float = 1.2  # prior RMSE ratio beyond which a stage is untrusted (validation)
-    shadow_margin: float = 1.2  # the same, for the shadow RMSE where its evidence is significant
+    # the same for the shadow RMSE where its evidence is significant (leave-one-recording-out)
+    shadow_margin: float = 1.1
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
 
 
