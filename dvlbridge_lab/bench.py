@@ -365,10 +365,11 @@ class TorchStage:
 
     def estimate(self, request: RepairRequest) -> Array:
         torch = self._torch
-        feeds = network_inputs(request, self.history)
+        feeds = network_inputs((request,), self.history)
         with torch.inference_mode():
             result = self.net(*(torch.from_numpy(feeds[k]) for k in ("history", "current", "pair")))
-        return with_missing(request, result.numpy())
+        out: Array = with_missing((request,), result.numpy())[0]
+        return out
 
 
 #: PyTorch LSTM gates (input, forget, cell, output) as rows of ONNX's (input, output, forget, cell).

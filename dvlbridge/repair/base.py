@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -132,6 +133,27 @@ class Preparing(Estimator, Protocol):
     def prepare(self, history: Array) -> None: ...
 
 
+@runtime_checkable
+class Batching(Estimator, Protocol):
+    """A stage that answers several requests in one call (a network: one session run for
+    all of them, which reads its weights once)."""
+
+    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+        """(n, 4): each request's full beam vector, in order."""
+        ...
+
+
+def estimate_many(stage: Estimator, requests: Sequence[RepairRequest]) -> Array:
+    """(n, 4): ``stage``'s answer to each request, in one call where the stage batches."""
+    many = getattr(stage, "estimate_many", None)  # isinstance(stage, Batching), without the
+    if many is not None:  # cost of a protocol check on every call
+        answers: Array = many(requests)
+        return answers
+    if not requests:
+        return np.empty((0, N_BEAMS))
+    return np.stack([np.asarray(stage.estimate(r), dtype=np.float64) for r in requests])
+
+
 class StageTimeoutError(Exception):
     """A stage did not answer within the time it was given."""
 
@@ -148,6 +170,10 @@ class StageRunner(Protocol):
     """
 
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array: ...
+
+    def many(self, stage: Estimator, requests: Sequence[RepairRequest], timeout_s: float) -> Array:
+        """:func:`estimate_many` of ``stage`` on ``requests``, as :meth:`__call__` runs one."""
+        ...
 
     def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
         """Run ``stage``'s :meth:`Preparing.prepare` as its calls run, within ``timeout_s``."""

@@ -45,6 +45,7 @@ from dvlbridge.repair.base import (
     StageBusyError,
     StageRunner,
     StageTimeoutError,
+    estimate_many,
 )
 from dvlbridge.repair.manifest import MANIFEST, Manifest, read_manifest
 from dvlbridge.repair.registry import REGISTRY, Kind, LoadContext, order_problems
@@ -95,6 +96,9 @@ class InlineStageRunner:
 
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
         return stage.estimate(request)
+
+    def many(self, stage: Estimator, requests: Sequence[RepairRequest], timeout_s: float) -> Array:
+        return estimate_many(stage, requests)
 
     def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
         stage.prepare(history)
@@ -163,11 +167,12 @@ class RepairChain:
             priors=self._priors,
         )
 
-    def _shadow_call(self, stage: Estimator, request: RepairRequest) -> Array:
-        """A shadow request, given the whole budget (it is never on a real repair's path)."""
+    def _shadow_call(self, stage: Estimator, requests: Sequence[RepairRequest]) -> Array:
+        """A stage's shadow requests, in one call given the whole budget (it is never on a
+        real repair's path)."""
         if stage.inline:
-            return stage.estimate(request)
-        return self._runner(stage, request, self._budget_s)
+            return estimate_many(stage, requests)
+        return self._runner.many(stage, requests, self._budget_s)
 
     def prepare(self, history: Array) -> None:
         """Work out ahead what the stages can of the next repair from ``history``, the rows

@@ -48,8 +48,9 @@ fewer than ``min_samples`` effective samples, in every pair's cells at this age)
 A stage worse than one of the later trusted stages is untrusted.
 
 The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
-returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step`, which
-the caller runs when no real repair is waiting, and may abandon.
+returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step` (the
+round's seven masked requests in one batch), which the caller runs when no real
+repair is waiting, and may abandon.
 """
 
 from __future__ import annotations
@@ -62,8 +63,16 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest
+from dvlbridge.repair.base import (
+    HISTORY,
+    PAIRS,
+    Array,
+    Estimator,
+    RepairRequest,
+    estimate_many,
+)
 
 #: Outage-age buckets (seconds since the pair was last measured) and their upper edges;
 #: the last bucket also takes every longer outage.
@@ -146,7 +155,7 @@ class _Moments:
         self.s2 += v * v
         chained = ok & np.isfinite(self.last)
         self.lag_w += chained
-        self.lag += np.where(chained, v * np.nan_to_num(self.last), 0.0)
+        self.lag += np.where(chained, v * self.last, 0.0)  # NaN where not chained: dropped
         self.last = np.where(ok, x, self.last)
 
     def mean(self) -> Array:
@@ -161,9 +170,9 @@ class _Moments:
             var = np.maximum(self.s2 / self.w - mean * mean, 0.0)
             n = self.w * self.w / self.w2
             rho = (self.lag / self.lag_w - mean * mean) / var
-            rho = np.clip(np.nan_to_num(rho), 0.0, 0.99)
+            rho = np.clip(np.where(np.isnan(rho), 0.0, rho), 0.0, 0.99)
             se = np.sqrt(var / (n * (1.0 - rho) / (1.0 + rho)))
-        return mean, se, np.nan_to_num(n)
+        return mean, se, np.where(np.isnan(n), 0.0, n)
 
 
 @dataclass(eq=False)
@@ -190,11 +199,8 @@ class _Cell:
 
 
 #: Runs one stage on one request (the chain's runner with its timeout, or a direct call).
-StageCall = Callable[[Estimator, RepairRequest], Array]
-
-
-def direct_call(stage: Estimator, request: RepairRequest) -> Array:
-    return stage.estimate(request)
+#: How a round asks one stage all its requests: (n, 4) answers, in order.
+StageCall = Callable[[Estimator, Sequence[RepairRequest]], Array]
 
 
 @dataclass(frozen=True)
@@ -215,13 +221,13 @@ class _ShadowOutage:
 
 
 class ShadowRound:
-    """The shadow work of one ensemble: one stage call per :meth:`step`, then the trust
-    verdicts the next repair will want.
+    """The shadow work of one ensemble: one stage per :meth:`step`, asked every masked
+    request of the round in one call, then the trust verdicts the next repair will want.
 
     A measured ensemble's round (:meth:`ShadowScorer.observe`) has the stage calls
     and then the verdicts of the six pairs; a repaired one's
     (:meth:`ShadowScorer.after_repair`) only the verdict of the dropout's next repair.
-    Each call's request is built in its step, so that observing an ensemble costs
+    Each call's requests are built in its step, so that observing an ensemble costs
     its caller almost nothing: the histories a round reads change only when it is
     recorded, at the end of its calls."""
 
@@ -238,38 +244,41 @@ class ShadowRound:
         self.time_s = time_s
         self.beams = beams
         self.targets = tuple(t for t, _ in targets)
-        self._jobs = deque(
-            (t, stage, history)
-            for t, (_, histories) in enumerate(targets)
-            for stage, history in enumerate(histories)
-        )
+        self._histories = tuple(histories for _, histories in targets)
+        self._jobs = deque(range(len(scorer.names)) if targets else ())
         self._verdicts = deque(verdicts)
         #: Mean squared error of the two estimated beams, per target and stage (NaN: none).
         self.errors = np.full((len(self.targets), len(scorer.names)), np.nan)
         #: (target, stage) -> the stage's shadow-history row (its repair of the masked pair).
         self.rows: dict[tuple[int, int], Array] = {}
+        #: (target, beam): whether the beam is masked, so estimated.
+        self._estimated = np.zeros((len(self.targets), len(beams)), dtype=bool)
+        for t, target in enumerate(self.targets):
+            self._estimated[t, list(PAIRS[target.pair])] = True
 
     @property
     def pending(self) -> int:
         return len(self._jobs) + len(self._verdicts)
 
     def step(self) -> bool:
-        """Run the next stage call, or after the last, work out the next verdict; ``False``
+        """Run the next stage's call, or after the last, work out the next verdict; ``False``
         once nothing was left to do (the calls are recorded after the last of them)."""
         if not self._jobs:
             if not self._verdicts:
                 return False
             self._scorer.untrusted(*self._verdicts.popleft())
             return True
-        target, stage, history = self._jobs.popleft()
-        pair = PAIRS[self.targets[target].pair]
-        out = self._scorer.call(stage, _masked(np.array(history), self.beams, pair))
-        if out is not None:
-            missing = list(pair)
-            self.errors[target, stage] = np.mean(np.square(out[missing] - self.beams[missing]))
-            row = self.beams.copy()
-            row[missing] = out[missing]
-            self.rows[(target, stage)] = row
+        stage = self._jobs.popleft()
+        requests = [
+            _masked(np.array(histories[stage]), self.beams, PAIRS[target.pair])
+            for target, histories in zip(self.targets, self._histories, strict=True)
+        ]
+        out, usable = self._scorer.call(stage, requests, self._estimated)
+        repaired = np.where(self._estimated, out, self.beams)
+        # the mean of the two estimated beams' squared errors
+        self.errors[usable, stage] = np.square(repaired - self.beams)[usable].sum(axis=1) / 2
+        for t in np.flatnonzero(usable):
+            self.rows[(int(t), stage)] = repaired[t]
         if not self._jobs:
             self._scorer.record(self)
         return True
@@ -296,7 +305,7 @@ class ShadowScorer:
         settings: ShadowSettings | None = None,
         *,
         priors: ShadowPriors | Mapping[str, Sequence[float]] | None = None,
-        call: StageCall = direct_call,
+        call: StageCall = estimate_many,
     ) -> None:
         self.settings = settings or ShadowSettings()
         self._stages = tuple(stages)
@@ -334,6 +343,7 @@ class ShadowScorer:
         # bucket: both hold until the next round is recorded
         self._verdicts: dict[tuple[tuple[int, int], int], frozenset[str]] = {}
         self._pooled_cells: dict[int, _Cell] = {}
+        self._pooled_evidence: dict[int, tuple[Array, Array, Array]] = {}
 
     # -- observing -------------------------------------------------------------------------
 
@@ -398,16 +408,21 @@ class ShadowScorer:
             out.append((_Target(p, time_s - outage.start_s, p), outage.histories))
         return out
 
-    def call(self, index: int, request: RepairRequest) -> Array | None:
-        """One stage's answer, or ``None`` (counted) when it fails."""
+    def call(
+        self, index: int, requests: Sequence[RepairRequest], estimated: npt.NDArray[np.bool_]
+    ) -> tuple[Array, npt.NDArray[np.bool_]]:
+        """One stage's (n, 4) answers to ``requests`` and whether each is usable: finite
+        where ``estimated`` (n, 4). The unusable ones are counted as failures: all of them
+        when the call raised or answered the wrong shape."""
         try:
-            out = np.asarray(self._call(self._stages[index], request), dtype=np.float64)
+            out = np.asarray(self._call(self._stages[index], requests), dtype=np.float64)
         except Exception:  # a failing stage is scored as absent, never a crash
             out = np.full(1, np.nan)
-        if out.shape != (4,) or not np.all(np.isfinite(out[list(request.missing)])):
-            self.failures[self.names[index]] += 1
-            return None
-        return out
+        if out.shape != estimated.shape:
+            out = np.full(estimated.shape, np.nan)
+        usable: npt.NDArray[np.bool_] = np.all(np.isfinite(out) | ~estimated, axis=1)
+        self.failures[self.names[index]] += int(np.count_nonzero(~usable))
+        return out, usable
 
     def record(self, finished: ShadowRound) -> None:
         """Keep a completed round's errors and advance the shadow histories."""
@@ -417,6 +432,7 @@ class ShadowScorer:
         self.rounds += 1
         self._verdicts.clear()
         self._pooled_cells.clear()
+        self._pooled_evidence.clear()
         for t, target in enumerate(finished.targets):
             cell = self._cells[target.pair][age_bucket(target.age_s)]
             cell.add(finished.time_s, finished.errors[t], self.settings.forget_s)
@@ -497,7 +513,10 @@ class ShadowScorer:
     def _untrusted(self, pair: tuple[int, int], bucket: int) -> frozenset[str]:
         cell = self._cells[PAIRS.index(pair)][bucket]
         pooled = self._pooled_at(bucket)
-        own, every = cell.paired.evidence(), pooled.paired.evidence()
+        own = cell.paired.evidence()
+        every = self._pooled_evidence.get(bucket)
+        if every is None:
+            every = self._pooled_evidence[bucket] = pooled.paired.evidence()
         thin = own[2] < self.settings.min_samples
         mean, se, n = (np.where(thin, b, a) for a, b in zip(own, every, strict=True))
         mse = np.where(

@@ -10,7 +10,7 @@ the inference thread (the chain's network stages on
 never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
 business; after it, the chain prepares the next repair
 (:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the ensemble's shadow
-round runs, one stage call at a time, each abandoned as soon as another
+round runs, one stage's call at a time, the rest abandoned as soon as another
 ensemble waits.
 
 Each ensemble's way through is timed on CLOCK_MONOTONIC (:class:`Timing`) and,
@@ -166,7 +166,7 @@ class Processor:
     async def _after(self, outputs: Outputs) -> None:
         """After the messages are sent, on the inference thread, each step given up as soon
         as an ensemble is waiting: the chain prepares the next repair, then the shadow
-        round runs, one stage call at a time."""
+        round runs, one stage's call (all its masked requests) at a time."""
         loop = asyncio.get_running_loop()
         if outputs.ahead is not None and not self.waiting:
             await loop.run_in_executor(self._inference, self.pipeline.chain.prepare, outputs.ahead)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
 from typing import Any, ParamSpec, TypeVar
@@ -21,6 +21,7 @@ from dvlbridge.repair.base import (
     RepairRequest,
     StageBusyError,
     StageTimeoutError,
+    estimate_many,
 )
 
 P = ParamSpec("P")
@@ -97,6 +98,9 @@ class ThreadedStageRunner:
 
     def __call__(self, stage: Estimator, request: RepairRequest, timeout_s: float) -> Array:
         return self._run(stage, lambda: stage.estimate(request), timeout_s)
+
+    def many(self, stage: Estimator, requests: Sequence[RepairRequest], timeout_s: float) -> Array:
+        return self._run(stage, lambda: estimate_many(stage, requests), timeout_s)
 
     def prepare(self, stage: Preparing, history: Array, timeout_s: float) -> None:
         self._run(stage, lambda: stage.prepare(history), timeout_s)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
@@ -15,7 +16,15 @@ from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Pipeline
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, Outcome, RepairRequest
+from dvlbridge.repair.base import (
+    HISTORY,
+    PAIRS,
+    Array,
+    Estimator,
+    Outcome,
+    RepairRequest,
+    estimate_many,
+)
 from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
 from dvlbridge.repair.shadow import (
     BUCKET_LABELS,
@@ -244,19 +253,20 @@ def test_shadow_outages_feed_the_stage_its_own_repairs() -> None:
 
 
 def test_round_steps_one_call_each_and_can_be_abandoned() -> None:
-    calls: list[str] = []
+    calls: list[tuple[str, int]] = []
 
-    def call(stage: Estimator, request: RepairRequest) -> Array:
-        calls.append(stage.name)
-        return Offset("x", 0.01).estimate(request)
+    def call(stage: Estimator, requests: Sequence[RepairRequest]) -> Array:
+        calls.append((stage.name, len(requests)))
+        return estimate_many(Offset("x", 0.01), requests)
 
     scorer = ShadowScorer([Offset("a", 0.01), Offset("b", 0.02)], call=call)
     for k in range(4):
-        # 7 targets (a one-step and six outages) x 2 stages, then the six pairs' verdicts
-        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 20)
+        # one call per stage (its 7 targets: a one-step and six outages), then the six
+        # pairs' verdicts
+        assert scorer.observe(float(k), BEAMS.copy()).pending == (0 if k < 3 else 8)
     round_ = scorer.observe(4.0, BEAMS.copy())  # the unfinished round before it is abandoned
     assert scorer.abandoned == 1 and calls == []
-    assert round_.step() and len(calls) == 1
+    assert round_.step() and calls == [("a", 7)]
     round_.abandon()
     assert scorer.abandoned == 2 and scorer.rounds == 0
     scorer.observe(5.0, BEAMS.copy()).run()
@@ -306,6 +316,37 @@ def test_failing_stage_is_counted_not_fatal_and_gaps_restart() -> None:
     assert scorer.age(103.5) == pytest.approx(3.5)
     with pytest.raises(ValueError, match="four measured beams"):
         scorer.observe(101.0, np.array([1.0, np.nan, 0.0, 0.0]))
+
+
+def test_a_batch_fails_row_by_row_and_whole_when_it_raises_or_misshapes() -> None:
+    @dataclass(frozen=True)
+    class Batched(Offset):
+        """Answers a batch at once; NaN for every pair but the first, or ``shape`` rows."""
+
+        shape: int | None = None
+        raises: bool = False
+
+        def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+            if self.raises:
+                raise RuntimeError("no session")
+            out = np.array([self.estimate(r) for r in requests])
+            for row, request in zip(out, requests, strict=True):
+                if request.missing != PAIRS[0]:
+                    row[list(request.missing)] = np.nan
+            return out[: self.shape]
+
+    stages = [
+        Batched("nan", 0.01),
+        Batched("short", 0.01, shape=3),
+        Batched("raises", 0.01, raises=True),
+    ]
+    scorer = ShadowScorer([*stages, Offset("ok", 0.01)])
+    feed(scorer, 4)  # one round of 7 requests: the one-step of pair 0 and six outages
+    assert scorer.rounds == 1
+    # the one-step and the outage of pair 0 were answered: five rows failed
+    assert scorer.failures == {"nan": 5, "short": 7, "raises": 7, "ok": 0}
+    assert scorer.samples("nan", PAIRS[0], 1.0) > 0
+    assert scorer.samples("nan", PAIRS[1], 1.0) == 0
 
 
 def bad_then_good() -> RepairChain:

@@ -14,8 +14,14 @@ import structlog
 
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
-from dvlbridge.repair.base import PAIRS, NotEnoughHistoryError, RepairRequest
-from dvlbridge.repair.chain import InlineStageRunner, build_chain
+from dvlbridge.repair.base import (
+    PAIRS,
+    Batching,
+    NotEnoughHistoryError,
+    RepairRequest,
+    estimate_many,
+)
+from dvlbridge.repair.chain import InlineStageRunner, build_chain, load_stages
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
 from dvlbridge.repair.registry import network_names
 from dvlbridge.repair.stages.average import AverageEstimator
@@ -445,3 +451,35 @@ def test_a_missing_or_altered_split_part_disables_the_stage(tmp_path: Path, whic
     assert event["reason"].startswith(
         f"the {'history part' if which == 'history_part' else 'rest'}"
     )
+
+
+@pytest.mark.parametrize("name", ["missbeamnet", "libeamsnet", "missbeamnet_projected"])
+def test_a_batch_answers_as_its_requests_one_by_one(name: str) -> None:
+    (stage,) = load_stages([name])
+    assert isinstance(stage, Batching)
+    requests = _recorded_requests(14)
+    alone = np.array([stage.estimate(r) for r in requests])
+    # a batch may take other kernels than one row: float32 rounding, not a different answer
+    np.testing.assert_allclose(stage.estimate_many(requests), alone, rtol=0, atol=1e-6)
+
+
+def test_a_stage_that_does_not_batch_answers_a_batch_one_by_one() -> None:
+    stage = AverageEstimator(beam_sigma=0.01)
+    assert not isinstance(stage, Batching)
+    requests = _recorded_requests(4)
+    expected = np.array([stage.estimate(r) for r in requests])
+    np.testing.assert_array_equal(estimate_many(stage, requests), expected)
+    assert estimate_many(stage, []).shape == (0, 4)
+
+
+def test_a_batch_takes_the_prepared_histories_and_runs_the_others_together() -> None:
+    stage = OnnxEstimator.load("missbeamnet", models_dir(), read_manifest(models_dir()))
+    part = stage.part
+    assert part is not None
+    requests = _recorded_requests(5)
+    alone = np.array([stage.estimate(r) for r in requests])
+    assert (part.ready_used, part.computed) == (0, 5)
+    stage.prepare(requests[1].history)
+    stage.prepare(requests[3].history)
+    np.testing.assert_allclose(stage.estimate_many(requests), alone, rtol=0, atol=1e-6)
+    assert (part.ready_used, part.computed) == (2, 8)  # two prepared, three run in one batch

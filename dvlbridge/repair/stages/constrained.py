@@ -22,7 +22,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import Array, Estimator, NotEnoughHistoryError, RepairRequest
+from dvlbridge.repair.base import (
+    Array,
+    Estimator,
+    NotEnoughHistoryError,
+    RepairRequest,
+    estimate_many,
+)
 
 #: Rounding slack on a blend's total weight: weights written by hand or read back from a
 #: manifest may sum a rounding error above 1.
@@ -172,10 +178,19 @@ class ProjectedEstimator:
         return False
 
     def estimate(self, request: RepairRequest) -> Array:
+        return self._project(request, [m.estimate(request) for m in self.members])
+
+    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+        """Each member's answers in one call, then each request's projection."""
+        answers = [estimate_many(m, requests) for m in self.members]
+        return np.array([self._project(r, [a[i] for a in answers]) for i, r in enumerate(requests)])
+
+    def _project(self, request: RepairRequest, estimates: Sequence[Array]) -> Array:
+        """The blend of the members' ``estimates`` (one per member) of ``request``."""
         lines = self.lines(request)
         t = sum(
-            w * lines.free_component(request, m.estimate(request))
-            for w, m in zip(self.weights, self.members, strict=True)
+            w * lines.free_component(request, e)
+            for w, e in zip(self.weights, estimates, strict=True)
         )
         rest = 1.0 - sum(self.weights)
         if rest > 1e-9:

@@ -19,6 +19,7 @@ way, bit for bit.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -151,12 +152,27 @@ class HistoryPart:
         return {"ready": self.ready_used, "computed": self.computed}
 
     def values(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
-        ready = self._ready.get(rows.tobytes())
-        if ready is not None:
-            self.ready_used += 1
-            return ready
-        self.computed += 1
-        return self._run(rows)
+        """What the rest reads of each history in ``rows`` (batch, N, 4): the prepared
+        results where there are some, the others computed in one run."""
+        found = [self._ready.get(row.tobytes()) for row in rows]
+        todo = [i for i, ready in enumerate(found) if ready is None]
+        self.ready_used += len(rows) - len(todo)
+        self.computed += len(todo)
+        if len(todo) == len(rows):
+            return self._run(rows)
+        if len(rows) == 1 and found[0] is not None:
+            return found[0]
+        computed = self._run(rows[todo]) if todo else {}
+        out: dict[str, npt.NDArray[np.float32]] = {}
+        for name in self.names:
+            column = next(r for r in found if r is not None)[name]
+            out[name] = np.empty((len(rows), *column.shape[1:]), dtype=column.dtype)
+            for i, ready in enumerate(found):
+                if ready is not None:
+                    out[name][i] = ready[name][0]
+            if todo:
+                out[name][todo] = computed[name]
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -221,32 +237,40 @@ class OnnxEstimator:
         )
 
     def estimate(self, request: RepairRequest) -> Array:
-        if len(request.history) < self.history:
-            raise NotEnoughHistoryError(self.name, self.history, len(request.history))
-        feeds: dict[str, npt.NDArray[np.float32]] = network_inputs(request, self.history)
+        out: Array = self.estimate_many((request,))[0]
+        return out
+
+    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+        """One session run for every request (the history part's too, where not prepared)."""
+        for request in requests:
+            if len(request.history) < self.history:
+                raise NotEnoughHistoryError(self.name, self.history, len(request.history))
+        feeds: dict[str, npt.NDArray[np.float32]] = network_inputs(requests, self.history)
         if self.part is not None:
             feeds |= self.part.values(feeds["history"])
             feeds = {n: feeds[n] for n in self.part.rest_inputs}
         (result,) = self.session.run([OUTPUT], feeds)
-        return with_missing(request, result)
+        return with_missing(requests, result)
 
 
-def network_inputs(request: RepairRequest, history: int) -> dict[str, npt.NDArray[np.float32]]:
-    """The networks' inputs: the last ``history`` rows, the measured beams (0 where missing)
-    and the one-hot of the missing pair, each with a batch axis of 1."""
-    current = request.beams.astype(np.float32)
-    current[list(request.missing)] = 0.0
-    pair = np.zeros((1, len(PAIRS)), dtype=np.float32)
-    pair[0, PAIRS.index(request.missing)] = 1.0
-    return {
-        "history": history_rows(request.history, history),
-        "current": current[None],
-        "pair": pair,
-    }
+def network_inputs(
+    requests: Sequence[RepairRequest], history: int
+) -> dict[str, npt.NDArray[np.float32]]:
+    """The networks' inputs, one row of the batch axis per request: the last ``history``
+    rows, the measured beams (0 where missing) and the one-hot of the missing pair."""
+    current = np.array([r.beams for r in requests], dtype=np.float32)
+    pair = np.zeros((len(requests), len(PAIRS)), dtype=np.float32)
+    for i, request in enumerate(requests):
+        current[i, list(request.missing)] = 0.0
+        pair[i, PAIRS.index(request.missing)] = 1.0
+    rows = np.array([r.history[-history:] for r in requests], dtype=np.float32)
+    return {"history": rows, "current": current, "pair": pair}
 
 
-def with_missing(request: RepairRequest, result: object) -> Array:
-    """The request's beams with the missing ones taken from a network's (1, 2) output."""
-    out = request.beams.copy()
-    out[list(request.missing)] = np.asarray(result, dtype=np.float64).reshape(-1)[:2]
+def with_missing(requests: Sequence[RepairRequest], result: object) -> Array:
+    """(n, 4): each request's beams with the missing ones from a network's (n, 2) output."""
+    out = np.array([r.beams for r in requests], dtype=np.float64)
+    values = np.asarray(result, dtype=np.float64).reshape(len(requests), -1)
+    for i, request in enumerate(requests):
+        out[i, list(request.missing)] = values[i, :2]
     return out
