@@ -260,7 +260,7 @@ class RepairChain:
     def _sigma(self, stage: Estimator, request: RepairRequest, age_s: float) -> float:
         if self.shadow is None or math.isnan(age_s):
             return stage.beam_sigma
-        return self.shadow.rmse(stage.name, request.missing, age_s)
+        return self.shadow.sigma(stage.name, request, age_s)
 
     def _note_untrusted(self, stage: str, request: RepairRequest, age_s: float) -> None:
         """Log the first skip of each stage at info, later ones at debug."""

@@ -61,6 +61,7 @@ import statistics
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -120,24 +121,49 @@ class ShadowSettings:
     # the same for the shadow RMSE where its evidence is significant (leave-one-recording-out)
     shadow_margin: float = 1.1
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
+    # sigma scaled by each request's agitation, this floor (m/s) under the measured beams' RMS
+    # change per sample (None: the cell's RMSE alone; chosen by leave-one-recording-out)
+    agitation_floor_m_s: float | None = 0.003
 
 
 @dataclass(eq=False)
-class _Moments:
-    """Exponentially weighted moments of one value per stage (or per stage pair)."""
+class _Means:
+    """Exponentially weighted sums of one value per stage: its weights and the weighted sum."""
 
     shape: tuple[int, ...]
     w: Array = field(init=False)  # sum of weights
-    w2: Array = field(init=False)  # sum of squared weights
     s1: Array = field(init=False)  # weighted sum of x
+    #: The sums, in what several cells pool.
+    TOTALS: ClassVar[tuple[str, ...]] = ("w", "s1")
+
+    def __post_init__(self) -> None:
+        for name in self.TOTALS:
+            setattr(self, name, np.zeros(self.shape))
+
+    def decay(self, f: float) -> None:
+        self.w *= f
+        self.s1 *= f
+
+    def add(self, x: Array) -> None:
+        """Add one sample wherever ``x`` is finite."""
+        ok = np.isfinite(x)
+        self.w += ok
+        self.s1 += np.where(ok, x, 0.0)
+
+
+@dataclass(eq=False)
+class _Moments(_Means):
+    """The same, with the second moments and lag-one products the evidence needs."""
+
+    w2: Array = field(init=False)  # sum of squared weights
     s2: Array = field(init=False)  # weighted sum of x^2
     lag_w: Array = field(init=False)  # weights of the lag-one products
     lag: Array = field(init=False)  # weighted sum of x_k x_{k-1}
     last: Array = field(init=False)  # the previous x (NaN: none)
+    TOTALS: ClassVar[tuple[str, ...]] = ("w", "w2", "s1", "s2", "lag_w", "lag")
 
     def __post_init__(self) -> None:
-        for name in ("w", "w2", "s1", "s2", "lag_w", "lag"):
-            setattr(self, name, np.zeros(self.shape))
+        super().__post_init__()
         self.last = np.full(self.shape, np.nan)
 
     def decay(self, f: float) -> None:
@@ -146,7 +172,6 @@ class _Moments:
         self.w2 *= f * f
 
     def add(self, x: Array) -> None:
-        """Add one sample wherever ``x`` is finite."""
         ok = np.isfinite(x)
         v = np.where(ok, x, 0.0)
         self.w += ok
@@ -157,11 +182,6 @@ class _Moments:
         self.lag_w += chained
         self.lag += np.where(chained, v * self.last, 0.0)  # NaN where not chained: dropped
         self.last = np.where(ok, x, self.last)
-
-    def mean(self) -> Array:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out: Array = self.s1 / self.w
-        return out
 
     def evidence(self) -> tuple[Array, Array, Array]:
         """(mean, standard error, effective count) of each entry."""
@@ -181,24 +201,28 @@ class _Cell:
 
     stages: int
     time_s: float | None = None
-    squared: _Moments = field(init=False)  # mean squared error of the two estimated beams
+    squared: _Means = field(init=False)  # mean squared error of the two estimated beams
     paired: _Moments = field(init=False)  # d[i, j] = e_i^2 - e_j^2
+    scaled: _Means = field(init=False)  # the squared error over its request's agitation
 
     def __post_init__(self) -> None:
-        self.squared = _Moments((self.stages,))
+        self.squared = _Means((self.stages,))
         self.paired = _Moments((self.stages, self.stages))
+        self.scaled = _Means((self.stages,))
 
-    def add(self, time_s: float, squared: Array, forget_s: float) -> None:
+    def add(self, time_s: float, squared: Array, forget_s: float, scale: float) -> None:
+        """One target's squared errors (one per stage), ``scale`` its request's agitation."""
         if self.time_s is not None:
             f = math.exp(-max(0.0, time_s - self.time_s) / forget_s)
             self.squared.decay(f)
             self.paired.decay(f)
+            self.scaled.decay(f)
         self.time_s = time_s
         self.squared.add(squared)
         self.paired.add(squared[:, None] - squared[None, :])
+        self.scaled.add(squared / scale)
 
 
-#: Runs one stage on one request (the chain's runner with its timeout, or a direct call).
 #: How a round asks one stage all its requests: (n, 4) answers, in order.
 StageCall = Callable[[Estimator, Sequence[RepairRequest]], Array]
 
@@ -255,6 +279,9 @@ class ShadowRound:
         self._estimated = np.zeros((len(self.targets), len(beams)), dtype=bool)
         for t, target in enumerate(self.targets):
             self._estimated[t, list(PAIRS[target.pair])] = True
+        #: Each target's agitation scale (:meth:`ShadowScorer.scale`), from its first call's
+        #: requests: every stage's history holds the same measured beams.
+        self.scales: Array | None = None
 
     @property
     def pending(self) -> int:
@@ -273,6 +300,8 @@ class ShadowRound:
             _masked(np.array(histories[stage]), self.beams, PAIRS[target.pair])
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
+        if self.scales is None:
+            self.scales = np.array([self._scorer.scale(r) for r in requests])
         out, usable = self._scorer.call(stage, requests, self._estimated)
         repaired = np.where(self._estimated, out, self.beams)
         # the mean of the two estimated beams' squared errors
@@ -435,7 +464,8 @@ class ShadowScorer:
         self._pooled_evidence.clear()
         for t, target in enumerate(finished.targets):
             cell = self._cells[target.pair][age_bucket(target.age_s)]
-            cell.add(finished.time_s, finished.errors[t], self.settings.forget_s)
+            scale = 1.0 if finished.scales is None else float(finished.scales[t])
+            cell.add(finished.time_s, finished.errors[t], self.settings.forget_s, scale)
             outage = None if target.outage is None else self._outages[target.outage]
             if outage is not None:
                 for i, history in enumerate(outage.histories):
@@ -467,13 +497,30 @@ class ShadowScorer:
             return math.inf
         return max(0.0, time_s - self.last_measured_s)
 
-    def _mse(self, moments: _Moments, bucket: int) -> Array:
+    def _mse(self, moments: _Means, bucket: int) -> Array:
         """Mean squared error per stage: the prior until ``prior_samples`` shadow samples."""
         with np.errstate(invalid="ignore", divide="ignore"):
             shadow = moments.s1 / moments.w
         prior = self._prior_mse[:, bucket]
         out: Array = np.where(moments.w >= self.settings.prior_samples, shadow, prior)
         return out
+
+    def scale(self, request: RepairRequest) -> float:
+        """The request's agitation, the square of the floor plus :func:`agitation` (1 without
+        a floor: no scaling)."""
+        floor = self.settings.agitation_floor_m_s
+        return 1.0 if floor is None else floor * floor + agitation(request)
+
+    def sigma(self, stage: str, request: RepairRequest, age_s: float) -> float:
+        """The beam sigma of ``stage``'s answer to ``request``: its :meth:`rmse`, or with an
+        agitation floor and once the cell has ``prior_samples`` samples, the cell's mean
+        squared error per unit of agitation times the request's."""
+        bucket = age_bucket(age_s)
+        scaled = self._cells[PAIRS.index(request.missing)][bucket].scaled
+        i = self.names.index(stage)
+        if self.settings.agitation_floor_m_s is None or scaled.w[i] < self.settings.prior_samples:
+            return self.rmse(stage, request.missing, age_s)
+        return math.sqrt(float(scaled.s1[i] / scaled.w[i]) * self.scale(request))
 
     def rmse(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
         """The stage's estimated-beam RMSE for this pair and outage age (or its prior)."""
@@ -577,9 +624,19 @@ def _pooled(cells: Sequence[_Cell]) -> _Cell:
     out = _Cell(cells[0].stages)
     for moments in ("squared", "paired"):
         target = getattr(out, moments)
-        for name in ("w", "w2", "s1", "s2", "lag_w", "lag"):
+        for name in target.TOTALS:
             setattr(target, name, sum(getattr(getattr(c, moments), name) for c in cells))
     return out
+
+
+def agitation(request: RepairRequest) -> float:
+    """The mean square change per sample (m²/s²) of the measured beams over the request's
+    last :data:`HISTORY` rows and its current one (0 without a history)."""
+    measured = list(request.measured)
+    rows = np.vstack([request.history[-HISTORY:, measured], request.beams[measured]])
+    if len(rows) < 2:
+        return 0.0
+    return float(np.mean(np.square(np.diff(rows, axis=0))))
 
 
 def _masked(history: Array, beams: Array, pair: tuple[int, int]) -> RepairRequest:

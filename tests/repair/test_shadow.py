@@ -32,6 +32,7 @@ from dvlbridge.repair.shadow import (
     ShadowScorer,
     ShadowSettings,
     age_bucket,
+    agitation,
 )
 
 
@@ -429,3 +430,46 @@ def test_the_pipeline_says_which_interval_s_priors_it_uses() -> None:
     said = [e for e in logs if e["event"] == "repair.priors_interval"]
     assert len(said) == 1  # once, when the interval became known
     assert said[0]["sampling_s"] == 1.0 and said[0]["priors_s"] == 1.0
+
+
+def test_agitation_is_the_measured_beams_mean_square_change() -> None:
+    history = np.array([[0.0, 1.0, 5.0, 0.0], [0.0, 1.1, 5.0, 0.0], [0.0, 1.3, 5.0, 0.0]])
+    # beams 2 and 3 measured, changing by 0.1, 0.2, 0.3 and by 0, 0, 0.4
+    beams = np.array([np.nan, 1.6, 5.4, np.nan])
+    request = RepairRequest(history, beams, (0, 3))
+    assert agitation(request) == pytest.approx((0.01 + 0.04 + 0.09 + 0.16) / 6)
+    assert agitation(RepairRequest(np.zeros((0, 4)), beams, (0, 3))) == 0.0
+
+
+def _stretches(rng: np.random.Generator, n: int) -> list[Array]:
+    """Beams that move by 1 mm/s per sample for 20 samples, then by 20 mm/s for 20, and so on."""
+    beams, out = BEAMS.copy(), []
+    for k in range(n):
+        step = 0.001 if (k // 20) % 2 == 0 else 0.02
+        beams = beams + step * rng.choice([-1.0, 1.0], 4)
+        out.append(beams)
+    return out
+
+
+@pytest.mark.parametrize("floor", [None, 0.001])
+def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | None) -> None:
+    scorer = ShadowScorer([Offset("hold", 0.0)], ShadowSettings(agitation_floor_m_s=floor))
+    beams = _stretches(np.random.default_rng(5), 400)
+    for k, b in enumerate(beams):
+        scorer.observe(float(k), b).run()
+    pair = PAIRS[0]
+    calm = RepairRequest(np.array(beams[-24:-21]), masked_beams(beams[-21], pair), pair)
+    agitated = RepairRequest(np.array(beams[-4:-1]), masked_beams(beams[-1], pair), pair)
+    assert (agitation(calm), agitation(agitated)) == pytest.approx((1e-6, 4e-4))
+    low, high = (scorer.sigma("hold", r, 1.0) for r in (calm, agitated))
+    if floor is None:  # the cell's RMSE, whatever the request
+        assert low == high == scorer.rmse("hold", pair, 1.0)
+    else:  # the hold's error is the step: 1 and 20 mm/s (below and far above the floor)
+        assert low == pytest.approx(0.001, rel=0.4)
+        assert high == pytest.approx(0.02, rel=0.3)
+
+
+def masked_beams(beams: Array, pair: tuple[int, int]) -> Array:
+    out = beams.copy()
+    out[list(pair)] = np.nan
+    return out
