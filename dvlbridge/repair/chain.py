@@ -17,7 +17,9 @@ reserve; the fallback must not depend on the scheduler.
 With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage worse than a
 later one for the request's pair and outage age (by its shadow error where
 that is significant, else by its validation prior for that age) is skipped
-(``untrusted``), and the answer's ``beam_sigma`` is its shadow RMSE there.
+(``untrusted``), and the answer's ``beam_sigma`` is its shadow error there,
+scaled by the request's agitation
+(:meth:`~dvlbridge.repair.shadow.ShadowScorer.sigma`).
 """
 
 from __future__ import annotations
@@ -274,7 +276,7 @@ class RepairChain:
     ) -> RepairResult | RepairFailure:
         """The first acceptable answer. With shadow scoring and the ensemble's ``time_s``
         (the clock of :meth:`ShadowScorer.observe`), untrusted stages are skipped and the
-        answer's ``beam_sigma`` is its shadow RMSE for this pair and outage age."""
+        answer's ``beam_sigma`` is its shadow sigma for this pair, outage age and agitation."""
         start = self._clock()
         untrusted, age_s = self._trust(request, time_s)
         attempts: list[Attempt] = []

@@ -47,6 +47,12 @@ fewer than ``min_samples`` effective samples, in every pair's cells at this age)
 
 A stage worse than one of the later trusted stages is untrusted.
 
+**The sigma** (:meth:`ShadowScorer.sigma`) of a stage's answer is its error in the
+request's cell scaled by the request's agitation: each cell also keeps every
+sample's squared error over ``f^2 + a`` (:func:`agitation`: the measured beams'
+mean square change per sample; ``f`` :attr:`ShadowSettings.agitation_floor_m_s`),
+and the sigma is the square root of that mean times the request's own ``f^2 + a``.
+
 The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
 returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step` (the
 round's seven masked requests in one batch), which the caller runs when no real
