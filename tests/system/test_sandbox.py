@@ -109,9 +109,12 @@ def dirs(tmp_path: Path) -> Dirs:
     return out
 
 
-def _own_config(dirs: Dirs) -> None:
+def _own_config(dirs: Dirs, repair: str) -> None:
+    """The configuration, ``repair`` added to its ``[repair]`` table (its last), owned as the
+    README installs it."""
     group = grp.getgrnam(UNIT.group).gr_gid
     path = dirs.config / "dvlbridge.toml"
+    path.write_text(path.read_text(encoding="utf-8") + repair, encoding="utf-8")
     os.chown(path, 0, group)
     path.chmod(0o640)
 
@@ -197,6 +200,10 @@ DROP_AT_S, DROP_S = 200, 30
 RECORD_DIR = f"/var/lib/{UNIT.state_directories[0]}/recordings"
 #: Velocities repaired by the network to wait for.
 REPAIRS = 20
+#: Shadow scoring off: which stage answers is then the chain's order, not the trust rule's
+#: evidence, which depends on how many shadow rounds the machine's load lets finish (under
+#: load it handed all but 13 of 360 repairs of this stream to `constrained`).
+FIXED_ORDER = "shadow = false\n"
 
 
 def _network_repairs(log: Path) -> int:
@@ -213,7 +220,7 @@ def _network_repairs(log: Path) -> int:
 def test_the_daemon_repairs_through_its_network_inside_the_sandbox(
     tmp_path: Path, dirs: Dirs, notify_socket: tuple[socket.socket, str]
 ) -> None:
-    _own_config(dirs)
+    _own_config(dirs, FIXED_ORDER)
     sock, address = notify_socket
     listener = MavlinkListener()
     link = tmp_path / "dvl"
