@@ -163,16 +163,10 @@ class HistoryPart:
         if len(rows) == 1 and found[0] is not None:
             return found[0]
         computed = self._run(rows[todo]) if todo else {}
-        out: dict[str, npt.NDArray[np.float32]] = {}
-        for name in self.names:
-            column = next(r for r in found if r is not None)[name]
-            out[name] = np.empty((len(rows), *column.shape[1:]), dtype=column.dtype)
-            for i, ready in enumerate(found):
-                if ready is not None:
-                    out[name][i] = ready[name][0]
-            if todo:
-                out[name][todo] = computed[name]
-        return out
+        for k, i in enumerate(todo):
+            found[i] = {name: computed[name][k : k + 1] for name in self.names}
+        rows_out = [f for f in found if f is not None]  # every row now
+        return {name: np.concatenate([f[name] for f in rows_out]) for name in self.names}
 
 
 @dataclass(frozen=True, eq=False)
