@@ -137,7 +137,7 @@ class BeamGeometry:
 
     def _pseudo_inverse(self, valid: Array) -> Array:
         """The pseudo-inverse of the ``valid`` beams' rows (at least three), cached."""
-        key = tuple(bool(x) for x in valid)
+        key = tuple(np.asarray(valid, dtype=bool).tolist())
         pinv = self._pinv.get(key)
         if pinv is None:
             if sum(key) < 3:

@@ -137,6 +137,11 @@ class RepairChain:
         self._max_beam_speed = max_beam_speed
         self._reserve_s = reserve_s
         self._priors = priors  # as given: the scorer reads them
+        #: Per stage, how many available stages come after it (each keeps a reserve of budget).
+        self._available_after = tuple(
+            sum(not isinstance(s, UnavailableStage) for s in self._stages[i + 1 :])
+            for i in range(len(self._stages))
+        )
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
         #: The stages with work to do ahead of a repair (:meth:`prepare`), in order.
@@ -236,12 +241,12 @@ class RepairChain:
         if out.shape != (4,):
             self._note(stage.name, Outcome.ERROR, error=f"output shape {out.shape}")
             return Outcome.ERROR, request.beams
+        a, b = request.missing
         beams = request.beams.copy()
-        missing = list(request.missing)
-        beams[missing] = out[missing]
-        if not np.all(np.isfinite(beams)):
+        beams[a], beams[b] = estimated = float(out[a]), float(out[b])
+        if not all(map(math.isfinite, estimated)):  # the measured beams are finite
             return Outcome.NONFINITE, beams
-        if np.max(np.abs(beams[missing])) > self._max_beam_speed:
+        if max(map(abs, estimated)) > self._max_beam_speed:
             return Outcome.IMPLAUSIBLE, beams
         return Outcome.OK, beams
 
@@ -265,11 +270,15 @@ class RepairChain:
         return self.shadow.sigma(stage.name, request, age_s)
 
     def _note_untrusted(self, stage: str, request: RepairRequest, age_s: float) -> None:
-        """Log the first skip of each stage at info, later ones at debug."""
-        first = self.counts[(stage, Outcome.UNTRUSTED)] == 0
-        (log.info if first else log.debug)(
-            "repair.stage_untrusted", stage=stage, missing=request.missing, age_s=round(age_s, 2)
-        )
+        """Log the first skip of each stage at info; later ones are counted, and listed in
+        the attempts of the repair's own ``repair.done`` line."""
+        if self.counts[(stage, Outcome.UNTRUSTED)] == 0:
+            log.info(
+                "repair.stage_untrusted",
+                stage=stage,
+                missing=request.missing,
+                age_s=round(age_s, 2),
+            )
 
     def repair(
         self, request: RepairRequest, time_s: float | None = None
@@ -280,11 +289,7 @@ class RepairChain:
         start = self._clock()
         untrusted, age_s = self._trust(request, time_s)
         attempts: list[Attempt] = []
-        available_after = [
-            sum(not isinstance(s, UnavailableStage) for s in self._stages[i + 1 :])
-            for i in range(len(self._stages))
-        ]
-        for stage, later in zip(self._stages, available_after, strict=True):
+        for stage, later in zip(self._stages, self._available_after, strict=True):
             if isinstance(stage, UnavailableStage):
                 outcome, latency = Outcome.UNAVAILABLE, 0.0
             elif stage.name in untrusted:

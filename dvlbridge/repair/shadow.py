@@ -62,6 +62,7 @@ repair is waiting, and may abandon.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 import statistics
 from collections import deque
@@ -637,12 +638,20 @@ def _pooled(cells: Sequence[_Cell]) -> _Cell:
 
 def agitation(request: RepairRequest) -> float:
     """The mean square change per sample (m²/s²) of the measured beams over the request's
-    last :data:`HISTORY` rows and its current one (0 without a history)."""
-    measured = list(request.measured)
-    rows = np.vstack([request.history[-HISTORY:, measured], request.beams[measured]])
-    if len(rows) < 2:
+    last :data:`HISTORY` rows and its current one (0 without a history).
+
+    Plain floats: it runs on every repair's path, and numpy's per-call cost on eight numbers
+    is many times the arithmetic."""
+    a, b = request.measured
+    rows = request.history[-HISTORY:].tolist()
+    if not rows:
         return 0.0
-    return float(np.mean(np.square(np.diff(rows, axis=0))))
+    rows.append(request.beams.tolist())
+    total = math.fsum(
+        (after[a] - before[a]) ** 2 + (after[b] - before[b]) ** 2
+        for before, after in itertools.pairwise(rows)
+    )
+    return total / (2 * (len(rows) - 1))
 
 
 def _masked(history: Array, beams: Array, pair: tuple[int, int]) -> RepairRequest:
