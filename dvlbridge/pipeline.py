@@ -256,10 +256,16 @@ class Pipeline:
     def handle(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs:
         """The whole sequence in the calling thread (the repair included), its debug lines
         written."""
+        outputs = self.process(ensemble, arrival_us, now_s)
+        self.flush_log()
+        return outputs
+
+    def process(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs:
+        """The whole sequence in the calling thread (the repair included), its debug lines
+        held back for :meth:`flush_log`, as the daemon writes them after sending."""
         step = self.receive(ensemble, arrival_us, now_s)
         if isinstance(step, RepairNeeded):
             step = self.complete(step, self.chain.repair(step.request, step.time_s), now_s)
-        self.flush_log()
         return step
 
     def flush_log(self) -> None:

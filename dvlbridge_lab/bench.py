@@ -239,8 +239,8 @@ def bench_chain(
     config: Config, frames: Sequence[bytes], complete: Sequence[Array], warmup: int
 ) -> ChainRun:
     """Time each ensemble from PD0 bytes to MAVLink bytes through the bridge's own pipeline;
-    after each, as the daemon does, the chain prepares the next repair, then a shadow round
-    runs on its ``complete`` beams."""
+    after each, as the daemon does, its debug lines are written, the chain prepares the next
+    repair, then a shadow round runs on its ``complete`` beams."""
     runner = ThreadedStageRunner()
     try:
         mav = config.mavlink
@@ -262,8 +262,9 @@ def bench_chain(
             event = decoder.next_event()
             if not isinstance(event, Ensemble):
                 raise BenchError(f"frame {i} did not decode: {event!r}")
-            outputs = pipeline.handle(event, time.time_ns() // 1000, time.monotonic())
+            outputs = pipeline.process(event, time.time_ns() // 1000, time.monotonic())
             elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
+            pipeline.flush_log()  # as the daemon does, once the messages are sent
             prepare_began = time.process_time()
             if outputs.ahead is not None:
                 pipeline.chain.prepare(outputs.ahead)
