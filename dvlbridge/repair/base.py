@@ -32,6 +32,13 @@ def pair_label(pair: tuple[int, int]) -> str:
     return f"{pair[0] + 1},{pair[1] + 1}"
 
 
+def masked_beams(beams: npt.ArrayLike, pair: tuple[int, int]) -> Array:
+    """A float copy of the four ``beams`` with ``pair`` missing (NaN)."""
+    out = np.array(beams, dtype=np.float64)
+    out[list(pair)] = np.nan
+    return out
+
+
 def pair_one_hot(pair: tuple[int, int]) -> Array:
     out = np.zeros(len(PAIRS))
     out[PAIRS.index(pair)] = 1.0
@@ -65,6 +72,18 @@ class RepairRequest:
         finite = np.isfinite(self.beams)
         if finite[a] or finite[b] or int(finite.sum()) != 2:
             raise ValueError("beams must be NaN exactly at the missing indices")
+
+    @classmethod
+    def masking(
+        cls,
+        history: Array,
+        beams: npt.ArrayLike,
+        pair: tuple[int, int],
+        geometry: BeamGeometry | None = None,
+    ) -> RepairRequest:
+        """The request a stage gets for ``beams`` with ``pair`` missing: how a repair is
+        asked where the pair's values are known (shadow scoring, evaluation)."""
+        return cls(history, masked_beams(beams, pair), pair, geometry)
 
     @property
     def measured(self) -> tuple[int, int]:

@@ -210,12 +210,13 @@ class _Cell:
     time_s: float | None = None
     squared: _Means = field(init=False)  # mean squared error of the two estimated beams
     paired: _Moments = field(init=False)  # d[i, j] = e_i^2 - e_j^2
-    scaled: _Means = field(init=False)  # the squared error over its request's agitation
+    #: Weighted sum of the squared error over its request's agitation (weights: squared's).
+    scaled: Array = field(init=False)
 
     def __post_init__(self) -> None:
         self.squared = _Means((self.stages,))
         self.paired = _Moments((self.stages, self.stages))
-        self.scaled = _Means((self.stages,))
+        self.scaled = np.zeros(self.stages)
 
     def add(self, time_s: float, squared: Array, forget_s: float, scale: float) -> None:
         """One target's squared errors (one per stage), ``scale`` its request's agitation."""
@@ -223,11 +224,11 @@ class _Cell:
             f = math.exp(-max(0.0, time_s - self.time_s) / forget_s)
             self.squared.decay(f)
             self.paired.decay(f)
-            self.scaled.decay(f)
+            self.scaled *= f
         self.time_s = time_s
         self.squared.add(squared)
         self.paired.add(squared[:, None] - squared[None, :])
-        self.scaled.add(squared / scale)
+        self.scaled += np.where(np.isfinite(squared), squared / scale, 0.0)
 
 
 #: How a round asks one stage all its requests: (n, 4) answers, in order.
@@ -304,7 +305,7 @@ class ShadowRound:
             return True
         stage = self._jobs.popleft()
         requests = [
-            _masked(np.array(histories[stage]), self.beams, PAIRS[target.pair])
+            RepairRequest.masking(np.array(histories[stage]), self.beams, PAIRS[target.pair])
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
         if self.scales is None:
@@ -523,11 +524,12 @@ class ShadowScorer:
         agitation floor and once the cell has ``prior_samples`` samples, the cell's mean
         squared error per unit of agitation times the request's."""
         bucket = age_bucket(age_s)
-        scaled = self._cells[PAIRS.index(request.missing)][bucket].scaled
+        cell = self._cells[PAIRS.index(request.missing)][bucket]
         i = self.names.index(stage)
-        if self.settings.agitation_floor_m_s is None or scaled.w[i] < self.settings.prior_samples:
+        weight = cell.squared.w[i]
+        if self.settings.agitation_floor_m_s is None or weight < self.settings.prior_samples:
             return self.rmse(stage, request.missing, age_s)
-        return math.sqrt(float(scaled.s1[i] / scaled.w[i]) * self.scale(request))
+        return math.sqrt(float(cell.scaled[i] / weight) * self.scale(request))
 
     def rmse(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
         """The stage's estimated-beam RMSE for this pair and outage age (or its prior)."""
@@ -652,9 +654,3 @@ def agitation(request: RepairRequest) -> float:
         for before, after in itertools.pairwise(rows)
     )
     return total / (2 * (len(rows) - 1))
-
-
-def _masked(history: Array, beams: Array, pair: tuple[int, int]) -> RepairRequest:
-    partial = beams.copy()
-    partial[list(pair)] = np.nan
-    return RepairRequest(history=history, beams=partial, missing=pair)

@@ -35,7 +35,7 @@ from dvlbridge.config import AttitudeConfig, Config, DvlConfig
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Outputs, Pipeline
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, masked_beams
 from dvlbridge.repair.chain import (
     DEFAULT_BUDGET_S,
     InlineStageRunner,
@@ -50,7 +50,6 @@ from dvlbridge_lab.evaluation.protocols import (
     Row,
     StageReport,
     collect,
-    masked,
     outage_samples,
     outage_starts,
     stage_report,
@@ -124,7 +123,7 @@ class _Walk:
 
     def repaired(self, k: int, pair: tuple[int, int]) -> Row:
         """Sample k with ``pair`` missing, scored against the truth."""
-        outputs = self._handle(k, masked(self.rec.beams[k], pair))
+        outputs = self._handle(k, masked_beams(self.rec.beams[k], pair))
         estimate, result = outputs.estimate, outputs.repair
         if estimate is None or not isinstance(result, RepairResult):
             attempts = None if result is None else result.attempts

@@ -91,14 +91,8 @@ def collect(rows: Sequence[Row]) -> Repairs:
     return Repairs(np.array(v), np.array(t), np.array(e), np.array(q))
 
 
-def masked(beams: Array, pair: tuple[int, int]) -> Array:
-    partial = beams.copy()
-    partial[list(pair)] = np.nan
-    return partial
-
-
 def _repair(stage: Estimator, history: Array, beams: Array, pair: tuple[int, int]) -> Array:
-    out = stage.estimate(RepairRequest(history=history, beams=masked(beams, pair), missing=pair))
+    out = stage.estimate(RepairRequest.masking(history, beams, pair))
     measured = [i for i in range(4) if i not in pair]
     out[measured] = beams[measured]
     return out

@@ -87,9 +87,7 @@ def test_a_network_heavy_in_history_is_cut_and_answers_as_before(
     cut = OnnxEstimator("tiny", 1.0, 3, rest_session, HistoryPart(part_session, rest_session))
     rng = np.random.default_rng(1)
     for pair in PAIRS:
-        beams = rng.normal(0, 1, 4)
-        beams[list(pair)] = np.nan
-        request = RepairRequest(rng.normal(0, 1, (3, 4)), beams, pair)
+        request = RepairRequest.masking(rng.normal(0, 1, (3, 4)), rng.normal(0, 1, 4), pair)
         np.testing.assert_array_equal(cut.estimate(request), whole.estimate(request))
         cut.prepare(request.history)
         np.testing.assert_array_equal(cut.estimate(request), whole.estimate(request))

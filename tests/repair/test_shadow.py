@@ -458,8 +458,8 @@ def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | No
     for k, b in enumerate(beams):
         scorer.observe(float(k), b).run()
     pair = PAIRS[0]
-    calm = RepairRequest(np.array(beams[-24:-21]), masked_beams(beams[-21], pair), pair)
-    agitated = RepairRequest(np.array(beams[-4:-1]), masked_beams(beams[-1], pair), pair)
+    calm = RepairRequest.masking(np.array(beams[-24:-21]), beams[-21], pair)
+    agitated = RepairRequest.masking(np.array(beams[-4:-1]), beams[-1], pair)
     assert (agitation(calm), agitation(agitated)) == pytest.approx((1e-6, 4e-4))
     low, high = (scorer.sigma("hold", r, 1.0) for r in (calm, agitated))
     if floor is None:  # the cell's RMSE, whatever the request
@@ -467,9 +467,3 @@ def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | No
     else:  # the hold's error is the step: 1 and 20 mm/s (below and far above the floor)
         assert low == pytest.approx(0.001, rel=0.4)
         assert high == pytest.approx(0.02, rel=0.3)
-
-
-def masked_beams(beams: Array, pair: tuple[int, int]) -> Array:
-    out = beams.copy()
-    out[list(pair)] = np.nan
-    return out

@@ -37,25 +37,19 @@ from dvlbridge.snapir import load_trajectory
 GEOMETRY = paper_geometry()
 
 
-def request(
-    history: np.ndarray[Any, Any], beams: np.ndarray[Any, Any], pair: tuple[int, int]
-) -> RepairRequest:
-    partial = beams.astype(float).copy()
-    partial[list(pair)] = np.nan
-    return RepairRequest(history=history, beams=partial, missing=pair)
-
-
 def test_average_is_the_mean_of_the_past_values() -> None:
     history = np.array([[1.0, 2.0, 3.0, 4.0], [2.0, 3.0, 4.0, 5.0], [3.0, 7.0, 5.0, 9.0]])
     out = AverageEstimator(beam_sigma=0.1).estimate(
-        request(history, np.array([9, 9, 8, 7]), (0, 1))
+        RepairRequest.masking(history, np.array([9, 9, 8, 7]), (0, 1))
     )
     np.testing.assert_allclose(out, [2.0, 4.0, 8.0, 7.0])
 
 
 def test_average_needs_three_rows() -> None:
     with pytest.raises(NotEnoughHistoryError):
-        AverageEstimator(beam_sigma=0.1).estimate(request(np.ones((2, 4)), np.ones(4), (1, 3)))
+        AverageEstimator(beam_sigma=0.1).estimate(
+            RepairRequest.masking(np.ones((2, 4)), np.ones(4), (1, 3))
+        )
 
 
 @pytest.mark.parametrize("pair", PAIRS)
@@ -75,7 +69,9 @@ def test_constrained_is_exact_at_constant_velocity(pair: tuple[int, int]) -> Non
     v = np.array([2.0, -0.3, 0.1])
     beams = GEOMETRY.beams(v)
     history = np.tile(beams, (3, 1))
-    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(request(history, beams, pair))
+    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
+        RepairRequest.masking(history, beams, pair)
+    )
     np.testing.assert_allclose(out, beams, atol=1e-12)
 
 
@@ -85,7 +81,9 @@ def test_constrained_keeps_measured_beams_and_uses_only_the_free_direction() -> 
     current = np.array([2.1, 0.2, -0.05])  # the vehicle accelerated
     history = np.tile(GEOMETRY.beams(previous), (1, 1))  # one row is enough
     beams = GEOMETRY.beams(current)
-    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(request(history, beams, pair))
+    out = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
+        RepairRequest.masking(history, beams, pair)
+    )
     assert out[1] == beams[1] and out[3] == beams[3]
     v_hat = GEOMETRY.least_squares(out)
     n = constraint_line(GEOMETRY.matrix, pair).direction
@@ -114,7 +112,7 @@ class Fixed:
 def test_projection_keeps_a_consistent_estimate(pair: tuple[int, int]) -> None:
     beams = GEOMETRY.beams(np.array([1.5, 0.4, -0.1]))
     stage = ProjectedEstimator((Fixed(beams),), (1.0,), GEOMETRY, 0.1, "p")
-    out = stage.estimate(request(np.empty((0, 4)), beams, pair))
+    out = stage.estimate(RepairRequest.masking(np.empty((0, 4)), beams, pair))
     np.testing.assert_allclose(out, beams, atol=1e-12)
 
 
@@ -124,7 +122,7 @@ def test_projection_moves_only_along_the_free_direction(pair: tuple[int, int]) -
     beams = GEOMETRY.beams(truth)
     proposal = beams + np.array([0.03, -0.02, 0.05, 0.01])  # inconsistent with the measured
     stage = ProjectedEstimator((Fixed(proposal),), (1.0,), GEOMETRY, 0.1, "p")
-    out = stage.estimate(request(np.empty((0, 4)), beams, pair))
+    out = stage.estimate(RepairRequest.masking(np.empty((0, 4)), beams, pair))
     measured = [i for i in range(4) if i not in pair]
     np.testing.assert_array_equal(out[measured], beams[measured])
     v_hat = GEOMETRY.least_squares(out)
@@ -149,7 +147,7 @@ def test_blend_weighs_the_members_free_components_and_the_last_velocity(
     truth = np.array([2.1, 0.2, -0.05])
     other = np.array([1.9, -0.3, 0.1])
     beams = GEOMETRY.beams(truth)
-    req = request(GEOMETRY.beams(previous)[None], beams, pair)
+    req = RepairRequest.masking(GEOMETRY.beams(previous)[None], beams, pair)
     n = constraint_line(GEOMETRY.matrix, pair).direction
     members = (Fixed(beams), Fixed(GEOMETRY.beams(other)))
 
@@ -189,7 +187,7 @@ def test_blend_weights_that_are_not_convex_are_refused(
 def test_constrained_needs_one_row() -> None:
     with pytest.raises(NotEnoughHistoryError):
         ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
-            request(np.empty((0, 4)), np.ones(4), (0, 1))
+            RepairRequest.masking(np.empty((0, 4)), np.ones(4), (0, 1))
         )
 
 
@@ -202,7 +200,7 @@ def test_shipped_models_match_their_manifest_and_answer() -> None:
     for name in network_names():
         stage = OnnxEstimator.load(name, models_dir(), manifest)
         assert stage.beam_sigma == manifest.stage(name).beam_sigma
-        out = stage.estimate(request(np.tile(beams, (3, 1)), beams, (1, 2)))
+        out = stage.estimate(RepairRequest.masking(np.tile(beams, (3, 1)), beams, (1, 2)))
         assert out[0] == beams[0] and out[3] == beams[3]
         assert np.all(np.isfinite(out))
         assert np.max(np.abs(out - beams)) < 0.05  # a steady vehicle is easy
@@ -359,9 +357,7 @@ def test_constrained_solves_with_the_geometry_of_the_request(pair: tuple[int, in
     janus = BeamGeometry.create("janus", 30.0)
     v = np.array([1.5, -0.4, 0.05])
     beams = janus.beams(v)
-    partial = beams.copy()
-    partial[list(pair)] = np.nan
-    req = RepairRequest(np.tile(beams, (3, 1)), partial, pair, janus)
+    req = RepairRequest.masking(np.tile(beams, (3, 1)), beams, pair, janus)
     for stage in (
         ConstrainedEstimator(GEOMETRY, beam_sigma=0.01),
         ProjectedEstimator(
@@ -371,7 +367,7 @@ def test_constrained_solves_with_the_geometry_of_the_request(pair: tuple[int, in
         np.testing.assert_allclose(stage.estimate(req), beams, atol=1e-12)
     # without it the configured geometry is used, and its answer is wrong
     wrong = ConstrainedEstimator(GEOMETRY, beam_sigma=0.01).estimate(
-        RepairRequest(np.tile(beams, (3, 1)), partial, pair)
+        RepairRequest.masking(np.tile(beams, (3, 1)), beams, pair)
     )
     assert not np.allclose(wrong, beams, atol=1e-3)
 
@@ -380,7 +376,10 @@ def _recorded_requests(count: int) -> list[RepairRequest]:
     """Two-beam requests from trajectory 1's beams, every pair in turn."""
     trajectory = load_trajectory(1)
     beams = GEOMETRY.beams(trajectory.velocity[: count + 3].T).T
-    return [request(beams[k : k + 3], beams[k + 3], PAIRS[k % len(PAIRS)]) for k in range(count)]
+    return [
+        RepairRequest.masking(beams[k : k + 3], beams[k + 3], PAIRS[k % len(PAIRS)])
+        for k in range(count)
+    ]
 
 
 def test_a_split_network_answers_as_the_whole_bit_for_bit() -> None:
@@ -391,7 +390,7 @@ def test_a_split_network_answers_as_the_whole_bit_for_bit() -> None:
     assert split.part is not None
     whole = OnnxEstimator("whole", 1.0, manifest.history, open_session(models_dir() / entry.file))
     rng = np.random.default_rng(3)
-    noisy = [request(rng.normal(0, 1, (3, 4)), rng.normal(0, 1, 4), p) for p in PAIRS]
+    noisy = [RepairRequest.masking(rng.normal(0, 1, (3, 4)), rng.normal(0, 1, 4), p) for p in PAIRS]
     for req in [*_recorded_requests(60), *noisy]:
         expected = whole.estimate(req)
         np.testing.assert_array_equal(split.estimate(req), expected)
