@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -133,6 +134,18 @@ def test_command_fuzzes_the_mavlink_target(capsys: pytest.CaptureFixture[str]) -
     assert "unexpected_exceptions=0" in out and "invariant_violations=0" in out
 
 
+def fuzz_until(found: Callable[[fuzz.Findings], bool], runs: int = 10) -> fuzz.Findings:
+    """The MAVLink target fuzzed in seeded runs of 300 cases until ``found`` holds, at most
+    ``runs``. Which cases a seed draws depends on the process, not on the seed alone
+    (hypothesis also draws constants found in the modules imported so far), so a flaw that
+    a few percent of the cases expose can slip through one seed's 300 in one process."""
+    for seed in range(1, runs + 1):
+        findings = fuzz.fuzz(300, None, seed=seed, target=fuzz.TARGETS["mavlink"])
+        if found(findings):
+            break
+    return findings
+
+
 def test_a_parser_that_trusts_any_signature_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
     real = Signing.verify
 
@@ -141,7 +154,7 @@ def test_a_parser_that_trusts_any_signature_is_caught(monkeypatch: pytest.Monkey
         return Verdict.ACCEPTED if verdict is Verdict.BAD_SIGNATURE else verdict
 
     monkeypatch.setattr(Signing, "verify", gullible)
-    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    findings = fuzz_until(lambda f: "strangers changed the output" in f.violations)
     assert "strangers changed the output" in findings.violations
     assert findings.violations["strangers changed the output"].mode in SIGNED_MODES
 
@@ -155,7 +168,7 @@ def test_a_restored_signing_that_forgets_its_floor_is_caught(
         real(self, dataclasses.replace(state, clean=True))  # as if the stop had been clean
 
     monkeypatch.setattr(Signing, "restore", forgetful)
-    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    findings = fuzz_until(lambda f: "strangers changed the output" in f.violations)
     assert findings.violations["strangers changed the output"].mode == "restored"
 
 
@@ -165,7 +178,7 @@ def test_a_parser_that_follows_every_heartbeat_is_caught(monkeypatch: pytest.Mon
             self.autopilot = source
 
     monkeypatch.setattr(MavlinkParser, "_identify", fickle)
-    findings = fuzz.fuzz(300, None, seed=1, target=fuzz.TARGETS["mavlink"])
+    findings = fuzz_until(lambda f: bool(f.violations))
     assert findings.violations and not findings.exceptions
 
 
