@@ -11,7 +11,7 @@ import enum
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -160,6 +160,38 @@ class Batching(Estimator, Protocol):
     def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
         """(n, 4): each request's full beam vector, in order."""
         ...
+
+
+class Stop(Protocol):
+    """What a :class:`Stoppable` stage's call watches (onnxruntime's ``RunOptions``): once
+    ``terminate`` is set, from any thread, the call raises at its next step."""
+
+    terminate: bool
+
+
+class Stoppable(Estimator, Protocol):
+    """A stage whose calls stop when told to, at the next of their short steps (the nodes
+    of a network's graph): a runner can run it on the calling thread and still keep its
+    deadline, with no hand-over to another thread.
+
+    Each call is given the :class:`Stop` that ``stop_token`` made for it, or none.
+    What runs within one step cannot be stopped.
+    """
+
+    def stop_token(self) -> Stop: ...
+
+    def estimate_many(self, requests: Sequence[RepairRequest], stop: Stop | None = None) -> Array:
+        """(n, 4): each request's full beam vector, in one call."""
+        ...
+
+    def prepare(self, history: Array, stop: Stop | None = None) -> None:
+        """:meth:`Preparing.prepare`, stopped by ``stop``."""
+        ...
+
+
+def stoppable(stage: Estimator) -> Stoppable | None:
+    """``stage`` if it is :class:`Stoppable` (checked without the cost of a protocol check)."""
+    return cast("Stoppable", stage) if hasattr(stage, "stop_token") else None
 
 
 def estimate_many(stage: Estimator, requests: Sequence[RepairRequest]) -> Array:

@@ -11,8 +11,10 @@ from the request, never from a stage.
 Stages whose ``inline`` is true (the model-based ``constrained`` and
 ``average``: a few numpy operations on (3, 4) arrays) cannot hang, so they run
 inline, bypassing the runner, even when a slower stage before them overran the
-budget. A thread hand-off on a loaded machine can take longer than the
-reserve; the fallback must not depend on the scheduler.
+budget: the fallback must not depend on the scheduler. The runner keeps the
+other stages' deadlines (the daemon's runs networks on the calling thread and
+stops them at their deadline, see
+:class:`~dvlbridge.runtime.threads.ThreadedStageRunner`).
 
 With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage worse than a
 later one for the request's pair and outage age (by its shadow error where

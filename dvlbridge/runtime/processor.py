@@ -5,8 +5,8 @@
 none), and its :meth:`Processor.run` task puts each one through the
 :class:`~dvlbridge.pipeline.Pipeline`, dropping one older than
 :data:`MAX_AGE_US` when its turn comes. A two-beam ensemble's repair runs on
-the inference thread (the chain's network stages on
-:class:`~dvlbridge.runtime.threads.ThreadedStageRunner` threads), so inference
+the inference thread (its networks there too, stopped at their deadlines by
+the :class:`~dvlbridge.runtime.threads.ThreadedStageRunner`), so inference
 never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
 business; after it, the chain prepares the next repair
 (:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the ensemble's shadow

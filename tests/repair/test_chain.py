@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -11,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import structlog
-from support.stages import HungStage, PreparingStage
+from support.stages import GENEROUS_S, HungStage, PreparingStage, StopFlag, StoppableStage
 
 from dvlbridge.errors import ConfigError, ModelError
 from dvlbridge.repair.base import (
@@ -34,7 +35,7 @@ from dvlbridge.repair.manifest import Manifest, StageEntry, write_manifest
 from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.runtime.threads import ThreadedStageRunner
+from dvlbridge.runtime.threads import ThreadedStageRunner, Watchdog
 
 BUDGET = 0.010
 
@@ -74,11 +75,6 @@ def threaded() -> Iterator[ThreadedStageRunner]:
 
 def outcomes(result: RepairResult | RepairFailure) -> list[tuple[str, str]]:
     return [(a.stage, a.outcome) for a in result.attempts]
-
-
-#: A deadline no healthy stage gets near, however busy the machine: these tests check which
-#: outcome the threaded runner reports, never how fast (``dvlbridge bench`` measures that).
-GENEROUS_S = 30.0
 
 
 def test_threaded_runner_reports_a_hung_stage_timed_out_then_busy(
@@ -130,6 +126,73 @@ def test_nan_stage_hands_over_to_the_next(threaded: ThreadedStageRunner) -> None
     result = chain.repair(make_request())
     assert isinstance(result, RepairResult)
     assert outcomes(result) == [("nan", "nonfinite"), ("average", "ok")]
+
+
+def test_a_stoppable_stage_runs_on_the_calling_thread(threaded: ThreadedStageRunner) -> None:
+    stage = StoppableStage()
+    expected = AverageEstimator(0.01).estimate(make_request())
+    np.testing.assert_array_equal(threaded(stage, make_request(), GENEROUS_S), expected)
+    np.testing.assert_array_equal(
+        threaded.many(stage, [make_request()] * 2, GENEROUS_S)[1], expected
+    )
+    threaded.prepare(stage, make_request().history, GENEROUS_S)
+    here = threading.current_thread().name
+    assert [thread for thread, _ in stage.calls] == [here] * 3  # no hand-over
+    # each call had a stop of its own, which nobody had to set
+    stops = [stop for _, stop in stage.calls]
+    assert all(isinstance(stop, StopFlag) and not stop.terminate for stop in stops)
+    assert len({id(stop) for stop in stops}) == 3
+
+
+@pytest.mark.parametrize("late", [False, True], ids=["stopped", "answered_late"])
+def test_a_stoppable_stage_is_told_to_stop_at_its_deadline_and_timed_out(
+    threaded: ThreadedStageRunner, late: bool
+) -> None:
+    """Whether the call stopped when told or still answered after its deadline, it is a
+    timeout; the stage is not left busy, as it ran on the caller's thread."""
+    hung = StoppableStage(hang=True, late=late)
+    with pytest.raises(StageTimeoutError):
+        threaded(hung, make_request(), 0.01)  # it returns only once told to stop
+    with pytest.raises(StageTimeoutError):
+        threaded.prepare(hung, make_request().history, 0.01)
+    assert [stop.terminate for _, stop in hung.calls if stop is not None] == [True, True]
+    hung.hang = False
+    np.testing.assert_array_equal(
+        threaded(hung, make_request(), GENEROUS_S), AverageEstimator(0.01).estimate(make_request())
+    )
+
+
+def test_a_stoppable_stage_given_no_time_is_not_called(threaded: ThreadedStageRunner) -> None:
+    stage = StoppableStage()
+    with pytest.raises(StageTimeoutError):
+        threaded(stage, make_request(), 0.0)
+    assert stage.calls == []
+
+
+def test_a_stoppable_stage_stopped_hands_over_to_the_next(threaded: ThreadedStageRunner) -> None:
+    hung = StoppableStage(hang=True)
+    chain = RepairChain(
+        [hung, AverageEstimator(beam_sigma=0.07)], GENEROUS_S + 0.05, threaded, reserve_s=GENEROUS_S
+    )
+    for _ in range(2):  # stopped each time: never busy
+        result = chain.repair(make_request())
+        assert isinstance(result, RepairResult)
+        assert outcomes(result) == [("stoppable", "timeout"), ("average", "ok")]
+    assert chain.counts[("stoppable", Outcome.TIMEOUT)] == 2
+
+
+def test_the_watchdog_stops_only_the_calls_past_their_deadline() -> None:
+    watchdog = Watchdog()
+    try:
+        patient, hurried = StopFlag(), StopFlag()
+        long = watchdog.arm(patient, GENEROUS_S)
+        short = watchdog.arm(hurried, 0.0)
+        assert hurried.told.wait(GENEROUS_S)
+        assert watchdog.disarm(short)  # it fired
+        assert not watchdog.disarm(long) and not patient.terminate
+        assert not watchdog.disarm(short)  # told once
+    finally:
+        watchdog.close()
 
 
 def test_measured_beams_are_kept_and_missing_ones_taken_from_the_stage() -> None:

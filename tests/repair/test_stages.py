@@ -433,6 +433,25 @@ def test_the_last_two_prepared_histories_are_kept() -> None:
     assert (part.ready_used, part.computed) == (5, 1)
 
 
+@pytest.mark.parametrize("name", ["missbeamnet", "libeamsnet", "outagenet"])
+def test_a_network_told_to_stop_raises_instead_of_answering(name: str) -> None:
+    stage = OnnxEstimator.load(name, models_dir(), read_manifest(models_dir()))
+    (request,) = _recorded_requests(1)
+    untold = stage.stop_token()
+    np.testing.assert_array_equal(
+        stage.estimate_many([request], untold)[0], stage.estimate(request)
+    )
+    told = stage.stop_token()
+    told.terminate = True
+    with pytest.raises(Exception, match="terminate"):
+        stage.estimate_many([request], told)
+    if stage.prepares:  # the history part, run ahead, is stopped the same way
+        with pytest.raises(Exception, match="terminate"):
+            stage.prepare(request.history, told)
+        stage.estimate(request)  # nothing was kept of the stopped run
+        assert stage.prepare_counts["ready"] == 0
+
+
 @pytest.mark.parametrize("which", ["history_part", "rest"])
 def test_a_missing_or_altered_split_part_disables_the_stage(tmp_path: Path, which: str) -> None:
     manifest = _copy_models(tmp_path, "missbeamnet")

@@ -14,6 +14,11 @@ graph reads from it, and :meth:`OnnxEstimator.prepare` runs it ahead, with the
 history the next repair will have. A repair whose history is the prepared one
 then runs only the rest; any other runs both. The results are the same either
 way, bit for bit.
+
+Every call can be given a :class:`~dvlbridge.repair.base.Stop` (an
+onnxruntime ``RunOptions``): setting its ``terminate`` from another thread
+stops the run before its next node, so the runner keeps a network's deadline
+without moving the call to another thread.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from dvlbridge.errors import ModelError
-from dvlbridge.repair.base import PAIRS, Array, NotEnoughHistoryError, RepairRequest
+from dvlbridge.repair.base import PAIRS, Array, NotEnoughHistoryError, RepairRequest, Stop
 from dvlbridge.repair.manifest import Manifest, sha256_file
 
 INPUTS = ("history", "current", "pair")
@@ -122,7 +127,8 @@ class HistoryPart:
     """The part of a network that reads only the history, and its results for the last
     :data:`READY_KEPT` histories prepared.
 
-    Only the stage's own calls use it (one at a time, on its runner's thread).
+    Only the stage's own calls use it, one at a time (the chain's runner makes them all from
+    one thread).
     ``ready_used`` and ``computed`` count the calls that found their history
     prepared and those that ran the part themselves.
     """
@@ -136,22 +142,25 @@ class HistoryPart:
         self.ready_used = 0
         self.computed = 0
 
-    def _run(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
-        return dict(
-            zip(self.names, self.session.run(list(self.names), {"history": rows}), strict=True)
-        )
+    def _run(
+        self, rows: npt.NDArray[np.float32], stop: Stop | None
+    ) -> dict[str, npt.NDArray[np.float32]]:
+        outputs = self.session.run(list(self.names), {"history": rows}, stop)
+        return dict(zip(self.names, outputs, strict=True))
 
-    def prepare(self, rows: npt.NDArray[np.float32]) -> None:
+    def prepare(self, rows: npt.NDArray[np.float32], stop: Stop | None) -> None:
         key = rows.tobytes()
         if key not in self._ready:
-            self._ready[key] = self._run(rows)
+            self._ready[key] = self._run(rows, stop)
             while len(self._ready) > READY_KEPT:
                 del self._ready[next(iter(self._ready))]  # the oldest
 
     def counts(self) -> dict[str, int]:
         return {"ready": self.ready_used, "computed": self.computed}
 
-    def values(self, rows: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
+    def values(
+        self, rows: npt.NDArray[np.float32], stop: Stop | None
+    ) -> dict[str, npt.NDArray[np.float32]]:
         """What the rest reads of each history in ``rows`` (batch, N, 4): the prepared
         results where there are some, the others computed in one run."""
         found = [self._ready.get(row.tobytes()) for row in rows]
@@ -159,10 +168,10 @@ class HistoryPart:
         self.ready_used += len(rows) - len(todo)
         self.computed += len(todo)
         if len(todo) == len(rows):
-            return self._run(rows)
+            return self._run(rows, stop)
         if len(rows) == 1 and found[0] is not None:
             return found[0]
-        computed = self._run(rows[todo]) if todo else {}
+        computed = self._run(rows[todo], stop) if todo else {}
         for k, i in enumerate(todo):
             found[i] = {name: computed[name][k : k + 1] for name in self.names}
         rows_out = [f for f in found if f is not None]  # every row now
@@ -187,6 +196,11 @@ class OnnxEstimator:
         """A network: it runs through the chain's runner, under its deadline."""
         return False
 
+    def stop_token(self) -> ort.RunOptions:
+        """A fresh :class:`~dvlbridge.repair.base.Stop` for one call: onnxruntime checks its
+        ``terminate`` before each node of the graph."""
+        return ort.RunOptions()
+
     @property
     def prepares(self) -> bool:
         """Whether the network is split, so that :meth:`prepare` has work to do."""
@@ -197,10 +211,10 @@ class OnnxEstimator:
         part = self.part
         return {"ready": 0, "computed": 0} if part is None else part.counts()
 
-    def prepare(self, history: Array) -> None:
+    def prepare(self, history: Array, stop: Stop | None = None) -> None:
         """Run the history part on ``history``, the rows the next repair will have."""
         if self.part is not None and len(history) >= self.history:
-            self.part.prepare(history_rows(history, self.history))
+            self.part.prepare(history_rows(history, self.history), stop)
 
     @classmethod
     def load(cls, name: str, models_dir: Path, manifest: Manifest) -> OnnxEstimator:
@@ -234,16 +248,17 @@ class OnnxEstimator:
         out: Array = self.estimate_many((request,))[0]
         return out
 
-    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
-        """One session run for every request (the history part's too, where not prepared)."""
+    def estimate_many(self, requests: Sequence[RepairRequest], stop: Stop | None = None) -> Array:
+        """One session run for every request (the history part's too, where not prepared);
+        ``stop`` stops it between two nodes."""
         for request in requests:
             if len(request.history) < self.history:
                 raise NotEnoughHistoryError(self.name, self.history, len(request.history))
         feeds: dict[str, npt.NDArray[np.float32]] = network_inputs(requests, self.history)
         if self.part is not None:
-            feeds |= self.part.values(feeds["history"])
+            feeds |= self.part.values(feeds["history"], stop)
             feeds = {n: feeds[n] for n in self.part.rest_inputs}
-        (result,) = self.session.run([OUTPUT], feeds)
+        (result,) = self.session.run([OUTPUT], feeds, stop)
         return with_missing(requests, result)
 
 
