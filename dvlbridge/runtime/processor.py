@@ -4,14 +4,17 @@
 :data:`QUEUE_SIZE` that drops the oldest (a stale velocity is worse than
 none), and its :meth:`Processor.run` task puts each one through the
 :class:`~dvlbridge.pipeline.Pipeline`, dropping one older than
-:data:`MAX_AGE_US` when its turn comes. A two-beam ensemble's repair runs on
-the inference thread (its networks there too, stopped at their deadlines by
-the :class:`~dvlbridge.runtime.threads.ThreadedStageRunner`), so inference
-never blocks MAVLink. What becomes of the outputs is the :class:`Outlet`'s
-business; after it, the chain prepares the next repair
-(:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the ensemble's shadow
-round runs, one stage's call at a time, the rest abandoned as soon as another
-ensemble waits.
+:data:`MAX_AGE_US` when its turn comes. A two-beam ensemble's repair runs in the
+loop itself, with no hand-over to another thread: the
+:class:`~dvlbridge.runtime.threads.ThreadedStageRunner` stops a network at its
+deadline, so a repair holds the loop for at most the chain's budget. What
+becomes of the outputs is the :class:`Outlet`'s business; after it, on the
+inference thread, so that MAVLink is served meanwhile, the chain prepares the
+next repair (:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the
+ensemble's shadow round runs, one stage's call at a time, the rest abandoned as
+soon as another ensemble waits. The processor's task awaits each of those
+calls before it takes the next ensemble, so the chain is never used by two
+threads at once.
 
 Each ensemble's way through is timed on CLOCK_MONOTONIC (:class:`Timing`) and,
 once its messages are sent, logged at debug as ``ensemble.timing``: the time
@@ -57,9 +60,8 @@ class Timing:
     sent: int = 0  # the outlet has sent them
 
     def fields(self) -> dict[str, float | None]:
-        """The steps in µs: waiting in the queue, the pipeline, the repair (the hand-over
-        to the repair thread and back included), the repaired ensemble's messages, the
-        send (``None``: no repair)."""
+        """The steps in µs: waiting in the queue, the pipeline, the repair, the repaired
+        ensemble's messages, the send (``None``: no repair)."""
 
         def us(a: int | None, b: int | None) -> float | None:
             return None if a is None or b is None else round((b - a) / 1e3, 1)
@@ -153,10 +155,9 @@ class Processor:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
         timing.received = time.monotonic_ns()
         if isinstance(step, RepairNeeded):
-            chain = self.pipeline.chain
-            result = await asyncio.get_running_loop().run_in_executor(
-                self._inference, chain.repair, step.request, step.time_s
-            )
+            # on the loop, with no hand-over: the runner stops a network at its deadline, so
+            # the loop waits at most the chain's budget
+            result = self.pipeline.chain.repair(step.request, step.time_s)
             timing.repaired = time.monotonic_ns()
             outputs = self.pipeline.complete(step, result, time.monotonic())
             timing.completed = time.monotonic_ns()
