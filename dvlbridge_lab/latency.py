@@ -150,8 +150,9 @@ class LatencyRun:
     load: int
     scheduling: str
     load_average: list[float]
-    #: matched ensemble -> its steps through the daemon's processor (µs, the daemon's log)
-    daemon_steps: list[tuple[str, dict[str, float | None]]]
+    #: per matched ensemble: the stage, its steps through the daemon's processor (µs, the
+    #: daemon's log) and its latency (s)
+    daemon_steps: list[tuple[str, dict[str, float | None], float]]
 
     def summary(self) -> dict[str, Any]:
         repaired = sum(n for stage, n in self.stages.items() if stage in STAGE_NAMES)
@@ -197,15 +198,24 @@ class ClockOffset:
         return best
 
 
-def daemon_us(steps: list[tuple[str, dict[str, float | None]]]) -> dict[str, dict[str, Any]]:
+def daemon_us(
+    steps: list[tuple[str, dict[str, float | None], float]],
+) -> dict[str, dict[str, Any]]:
     """p50 / p99 / max (µs) of each step through the daemon's processor, for the measured and
-    the repaired (two-beam) ensembles apart (a step an ensemble did not take is left out)."""
+    the repaired (two-beam) ensembles apart (a step an ensemble did not take is left out);
+    with ``e2e_us``, their latency, and ``outside_us``, what of it the processor's steps do
+    not account for: the pty, the reader thread, the decoding, and the datagram's way to the
+    listener's socket."""
     kinds = {"measured": {"measured"}, "repaired": set(STAGE_NAMES)}
     out: dict[str, dict[str, Any]] = {}
     for kind, stages in kinds.items():
-        rows = [s for stage, s in steps if stage in stages]
-        names = dict.fromkeys(k for row in rows for k in row)
-        values = {k: [v / 1e6 for row in rows if (v := row.get(k)) is not None] for k in names}
+        rows = [(s, latency) for stage, s, latency in steps if stage in stages]
+        names = dict.fromkeys(k for row, _ in rows for k in row)
+        values = {k: [v / 1e6 for row, _ in rows if (v := row.get(k)) is not None] for k in names}
+        values["e2e_us"] = [latency for _, latency in rows]
+        values["outside_us"] = [
+            latency - sum(v for v in row.values() if v is not None) / 1e6 for row, latency in rows
+        ]
         out[kind] = {"ensembles": len(rows)} | {k: percentiles(v) for k, v in values.items() if v}
     return out
 
@@ -315,8 +325,8 @@ def latency_run(
         scheduling=how,
         load_average=run.load_average,
         daemon_steps=[
-            (run.bridge.sent_stage[e], run.bridge.timing[e])
-            for e in ensembles
+            (run.bridge.sent_stage[e], run.bridge.timing[e], delay)
+            for e, delay in zip(ensembles, latency, strict=True)
             if e in run.bridge.timing
         ],
     )

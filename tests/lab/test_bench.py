@@ -141,7 +141,14 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
         repaired = round(entry["repaired_share"] * entry["matched"])
         assert steps["repaired"]["ensembles"] == repaired
         assert steps["measured"]["ensembles"] + repaired == entry["matched"]
-        assert set(steps["measured"]) == {"ensembles", "queue_us", "pipeline_us", "send_us"}
+        assert set(steps["measured"]) == {
+            "ensembles",
+            "queue_us",
+            "pipeline_us",
+            "send_us",
+            "e2e_us",
+            "outside_us",
+        }
         assert set(steps["repaired"]) == set(steps["measured"]) | {"repair_us", "finish_us"}
         assert 0.0 < steps["repaired"]["repair_us"]["p50"] <= steps["repaired"]["repair_us"]["max"]
     assert latency["bytes_per_ensemble"] > 0

@@ -88,9 +88,16 @@ Steps = dict[str, float | None]
 def test_daemon_steps_are_summarised_per_kind_of_ensemble() -> None:
     measured: Steps = {"queue_us": 50.0, "pipeline_us": 500.0, "repair_us": None}
     repaired: Steps = {"queue_us": 60.0, "pipeline_us": 150.0, "repair_us": 1500.0}
-    steps = [("measured", measured)] * 3 + [("missbeamnet", repaired), ("three_beam", measured)]
+    steps = [("measured", measured, 0.001)] * 3 + [
+        ("missbeamnet", repaired, 0.002),
+        ("three_beam", measured, 0.003),
+    ]
     out = daemon_us(steps)
     assert out["measured"]["ensembles"] == 3 and out["repaired"]["ensembles"] == 1
     assert "repair_us" not in out["measured"]  # a step no measured ensemble takes
     assert out["repaired"]["repair_us"] == {"p50": 1500.0, "p99": 1500.0, "max": 1500.0}
     assert out["measured"]["pipeline_us"]["p50"] == 500.0
+    # the latency, and what of it lies outside the processor's steps
+    assert out["measured"]["e2e_us"]["max"] == 1000.0
+    assert out["measured"]["outside_us"]["p50"] == 450.0
+    assert out["repaired"]["outside_us"]["p50"] == 290.0
