@@ -18,8 +18,8 @@ steps so that the caller decides where the repair runs::
     # pipeline.chain.prepare(step.ahead) and step.shadow.step()
 
 :meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
-runs the ``chain.repair`` call on its inference thread instead (the chain's
-stages keep their own deadline). ``arrival_us`` is the vehicle clock
+makes the same calls, timing each, and runs the prepare and the shadow steps
+on its inference thread. ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
 monotonic clock, for the attitude's age and the distance sensor's boot time.
 

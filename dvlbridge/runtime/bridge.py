@@ -8,8 +8,9 @@ sides around it, and runs their tasks in one :class:`asyncio.TaskGroup`:
   its events come to the bridge, which queues the ensembles for the processor;
 * ``process``, :class:`~dvlbridge.runtime.processor.Processor`: the bounded
   queue that drops the oldest (a stale velocity is worse than none), each
-  ensemble through the pipeline, a two-beam ensemble's repair and the shadow
-  rounds on the inference thread, so inference never blocks MAVLink;
+  ensemble through the pipeline, a two-beam ensemble's repair in the loop
+  (its networks stopped at the chain's budget), the prepare and the shadow
+  rounds on the inference thread, so that they never hold up MAVLink;
 * ``heartbeat`` (1 Hz by default) and ``pilot`` (10 Hz),
   :class:`~dvlbridge.runtime.autopilot_side.AutopilotSide`: the MAVLink link
   (kept connected, ATTITUDE asked for until it streams), the pilot's session
