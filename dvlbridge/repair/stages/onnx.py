@@ -127,8 +127,8 @@ class HistoryPart:
     """The part of a network that reads only the history, and its results for the last
     :data:`READY_KEPT` histories prepared.
 
-    Only the stage's own calls use it, one at a time (the chain's runner makes them all from
-    one thread).
+    Only the stage's own calls use it, one at a time: the daemon never uses the chain from
+    two threads at once.
     ``ready_used`` and ``computed`` count the calls that found their history
     prepared and those that ran the part themselves.
     """
