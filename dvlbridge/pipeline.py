@@ -14,10 +14,10 @@ steps so that the caller decides where the repair runs::
     if isinstance(step, RepairNeeded):
         result = pipeline.chain.repair(step.request, step.time_s)
         step = pipeline.complete(step, result, now_s)
-    # send step.messages, then pipeline.flush_log(); then, while no ensemble waits:
-    # pipeline.chain.prepare(step.ahead) and step.shadow.step()
+    # send step.messages, then pipeline.flush_log(); then pipeline.shadow_round(),
+    # and while no ensemble waits: pipeline.chain.prepare(step.ahead) and round.step()
 
-:meth:`Pipeline.handle` does exactly that, in the calling thread; the daemon
+:meth:`Pipeline.handle` does the first part, in the calling thread; the daemon
 makes the same calls, timing each, and runs the prepare and the shadow steps
 on its inference thread. ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
@@ -28,10 +28,12 @@ start from: the caller hands it to :meth:`RepairChain.prepare` after sending, so
 that the networks' history parts are ready if the next ensemble needs a repair.
 
 With shadow scoring (``[repair] shadow``), each measured or repaired
-ensemble's outputs carry a :class:`~dvlbridge.repair.shadow.ShadowRound`: the
-caller runs it after the messages are sent, one step (a stage call, or the
-trust verdict the next repair will want) at a time, and abandons it when the
-next ensemble arrives, so it never delays a real repair. The shadow
+ensemble brings a :class:`~dvlbridge.repair.shadow.ShadowRound`. Even its
+bookkeeping waits until the messages are sent: :meth:`Pipeline.shadow_round`
+observes the ensemble then and hands the round over, and the caller runs it
+one step (a stage call, or the trust verdict the next repair will want) at a
+time, and abandons it when the next ensemble arrives, so it never delays a
+real repair. The next :meth:`Pipeline.receive` observes what a caller left. The shadow
 clock is the ensemble's own time (the DVL's RTC, in seconds), the same
 ``time_s`` the chain gets with a repair.
 """
@@ -136,12 +138,18 @@ class Outputs:
     #: For a two-beam ensemble: what the chain was asked, and what it answered.
     request: RepairRequest | None = None
     repair: RepairResult | RepairFailure | None = None
-    #: For a measured or a repaired ensemble, with shadow scoring: the work to run after
-    #: sending.
-    shadow: ShadowRound | None = None
     #: The beam history a repair of the next ensemble would start from (``None``: empty),
     #: for :meth:`RepairChain.prepare` after sending.
     ahead: Array | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Unobserved:
+    """An ensemble's velocity that the shadow scorer has not yet seen."""
+
+    ensemble: Ensemble
+    body: BodyVelocity
+    request: RepairRequest | None  # what the chain was asked, for a repaired ensemble
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,6 +185,8 @@ class Pipeline:
         #: (the runtime sets its estimate here); ODOMETRY carries it.
         self.autopilot_time: Callable[[int], int | None] = lambda _usec: None
         self._later: list[tuple[str, dict[str, Any]]] = []
+        #: What the last ensemble brings the shadow scorer, until :meth:`shadow_round`.
+        self._unobserved: _Unobserved | None = None
         self._take(config, chain)
 
     def _take(self, config: Config, chain: RepairChain) -> None:
@@ -196,6 +206,7 @@ class Pipeline:
         self.solver.reset()
         self._clock.reset()
         if self.chain.shadow is not None:
+            self.shadow_round()  # seen before the interruption, as it came before it
             self.chain.shadow.interrupt()
 
     def save(self) -> PipelineState:
@@ -283,6 +294,7 @@ class Pipeline:
     def receive(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs | RepairNeeded:
         """Solve what can be solved now; a two-beam ensemble comes back as :class:`RepairNeeded`."""
         self.flush_log()
+        self.shadow_round()  # what a caller left: the shadow must see it before this repair
         self.stats.ensembles += 1
         step = self.solver.begin(ensemble)
         if isinstance(step, PendingRepair):
@@ -345,30 +357,27 @@ class Pipeline:
             self.mark_discontinuity()
         estimate = to_ned(step, self._choose_attitude(step, now_s), usec)
         messages = self._velocity(estimate, now_s)
+        if self.chain.shadow is not None:
+            self._unobserved = _Unobserved(ensemble, step, request)
         return Outputs(
-            number,
-            messages,
-            estimate=estimate,
-            request=request,
-            repair=repair,
-            shadow=self._shadow(ensemble, step, request),
-            ahead=self._ahead(),
+            number, messages, estimate=estimate, request=request, repair=repair, ahead=self._ahead()
         )
 
     def _ahead(self) -> Array | None:
         history = self.solver.history
         return history if len(history) else None
 
-    def _shadow(
-        self, ensemble: Ensemble, body: BodyVelocity, request: RepairRequest | None
-    ) -> ShadowRound | None:
-        """The shadow work a measured (four-beam) or a repaired (``request``) ensemble brings."""
-        shadow = self.chain.shadow
-        if shadow is None:
+    def shadow_round(self) -> ShadowRound | None:
+        """The shadow work the last ensemble brings, if it was measured (four beams) or
+        repaired: the scorer observes it now. Call it once the ensemble's messages are sent;
+        ``None`` once taken, and for any other ensemble."""
+        shadow, due, self._unobserved = self.chain.shadow, self._unobserved, None
+        if shadow is None or due is None:
             return None
+        body, request, time_s = due.body, due.request, ensemble_time_s(due.ensemble)
         if body.stage == MEASURED:
             priors = shadow.prior_interval_s
-            work = shadow.observe(ensemble_time_s(ensemble), body.beams)
+            work = shadow.observe(time_s, body.beams, self.solver.geometry(due.ensemble))
             if shadow.prior_interval_s != priors:
                 log.info(
                     "repair.priors_interval",
@@ -377,7 +386,7 @@ class Pipeline:
                 )
             return work
         if request is not None:
-            return shadow.after_repair(request.missing, ensemble_time_s(ensemble))
+            return shadow.after_repair(request.missing, time_s)
         return None
 
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:

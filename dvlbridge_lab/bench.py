@@ -265,12 +265,17 @@ def bench_chain(
             outputs = pipeline.process(event, time.time_ns() // 1000, time.monotonic())
             elapsed, cpu = time.perf_counter() - began, time.process_time() - began_cpu
             pipeline.flush_log()  # as the daemon does, once the messages are sent
+            # the repair's own round (the next verdict) is taken as the daemon takes it; the
+            # round recorded on the complete beams below replaces its verdict
+            pipeline.shadow_round()
             prepare_began = time.process_time()
             if outputs.ahead is not None:
                 pipeline.chain.prepare(outputs.ahead)
             prepare_cpu = time.process_time() - prepare_began
             shadow_began = time.process_time()
-            shadow.observe(ensemble_time_s(event), complete[i]).run()
+            shadow.observe(
+                ensemble_time_s(event), complete[i], pipeline.solver.geometry(event)
+            ).run()
             shadow_cpu = time.process_time() - shadow_began
             if i < HISTORY:  # complete ensembles that fill the history
                 continue

@@ -73,6 +73,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
+from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import (
     HISTORY,
     PAIRS,
@@ -270,11 +271,15 @@ class ShadowRound:
         beams: Array,
         targets: Sequence[tuple[_Target, Sequence[Iterable[Array]]]],
         verdicts: Sequence[tuple[tuple[int, int], float]] = (),
+        *,
+        geometry: BeamGeometry | None = None,
     ) -> None:
-        """``verdicts``: the (pair, outage age) whose verdicts the round works out last."""
+        """``verdicts``: the (pair, outage age) whose verdicts the round works out last;
+        ``geometry``: the ensemble's, which its masked requests carry as a real one would."""
         self._scorer = scorer
         self.time_s = time_s
         self.beams = beams
+        self.geometry = geometry
         self.targets = tuple(t for t, _ in targets)
         self._histories = tuple(histories for _, histories in targets)
         self._jobs = deque(range(len(scorer.names)) if targets else ())
@@ -305,7 +310,9 @@ class ShadowRound:
             return True
         stage = self._jobs.popleft()
         requests = [
-            RepairRequest.masking(np.array(histories[stage]), self.beams, PAIRS[target.pair])
+            RepairRequest.masking(
+                np.array(histories[stage]), self.beams, PAIRS[target.pair], self.geometry
+            )
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
         if self.scales is None:
@@ -384,8 +391,11 @@ class ShadowScorer:
 
     # -- observing -------------------------------------------------------------------------
 
-    def observe(self, time_s: float, beams: Array) -> ShadowRound:
+    def observe(
+        self, time_s: float, beams: Array, geometry: BeamGeometry | None = None
+    ) -> ShadowRound:
         """A measured ensemble (four finite beams) at ``time_s``: the shadow work it brings.
+        ``geometry`` is the ensemble's (a real request's), else the stages' default.
 
         An unfinished earlier round is abandoned first."""
         if beams.shape != (4,) or not np.all(np.isfinite(beams)):
@@ -411,7 +421,7 @@ class ShadowScorer:
         self._measured.append(beams.copy())
         # a dropout starting with the next ensemble: its age would be the last interval
         verdicts = [(pair, self._interval_s) for pair in PAIRS] if targets else []
-        self._open = ShadowRound(self, time_s, beams.copy(), targets, verdicts)
+        self._open = ShadowRound(self, time_s, beams.copy(), targets, verdicts, geometry=geometry)
         return self._open
 
     def after_repair(self, pair: tuple[int, int], time_s: float) -> ShadowRound:

@@ -8,7 +8,8 @@ none), and its :meth:`Processor.run` task puts each one through the
 loop itself, with no hand-over to another thread: the
 :class:`~dvlbridge.runtime.threads.ThreadedStageRunner` stops a network at its
 deadline, so a repair holds the loop for at most the chain's budget. What
-becomes of the outputs is the :class:`Outlet`'s business; after it, on the
+becomes of the outputs is the :class:`Outlet`'s business. Only then does the
+shadow scorer observe the ensemble; after that, on the
 inference thread, so that MAVLink is served meanwhile, the chain prepares the
 next repair (:meth:`~dvlbridge.repair.chain.RepairChain.prepare`) and the
 ensemble's shadow round runs, one stage's call at a time, the rest abandoned as
@@ -165,13 +166,14 @@ class Processor:
         return step
 
     async def _after(self, outputs: Outputs) -> None:
-        """After the messages are sent, on the inference thread, each step given up as soon
-        as an ensemble is waiting: the chain prepares the next repair, then the shadow
-        round runs, one stage's call (all its masked requests) at a time."""
+        """After the messages are sent: the shadow scorer observes the ensemble (bookkeeping,
+        on the loop); then on the inference thread, each step given up as soon as an
+        ensemble is waiting, the chain prepares the next repair and the shadow round runs,
+        one stage's call (all its masked requests) at a time."""
         loop = asyncio.get_running_loop()
+        work = self.pipeline.shadow_round()
         if outputs.ahead is not None and not self.waiting:
             await loop.run_in_executor(self._inference, self.pipeline.chain.prepare, outputs.ahead)
-        work = outputs.shadow
         if work is None:
             return
         while work.pending:

@@ -117,9 +117,9 @@ class _Walk:
 
     def measured(self, k: int) -> None:
         """Sample k as measured; its shadow round runs to the end."""
-        outputs = self._handle(k, self.rec.beams[k])
-        if outputs.shadow is not None:
-            outputs.shadow.run()
+        self._handle(k, self.rec.beams[k])
+        if (work := self.pipeline.shadow_round()) is not None:
+            work.run()
 
     def repaired(self, k: int, pair: tuple[int, int]) -> Row:
         """Sample k with ``pair`` missing, scored against the truth."""

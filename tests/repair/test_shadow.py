@@ -15,7 +15,7 @@ from dvlbridge import config as config_module
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.mavlink_out import MavlinkEncoder
-from dvlbridge.pipeline import Pipeline
+from dvlbridge.pipeline import Pipeline, ensemble_time_s
 from dvlbridge.repair.base import (
     HISTORY,
     PAIRS,
@@ -398,18 +398,44 @@ def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None
     pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
     for n in range(1, 201):
         outputs = pipeline.handle(_ensemble(n), n * 1_000_000, float(n))
-        assert outputs.shadow is not None and outputs.estimate is not None
-        outputs.shadow.run()
+        assert outputs.estimate is not None
+        work = pipeline.shadow_round()
+        assert work is not None
+        work.run()
+        assert pipeline.shadow_round() is None  # taken once
     assert chain.shadow is not None and chain.shadow.rounds == 200 - HISTORY
     repaired = pipeline.handle(_ensemble(201, drop=(0, 3)), 201_000_000, 201.0)
     assert isinstance(repaired.repair, RepairResult)
-    assert repaired.shadow is not None and repaired.shadow.pending == 1  # the next verdict
     assert [a.outcome for a in repaired.repair.attempts] == [Outcome.UNTRUSTED, Outcome.OK]
     assert repaired.estimate is not None
     assert repaired.estimate.body.beam_sigma == pytest.approx(0.01)  # good's shadow RMSE
+    verdict = pipeline.shadow_round()
+    assert verdict is not None and verdict.pending == 1  # the next repair's verdict
     pipeline.mark_discontinuity()  # the shadows restart with the history
-    after = pipeline.handle(_ensemble(202), 202_000_000, 202.0)
-    assert after.shadow is not None and after.shadow.pending == 0
+    pipeline.handle(_ensemble(202), 202_000_000, 202.0)
+    after = pipeline.shadow_round()
+    assert after is not None and after.pending == 0
+
+
+def test_the_shadow_sees_an_ensemble_only_once_its_messages_are_made() -> None:
+    config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
+    chain = bad_then_good()
+    shadow = chain.shadow
+    assert shadow is not None
+    pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
+    first = pipeline.handle(_ensemble(1), 1_000_000, 1.0)
+    assert first.messages and shadow.last_measured_s is None
+    work = pipeline.shadow_round()
+    assert work is not None and shadow.last_measured_s == ensemble_time_s(_ensemble(1))
+    # a caller that does not take the round: the next ensemble's receive observes it first
+    pipeline.handle(_ensemble(2), 2_000_000, 2.0)
+    pipeline.handle(_ensemble(3, drop=(0, 3)), 3_000_000, 3.0)
+    assert shadow.last_measured_s == ensemble_time_s(_ensemble(2))
+    # a discontinuity comes after the ensemble before it, which is observed first
+    pipeline.handle(_ensemble(4), 4_000_000, 4.0)
+    pipeline.mark_discontinuity()
+    assert shadow.last_measured_s == ensemble_time_s(_ensemble(4))
+    assert pipeline.shadow_round() is None
 
 
 def test_the_pipeline_says_which_interval_s_priors_it_uses() -> None:
@@ -467,3 +493,47 @@ def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | No
     else:  # the hold's error is the step: 1 and 20 mm/s (below and far above the floor)
         assert low == pytest.approx(0.001, rel=0.4)
         assert high == pytest.approx(0.02, rel=0.3)
+
+
+@dataclass(frozen=True)
+class Geometries:
+    """Holds the last value of each missing beam, and keeps the beam angle of every request."""
+
+    angles: list[float | None]
+    name: str = "geometries"
+    beam_sigma: float = 0.05
+    inline: bool = True
+
+    def estimate(self, request: RepairRequest) -> Array:
+        self.angles.append(None if request.geometry is None else request.geometry.beam_angle_deg)
+        return Offset(self.name, 0.0).estimate(request)
+
+
+def test_the_shadows_requests_carry_the_ensembles_geometry_as_a_repairs_does() -> None:
+    config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
+    assert config.dvl.beam_angle_deg is None  # from each ensemble's fixed leader
+    angles: list[float | None] = []
+    stage = Geometries(angles)
+    chain = RepairChain(
+        [stage], 0.01, InlineStageRunner(), clock=lambda: 0.0, shadow=ShadowSettings()
+    )
+    pipeline = Pipeline(config, chain, MavlinkEncoder(1, 197))
+    geometry = BeamGeometry.create("paper", 30.0)
+
+    def ensemble(n: int, drop: tuple[int, ...] = ()) -> Ensemble:
+        beams = geometry.beams(np.array([1.5, 0.2, 0.05]))
+        beams[list(drop)] = np.nan
+        return Ensemble(
+            FixedLeader(beam_angle_byte=30),
+            VariableLeader(ensemble_number=n, time=T0 + timedelta(seconds=n)),
+            BottomTrack.from_si(beams, (10.0,) * 4),
+        )
+
+    for n in range(1, 11):
+        pipeline.handle(ensemble(n), n * 1_000_000, float(n))
+        if (work := pipeline.shadow_round()) is not None:
+            work.run()
+    shadow_angles = list(angles)
+    assert shadow_angles and set(shadow_angles) == {30.0}
+    pipeline.handle(ensemble(11, drop=(0, 1)), 11_000_000, 11.0)
+    assert angles[len(shadow_angles) :] == [30.0]  # the real repair's

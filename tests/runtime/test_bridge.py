@@ -698,3 +698,24 @@ def test_the_next_repair_is_prepared_after_the_messages_are_sent(tmp_path: Path)
     assert [sent for sent, _ in chain.prepared] == [1, 2, 3, 4]
     assert [len(history) for _, history in chain.prepared] == [1, 2, 3, 3]
     np.testing.assert_allclose(chain.prepared[-1][1][-1], PAPER.beams(V), atol=0.01)
+
+
+def test_the_shadow_observes_an_ensemble_after_its_messages_are_sent(tmp_path: Path) -> None:
+    h = Harness(make_config(tmp_path))
+    shadow = h.bridge.pipeline.chain.shadow
+    assert shadow is not None
+    observed: list[int] = []
+    observe = shadow.observe
+
+    def recording(time_s: float, beams: Any, geometry: Any = None) -> Any:
+        observed.append(len(h.of_type("VISION_SPEED_ESTIMATE")))
+        return observe(time_s, beams, geometry)
+
+    shadow.observe = recording  # type: ignore[method-assign]
+
+    async def script(h: Harness) -> None:
+        await h.feed(*(pd0(n) for n in range(1, 4)), pd0(4, drop=(0, 1)), pd0(5))
+
+    run_with(h, script)
+    # each measured ensemble once its own message was out (the repaired one brings no observation)
+    assert observed == [1, 2, 3, 5]
