@@ -105,6 +105,9 @@ class BeamGeometry:
     layout: Layout
     beam_angle_deg: float
     _pinv: dict[tuple[bool, ...], Array] = field(default_factory=dict, repr=False)
+    _metrics: dict[tuple[int, int], tuple[float, float, float]] = field(
+        default_factory=dict, repr=False
+    )
 
     @classmethod
     def create(cls, layout: Layout, beam_angle_deg: float, convex: bool = True) -> BeamGeometry:
@@ -144,6 +147,20 @@ class BeamGeometry:
                 raise ValueError(f"least squares needs 3 beams, got {sum(key)}")
             pinv = self._pinv[key] = np.linalg.pinv(self.matrix[list(key)]).astype(np.float64)
         return pinv
+
+    def velocity_metric(self, a: int, b: int) -> tuple[float, float, float]:
+        """``(g_aa, g_ab, g_bb)`` such that the smallest velocity change that changes beams
+        ``a`` and ``b`` by ``da`` and ``db`` has the squared norm
+        ``g_aa da² + 2 g_ab da db + g_bb db²`` (the inverse of the two rows' Gram matrix),
+        cached. Two near-vertical beams see heave almost in full and a horizontal change only
+        through the sine of the beam angle; this metric counts both alike."""
+        metric = self._metrics.get((a, b))
+        if metric is None:
+            rows = self.matrix[[a, b]]
+            inverse = np.linalg.inv(rows @ rows.T)
+            metric = float(inverse[0, 0]), float(inverse[0, 1]), float(inverse[1, 1])
+            self._metrics[(a, b)] = metric
+        return metric
 
     def complete_three_beam(self, beams: Array) -> Array:
         """Fill one missing beam so that the error velocity is zero (RDI's 3-beam rule)."""

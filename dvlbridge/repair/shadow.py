@@ -49,9 +49,10 @@ A stage worse than one of the later trusted stages is untrusted.
 
 **The sigma** (:meth:`ShadowScorer.sigma`) of a stage's answer is its error in the
 request's cell scaled by the request's agitation: each cell also keeps every
-sample's squared error over ``f^2 + a`` (:func:`agitation`: the measured beams'
-mean square change per sample; ``f`` :attr:`ShadowSettings.agitation_floor_m_s`),
-and the sigma is the square root of that mean times the request's own ``f^2 + a``.
+sample's squared error over ``f^2 + a`` (:func:`agitation`: the mean square change
+per sample of the velocity the two measured beams show; ``f``
+:attr:`ShadowSettings.agitation_floor_m_s`), and the sigma is the square root of that
+mean times the request's own ``f^2 + a``.
 
 The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
 returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step` (the
@@ -73,7 +74,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from dvlbridge.geometry import BeamGeometry
+from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import (
     HISTORY,
     PAIRS,
@@ -96,6 +97,8 @@ def age_bucket(age_s: float) -> int:
 
 #: Intervals between measured ensembles whose median is the vehicle's sampling interval.
 INTERVALS_KEPT = 9
+#: The geometry of a request that carries none (the shipped networks' layout).
+_PAPER = paper_geometry()
 
 
 @dataclass(frozen=True)
@@ -129,9 +132,10 @@ class ShadowSettings:
     # the same for the shadow RMSE where its evidence is significant (leave-one-recording-out)
     shadow_margin: float = 1.1
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
-    # sigma scaled by each request's agitation, this floor (m/s) under the measured beams' RMS
-    # change per sample (None: the cell's RMSE alone; chosen by leave-one-recording-out)
-    agitation_floor_m_s: float | None = 0.003
+    # sigma scaled by each request's agitation, this floor (m/s) under the RMS change per
+    # sample of the velocity the measured beams show (None: the cell's RMSE alone; chosen by
+    # leave-one-recording-out)
+    agitation_floor_m_s: float | None = 0.006
 
 
 @dataclass(eq=False)
@@ -649,18 +653,24 @@ def _pooled(cells: Sequence[_Cell]) -> _Cell:
 
 
 def agitation(request: RepairRequest) -> float:
-    """The mean square change per sample (m²/s²) of the measured beams over the request's
-    last :data:`HISTORY` rows and its current one (0 without a history).
+    """The mean square change per sample and component (m²/s²) of the velocity that the two
+    measured beams show, over the request's last :data:`HISTORY` rows and its current one
+    (0 without a history): the smallest velocity change that explains each step of the two
+    beams (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_metric` of the request's
+    geometry, else the paper layout's), over the two components of their plane.
 
-    Plain floats: it runs on every repair's path, and numpy's per-call cost on eight numbers
-    is many times the arithmetic."""
+    In beam units a change would count by how the beams see it: heave almost in full, a
+    horizontal change through the sine of the beam angle, though both move the free
+    component alike. Plain floats: it runs on every repair's path, and numpy's per-call
+    cost on eight numbers is many times the arithmetic."""
     a, b = request.measured
     rows = request.history[-HISTORY:].tolist()
     if not rows:
         return 0.0
     rows.append(request.beams.tolist())
+    g_aa, g_ab, g_bb = (request.geometry or _PAPER).velocity_metric(a, b)
     total = math.fsum(
-        (after[a] - before[a]) ** 2 + (after[b] - before[b]) ** 2
-        for before, after in itertools.pairwise(rows)
+        g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db
+        for da, db in ((q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows))
     )
     return total / (2 * (len(rows) - 1))

@@ -458,41 +458,69 @@ def test_the_pipeline_says_which_interval_s_priors_it_uses() -> None:
     assert said[0]["sampling_s"] == 1.0 and said[0]["priors_s"] == 1.0
 
 
-def test_agitation_is_the_measured_beams_mean_square_change() -> None:
-    history = np.array([[0.0, 1.0, 5.0, 0.0], [0.0, 1.1, 5.0, 0.0], [0.0, 1.3, 5.0, 0.0]])
-    # beams 2 and 3 measured, changing by 0.1, 0.2, 0.3 and by 0, 0, 0.4
-    beams = np.array([np.nan, 1.6, 5.4, np.nan])
-    request = RepairRequest(history, beams, (0, 3))
-    assert agitation(request) == pytest.approx((0.01 + 0.04 + 0.09 + 0.16) / 6)
-    assert agitation(RepairRequest(np.zeros((0, 4)), beams, (0, 3))) == 0.0
+def test_agitation_is_the_mean_square_change_of_the_velocity_the_measured_beams_show() -> None:
+    geometry = BeamGeometry.create("paper", 20.0)
+    rows = geometry.matrix[[1, 2]]  # beams 1 and 2 measured: their plane is spanned by these
+    steps = [rows.T @ c for c in ([0.1, 0.0], [0.0, -0.2], [0.3, 0.1])]  # velocity changes
+    velocities = np.cumsum([np.array([1.5, 0.2, 0.05]), *steps], axis=0)
+    beams = [geometry.beams(v) for v in velocities]
+    request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], (0, 3), geometry)
+    # in the measured beams' plane the smallest velocity change is the change itself
+    expected = np.mean([float(step @ step) for step in steps]) / 2
+    assert agitation(request) == pytest.approx(expected)
+    assert agitation(RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), geometry)) == 0.0
 
 
-def _stretches(rng: np.random.Generator, n: int) -> list[Array]:
-    """Beams that move by 1 mm/s per sample for 20 samples, then by 20 mm/s for 20, and so on."""
-    beams, out = BEAMS.copy(), []
+def test_a_heave_and_a_horizontal_change_of_one_size_are_one_agitation() -> None:
+    geometry = BeamGeometry.create("paper", 20.0)
+    pair = (1, 3)  # beams 0 and 2, opposite, measured: their plane holds the vertical
+    horizontal = np.cross(geometry.matrix[0], geometry.matrix[2])
+    horizontal = np.cross(horizontal, [0.0, 0.0, 1.0])
+    horizontal /= np.linalg.norm(horizontal)
+    agitations, beam_changes = [], []
+    for direction in (np.array([0.0, 0.0, 1.0]), horizontal):
+        velocities = [np.array([1.5, 0.2, 0.05]) + 0.01 * k * direction for k in range(4)]
+        beams = [geometry.beams(v) for v in velocities]
+        request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], pair, geometry)
+        agitations.append(agitation(request))
+        beam_changes.append(float(np.sum(np.square(beams[1] - beams[0])[[0, 2]])))
+    assert agitations[0] == pytest.approx(agitations[1])
+    assert agitations[0] == pytest.approx(0.01**2 / 2)
+    # the beams themselves see the heave about 7.5 times as strongly (cos² / sin² of 20°)
+    assert beam_changes[0] / beam_changes[1] == pytest.approx(1 / np.tan(np.radians(20.0)) ** 2)
+
+
+PAPER = BeamGeometry.create("paper", 20.0)
+COS_BEAM = math.cos(math.radians(20.0))
+
+
+def _heaving(rng: np.random.Generator, n: int) -> list[Array]:
+    """The beams of a vehicle heaving by 1 mm/s per sample, up or down, for 20 samples, then
+    by 20 mm/s for 20, and so on: each beam changes by the step times the beam angle's cosine."""
+    velocity, out = np.array([1.5, 0.2, 0.05]), []
     for k in range(n):
         step = 0.001 if (k // 20) % 2 == 0 else 0.02
-        beams = beams + step * rng.choice([-1.0, 1.0], 4)
-        out.append(beams)
+        velocity = velocity + np.array([0.0, 0.0, step * rng.choice([-1.0, 1.0])])
+        out.append(PAPER.beams(velocity))
     return out
 
 
-@pytest.mark.parametrize("floor", [None, 0.001])
+@pytest.mark.parametrize("floor", [None, 0.0003])
 def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | None) -> None:
     scorer = ShadowScorer([Offset("hold", 0.0)], ShadowSettings(agitation_floor_m_s=floor))
-    beams = _stretches(np.random.default_rng(5), 400)
+    beams = _heaving(np.random.default_rng(5), 400)
     for k, b in enumerate(beams):
-        scorer.observe(float(k), b).run()
+        scorer.observe(float(k), b, PAPER).run()
     pair = PAIRS[0]
-    calm = RepairRequest.masking(np.array(beams[-24:-21]), beams[-21], pair)
-    agitated = RepairRequest.masking(np.array(beams[-4:-1]), beams[-1], pair)
-    assert (agitation(calm), agitation(agitated)) == pytest.approx((1e-6, 4e-4))
+    calm = RepairRequest.masking(np.array(beams[-24:-21]), beams[-21], pair, PAPER)
+    agitated = RepairRequest.masking(np.array(beams[-4:-1]), beams[-1], pair, PAPER)
+    assert agitation(agitated) / agitation(calm) == pytest.approx(400.0)
     low, high = (scorer.sigma("hold", r, 1.0) for r in (calm, agitated))
     if floor is None:  # the cell's RMSE, whatever the request
         assert low == high == scorer.rmse("hold", pair, 1.0)
-    else:  # the hold's error is the step: 1 and 20 mm/s (below and far above the floor)
-        assert low == pytest.approx(0.001, rel=0.4)
-        assert high == pytest.approx(0.02, rel=0.3)
+    else:  # the hold's error is the beams' step (both steps well above the floor)
+        assert low == pytest.approx(0.001 * COS_BEAM, rel=0.2)
+        assert high == pytest.approx(0.02 * COS_BEAM, rel=0.2)
 
 
 @dataclass(frozen=True)
