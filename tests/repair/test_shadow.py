@@ -13,7 +13,7 @@ from structlog.testing import capture_logs
 
 from dvlbridge import config as config_module
 from dvlbridge.frames import BottomTrack, Ensemble, FixedLeader, VariableLeader
-from dvlbridge.geometry import BeamGeometry
+from dvlbridge.geometry import BeamGeometry, Layout
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pipeline import Pipeline, ensemble_time_s
 from dvlbridge.repair.base import (
@@ -471,23 +471,30 @@ def test_agitation_is_the_mean_square_change_of_the_velocity_the_measured_beams_
     assert agitation(RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), geometry)) == 0.0
 
 
-def test_a_heave_and_a_horizontal_change_of_one_size_are_one_agitation() -> None:
-    geometry = BeamGeometry.create("paper", 20.0)
-    pair = (1, 3)  # beams 0 and 2, opposite, measured: their plane holds the vertical
-    horizontal = np.cross(geometry.matrix[0], geometry.matrix[2])
-    horizontal = np.cross(horizontal, [0.0, 0.0, 1.0])
+@pytest.mark.parametrize(
+    ("layout", "angle", "missing"),
+    # the two measured beams are opposite: their plane holds the vertical
+    [("paper", 20.0, (1, 3)), ("janus", 30.0, (2, 3))],
+)
+def test_a_heave_and_a_horizontal_change_of_one_size_are_one_agitation(
+    layout: Layout, angle: float, missing: tuple[int, int]
+) -> None:
+    geometry = BeamGeometry.create(layout, angle)
+    measured = [i for i in range(4) if i not in missing]
+    normal = np.cross(geometry.matrix[measured[0]], geometry.matrix[measured[1]])
+    horizontal = np.cross(normal, [0.0, 0.0, 1.0])
     horizontal /= np.linalg.norm(horizontal)
     agitations, beam_changes = [], []
     for direction in (np.array([0.0, 0.0, 1.0]), horizontal):
         velocities = [np.array([1.5, 0.2, 0.05]) + 0.01 * k * direction for k in range(4)]
         beams = [geometry.beams(v) for v in velocities]
-        request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], pair, geometry)
+        request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], missing, geometry)
         agitations.append(agitation(request))
-        beam_changes.append(float(np.sum(np.square(beams[1] - beams[0])[[0, 2]])))
+        beam_changes.append(float(np.sum(np.square(beams[1] - beams[0])[measured])))
     assert agitations[0] == pytest.approx(agitations[1])
     assert agitations[0] == pytest.approx(0.01**2 / 2)
-    # the beams themselves see the heave about 7.5 times as strongly (cos² / sin² of 20°)
-    assert beam_changes[0] / beam_changes[1] == pytest.approx(1 / np.tan(np.radians(20.0)) ** 2)
+    # the beams themselves see the heave cos² / sin² of the beam angle as strongly (7.5 at 20°)
+    assert beam_changes[0] / beam_changes[1] == pytest.approx(1 / np.tan(np.radians(angle)) ** 2)
 
 
 PAPER = BeamGeometry.create("paper", 20.0)
