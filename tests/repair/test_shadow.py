@@ -63,6 +63,8 @@ class Failing:
 
 
 BEAMS = np.array([1.0, 0.5, -0.5, -1.0])
+PAPER = BeamGeometry.create("paper", 20.0)
+COS_BEAM = math.cos(math.radians(20.0))
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 
 
@@ -383,7 +385,7 @@ def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() ->
 
 
 def _ensemble(n: int, drop: tuple[int, ...] = ()) -> Ensemble:
-    beams = BeamGeometry.create("paper", 20.0).beams(np.array([1.5, 0.2, 0.05]))
+    beams = PAPER.beams(np.array([1.5, 0.2, 0.05]))
     beams[list(drop)] = np.nan
     return Ensemble(
         FixedLeader(beam_angle_byte=20),
@@ -459,16 +461,15 @@ def test_the_pipeline_says_which_interval_s_priors_it_uses() -> None:
 
 
 def test_agitation_is_the_mean_square_change_of_the_velocity_the_measured_beams_show() -> None:
-    geometry = BeamGeometry.create("paper", 20.0)
-    rows = geometry.matrix[[1, 2]]  # beams 1 and 2 measured: their plane is spanned by these
+    rows = PAPER.matrix[[1, 2]]  # beams 1 and 2 measured: their plane is spanned by these
     steps = [rows.T @ c for c in ([0.1, 0.0], [0.0, -0.2], [0.3, 0.1])]  # velocity changes
     velocities = np.cumsum([np.array([1.5, 0.2, 0.05]), *steps], axis=0)
-    beams = [geometry.beams(v) for v in velocities]
-    request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], (0, 3), geometry)
+    beams = [PAPER.beams(v) for v in velocities]
+    request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], (0, 3), PAPER)
     # in the measured beams' plane the smallest velocity change is the change itself
     expected = np.mean([float(step @ step) for step in steps]) / 2
     assert agitation(request) == pytest.approx(expected)
-    assert agitation(RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), geometry)) == 0.0
+    assert agitation(RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), PAPER)) == 0.0
 
 
 @pytest.mark.parametrize(
@@ -495,10 +496,6 @@ def test_a_heave_and_a_horizontal_change_of_one_size_are_one_agitation(
     assert agitations[0] == pytest.approx(0.01**2 / 2)
     # the beams themselves see the heave cos² / sin² of the beam angle as strongly (7.5 at 20°)
     assert beam_changes[0] / beam_changes[1] == pytest.approx(1 / np.tan(np.radians(angle)) ** 2)
-
-
-PAPER = BeamGeometry.create("paper", 20.0)
-COS_BEAM = math.cos(math.radians(20.0))
 
 
 def _heaving(rng: np.random.Generator, n: int) -> list[Array]:
