@@ -669,8 +669,6 @@ def agitation(request: RepairRequest) -> float:
         return 0.0
     rows.append(request.beams.tolist())
     g_aa, g_ab, g_bb = (request.geometry or _PAPER).velocity_metric(a, b)
-    total = math.fsum(
-        g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db
-        for da, db in ((q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows))
-    )
-    return total / (2 * (len(rows) - 1))
+    steps = [(q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows)]
+    total = math.fsum(g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db for da, db in steps)
+    return total / (2 * len(steps))
