@@ -3,7 +3,9 @@
 By default the Snapir test trajectories 12 and 13, beams synthesised with the
 paper's model; ``--velocity-csv`` evaluates on any ``DVL_trajectoryN.csv``
 style recording instead, and ``--validation`` on the validation tails of
-trajectories 1-11 (:mod:`dvlbridge_lab.evaluation.validation`). Reports the
+trajectories 1-11 (:mod:`dvlbridge_lab.evaluation.validation`), with
+``--loro-models`` the kept leave-one-recording-out folds
+(:mod:`dvlbridge_lab.evaluation.folds`). Reports the
 paper's four metrics on the velocity norm plus the velocity-vector RMSE, for
 each missing pair and their mean (paper protocol), the RMSEs under sustained
 outages, and the calibration of the covariance the bridge would send. The
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -24,7 +27,7 @@ import numpy as np
 
 from dvlbridge import logs
 from dvlbridge.config import RepairConfig
-from dvlbridge.errors import ConfigError
+from dvlbridge.errors import ConfigError, ModelError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator, pair_label
 from dvlbridge.repair.chain import (
@@ -37,10 +40,11 @@ from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.snapir import TEST_TRAJECTORIES, BeamModel, velocity_csv
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
+from dvlbridge_lab.evaluation.folds import score_kept_folds
 from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
-from dvlbridge_lab.evaluation.validation import markdown, summary, validate
-from dvlbridge_lab.training.dataset import Recording, recording, snapir_recordings
+from dvlbridge_lab.evaluation.validation import TailScores, markdown, summary, validate
+from dvlbridge_lab.training.dataset import INTERVALS, Recording, recording, snapir_recordings
 from dvlbridge_lab.training.priors import validation_tails
 
 #: The paper's three first, then every other stage.
@@ -73,6 +77,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "chain warmed on the recording's first 80 %%",
     )
     parser.add_argument(
+        "--loro-models",
+        type=Path,
+        help="with --validation: score again the folds that `dvlbridge train --loro FILE --chain "
+        "--loro-models DIR` kept in DIR, each fold's default chain and its stages on its "
+        "held-out trajectory, the chain's priors measured on the other trajectories' tails "
+        "(--estimators, --chain-order and --chain-priors do not apply)",
+    )
+    parser.add_argument(
+        "--intervals",
+        type=_intervals,
+        help="with --loro-models: the sampling intervals (s) the held-out trajectories are "
+        f"scored at, comma-separated (default: {','.join(f'{i:g}' for i in INTERVALS)})",
+    )
+    parser.add_argument(
         "--chain-priors",
         choices=("loro", "none"),
         default="loro",
@@ -85,6 +103,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stages of the `chain` estimator, in order (default: the configured default, "
         f"{','.join(RepairConfig().order)})",
     )
+
+
+def _intervals(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"need positive intervals in seconds, got {text!r}")
+    return values
 
 
 def sampling_interval(time: np.ndarray[Any, Any], path: Path) -> float:
@@ -128,6 +156,18 @@ def _available(stages: Sequence[Estimator | UnavailableStage]) -> list[Estimator
 
 def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
     """``--validation``: the chain and the single stages on every validation tail."""
+    if args.loro_models is not None:
+        try:
+            scores = score_kept_folds(
+                args.loro_models, paper_geometry(), intervals=args.intervals or INTERVALS
+            )
+        except ModelError as err:
+            sys.stderr.write(f"{err}\n")
+            return 2
+        return _write_validation(args, scores)
+    if args.intervals is not None:
+        sys.stderr.write("--intervals needs --loro-models\n")
+        return 2
     order = [n for n in args.chain_order.split(",") if n]
     try:
         chain_stages = _available(load_stages(order, args.models))
@@ -146,6 +186,10 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
         settings=ShadowSettings(),
         priors=args.chain_priors,
     )
+    return _write_validation(args, scores)
+
+
+def _write_validation(args: argparse.Namespace, scores: Sequence[TailScores]) -> int:
     if args.json:
         out = {"tails": [s.as_json() for s in scores], "summary": summary(scores)}
         sys.stdout.write(json.dumps(out, indent=2) + "\n")

@@ -79,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--loro-models",
         type=Path,
         default=None,
-        help="with --loro --chain: keep each fold's networks (ONNX) here, in without-N/",
+        help="with --loro --chain: keep each fold's networks (ONNX) here, in without-N/ with "
+        "fold.json, for `dvlbridge eval --validation --loro-models DIR`",
     )
     parser.add_argument(
         "--jobs",

@@ -8,7 +8,7 @@ and the beam vector at k (the one that loses two beams).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,11 +92,16 @@ INTERVALS = (1.0, 0.5, 2.0)
 
 
 def variants(
-    rec: Recording, geometry: BeamGeometry, model: BeamModel, seed: int
+    rec: Recording,
+    geometry: BeamGeometry,
+    model: BeamModel,
+    seed: int,
+    intervals: Sequence[float] = INTERVALS,
 ) -> dict[str, Recording]:
-    """The recording as recorded and resampled at each of :data:`INTERVALS`, keyed "1s" etc."""
+    """The recording as recorded and resampled at each of ``intervals`` (s), keyed "1s",
+    "0.5s" etc."""
     out = {}
-    for interval in INTERVALS:
+    for interval in intervals:
         if interval == 1.0:
             out["1s"] = rec
             continue

@@ -26,13 +26,11 @@ import torch
 from dvlbridge import logs
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
-from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Normalisation
-from dvlbridge.repair.registry import DEFAULT_ORDER
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
-from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
+from dvlbridge_lab.evaluation.folds import Fold, fold_folder, fold_stages
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
 from dvlbridge_lab.evaluation.validation import TailScores, held_out, summary
 from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
@@ -80,8 +78,8 @@ def _fold(
     rng = np.random.default_rng([config.seed, held.number])
     scores: list[TailScores] = []
     with tempfile.TemporaryDirectory() as temporary:
-        exported = Path(temporary) if keep is None else keep / f"without-{number}"
-        trained: dict[str, Estimator] = {}
+        exported = Path(temporary) if keep is None else fold_folder(keep, number)
+        sigma: dict[str, float] = {}
         for name in config.networks:
             label = f"{name} without {held.number}"
             result = fit_network_on(
@@ -99,12 +97,12 @@ def _fold(
             progress.flush()
             if chain:
                 exported.mkdir(parents=True, exist_ok=True)
-                path = exported / f"{name}.onnx"
-                export(result.net, path, config.history)
-                session = open_session(path)
-                trained[name] = OnnxEstimator(name, result.best_val_rmse, config.history, session)
+                export(result.net, exported / f"{name}.onnx", config.history)
+                sigma[name] = result.best_val_rmse
         if chain:
-            out["chain"], scores = _chain_fold(number, trained, config, geometry)
+            fold = Fold(number, tuple(config.trajectories), config.seed, sigma)
+            fold.write(exported)
+            out["chain"], scores = _chain_fold(number, fold.networks(exported), config, geometry)
             progress.write(f"chain without {held.number}: {out['chain']['ratio']}\n")
     return out, scores
 
@@ -115,16 +113,14 @@ def _chain_fold(
     """The default chain, its networks this fold's (the stages it did not train are the
     shipped ones), on trajectory ``number``'s validation tails (:func:`held_out`): what
     the fold reports of it, and its scores."""
-    shipped = [n for n in DEFAULT_ORDER if n not in trained]
-    loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
-    stages = [trained.get(n) or loaded[n] for n in DEFAULT_ORDER if n in trained or n in loaded]
+    stages, shipped = fold_stages(trained)
     tails = validation_tails(
         config.trajectories, geometry=geometry, model=config.beam_model, seed=config.seed
     )
     scores = held_out(stages, tails, number, geometry, ShadowSettings())
     report = {
         "order": [s.name for s in stages],
-        "shipped": [n for n in shipped if n in loaded],
+        "shipped": shipped,
         "tails": [t.as_json() for t in scores],
         "ratio": {t.variant: t.ratio for t in scores},
     }

@@ -80,15 +80,17 @@ def validation_tails(
     model: BeamModel | None = None,
     seed: int = 0,
     fraction: float = VALIDATION_FRACTION,
+    intervals: Sequence[float] = INTERVALS,
 ) -> list[Tail]:
-    """Every trajectory as recorded and resampled (:func:`variants`), with its tail's start;
-    the 1 s tails are the training's validation data (same seed, same beams)."""
+    """Every trajectory as recorded and resampled (:func:`variants`, at ``intervals``), with
+    its tail's start; the 1 s tails are the training's validation data (same seed, same
+    beams)."""
     geometry = geometry or paper_geometry()
     model = model or BeamModel()
     out = []
     for rec in snapir_recordings(trajectories, geometry, model, seed):
-        found = variants(rec, geometry, model, seed)
-        for interval, (key, variant) in zip(INTERVALS, found.items(), strict=True):
+        found = variants(rec, geometry, model, seed, intervals)
+        for interval, (key, variant) in zip(intervals, found.items(), strict=True):
             head, _ = split(variant, fraction)
             out.append(Tail(rec.number, key, interval, variant, len(head.beams)))
     return out

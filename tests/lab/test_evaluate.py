@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dvlbridge.cli import main
+from dvlbridge.errors import ModelError
 from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.registry import STAGE_NAMES
@@ -18,6 +19,7 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.chain import CHAIN
+from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, kept_folds
 from dvlbridge_lab.evaluation.validation import (
     held_out,
     loro_priors,
@@ -211,3 +213,49 @@ def test_a_held_out_trajectory_is_scored_with_the_other_trajectories_priors() ->
     assert [s.number for s in held] == [2]
     every = validate(stages, stages, tails, paper_geometry(), settings=settings, priors="loro")
     assert held[0].as_json() == every[1].as_json()
+
+
+def test_a_fold_description_reads_back_and_bad_ones_are_refused(tmp_path: Path) -> None:
+    fold = Fold(3, (1, 2, 3), 7, {"libeamsnet": 0.021, "outagenet": 0.09})
+    fold.write(tmp_path)
+    assert Fold.read(tmp_path) == fold
+    with pytest.raises(ModelError, match="cannot read"):
+        Fold.read(tmp_path / "nowhere")
+    (tmp_path / FOLD_FILE).write_text('{"held_out": 3, "seed": 0}')
+    with pytest.raises(ModelError, match="not a fold description"):
+        Fold.read(tmp_path)
+    Fold(4, (1, 2, 3), 0, {}).write(tmp_path)
+    with pytest.raises(ModelError, match="trajectory 4 is not among"):
+        Fold.read(tmp_path)
+    with pytest.raises(ModelError, match=r"libeamsnet\.onnx"):  # its network's file is missing
+        fold.networks(tmp_path)
+
+
+def test_kept_folds_are_found_by_held_out_trajectory(tmp_path: Path) -> None:
+    for name in ("without-10", "without-2", "notes", "without-x"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "without-3").write_text("a file, not a fold")
+    assert [p.name for p in kept_folds(tmp_path)] == ["without-2", "without-10"]
+    with pytest.raises(ModelError, match="no kept folds"):
+        kept_folds(tmp_path / "notes")
+    with pytest.raises(ModelError, match="no kept folds"):
+        kept_folds(tmp_path / "nowhere")
+
+
+def test_held_out_scores_only_the_held_out_trajectory(tmp_path: Path) -> None:
+    tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
+    stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0)]
+    with pytest.raises(ValueError, match="trajectory 1's"):
+        held_out(stages, tails, 1, paper_geometry(), ShadowSettings(), scored=tails[1:])
+
+
+def test_rescoring_kept_folds_refuses_what_it_cannot_do(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", "--validation", "--intervals", "0.75"]) == 2
+    assert "--intervals needs --loro-models" in capsys.readouterr().err
+    assert main(["eval", "--validation", "--loro-models", str(tmp_path)]) == 2
+    assert "no kept folds" in capsys.readouterr().err
+    for bad in ("0", "-1,1", "x", "nan"):
+        with pytest.raises(SystemExit):
+            main(["eval", "--validation", "--loro-models", str(tmp_path), "--intervals", bad])

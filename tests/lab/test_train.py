@@ -174,10 +174,15 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
 ) -> None:
     """Two folds at once, each in its own process: every stage and the chain scored on
     each held-out trajectory, the chain with that fold's network; the chain's debug log
-    stays out of the output, in the workers too."""
-    out = tmp_path / "loro.json"
+    stays out of the output, in the workers too. The kept folds, scored again by
+    ``dvlbridge eval --validation --loro-models``, give the run's own scores, and other
+    sampling intervals too."""
+    out, kept = tmp_path / "loro.json", tmp_path / "folds"
     argv = ["train", "--loro", str(out), "--chain", "--jobs", "2", "--networks", "libeamsnet"]
+    argv += ["--loro-models", str(kept)]
     assert main([*argv, "--epochs", "1", "--max-steps", "2", "--trajectories", "1,2,3"]) == 0
+    kept_files = sorted(p.name for p in (kept / "without-2").iterdir())
+    assert kept_files == ["fold.json", "libeamsnet.onnx"]
     result = json.loads(out.read_text())
     assert list(result["folds"]) == ["1", "2", "3"]
     for number, fold in result["folds"].items():
@@ -192,6 +197,15 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     summary = result["chain_summary"]["1s"]
     assert summary["recordings"]["paper"] == 3
     assert set(summary["mean_vector_rmse"]) == {"chain", *chain["order"]}
+    rescore = ["eval", "--validation", "--loro-models", str(kept), "--json"]
+    assert main([*rescore, "--intervals", "2,1.5"]) == 0  # the shortest tails, to keep it quick
+    again = json.loads(capfd.readouterr().out)
+    run = [t for fold in result["folds"].values() for t in fold["chain"]["tails"]]
+    scored = [t for t in again["tails"] if t["variant"] == "2s"]
+    assert scored == [t for t in run if t["variant"] == "2s"]
+    odd = [t for t in again["tails"] if t["variant"] == "1.5s"]
+    assert [t["trajectory"] for t in odd] == [1, 2, 3]
+    assert all(r is not None and r > 0 for t in odd for r in t["ratio"].values())
 
 
 def test_leave_one_out_refuses_no_jobs(tmp_path: Path) -> None:

@@ -1,0 +1,130 @@
+"""Leave-one-recording-out folds kept on disk, scored again without training.
+
+``dvlbridge train --loro FILE --chain --loro-models DIR`` keeps each fold's
+networks in ``DIR/without-N/``: their ONNX files and ``fold.json``, which
+names the held-out trajectory, the trajectories and seed of the run, and each
+network's validation RMSE (its ``beam_sigma``). ``dvlbridge eval --validation
+--loro-models DIR`` scores each fold's default chain again on its held-out
+trajectory, with the shipped shadow settings, as recorded and resampled at
+any sampling intervals: the validation that decides, for code or intervals
+the training run did not score. As in the run, the chain's priors are measured
+on the other trajectories' validation tails at the shipped intervals
+(0.5, 1 and 2 s), and the single stages are the chain's own.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from dvlbridge.errors import ModelError
+from dvlbridge.geometry import BeamGeometry
+from dvlbridge.repair.base import HISTORY, Estimator
+from dvlbridge.repair.chain import UnavailableStage, load_stages
+from dvlbridge.repair.registry import DEFAULT_ORDER
+from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
+from dvlbridge_lab.evaluation.validation import TailScores, held_out
+from dvlbridge_lab.training.dataset import INTERVALS
+from dvlbridge_lab.training.priors import validation_tails
+
+#: A kept fold's description, beside its ONNX files.
+FOLD_FILE = "fold.json"
+_FOLDER = re.compile(r"without-(\d+)")
+
+
+def fold_folder(root: Path, number: int) -> Path:
+    return root / f"without-{number}"
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One kept fold: the held-out trajectory, the run's trajectories and seed, and each
+    network's ``beam_sigma`` (its ONNX file is ``<name>.onnx`` beside :data:`FOLD_FILE`)."""
+
+    held_out: int
+    trajectories: tuple[int, ...]
+    seed: int
+    beam_sigma: Mapping[str, float]
+
+    def write(self, folder: Path) -> None:
+        body = {
+            "held_out": self.held_out,
+            "trajectories": list(self.trajectories),
+            "seed": self.seed,
+            "networks": {name: {"beam_sigma": s} for name, s in self.beam_sigma.items()},
+        }
+        (folder / FOLD_FILE).write_text(json.dumps(body, indent=2) + "\n")
+
+    @classmethod
+    def read(cls, folder: Path) -> Fold:
+        path = folder / FOLD_FILE
+        try:
+            body = json.loads(path.read_text())
+            fold = cls(
+                held_out=int(body["held_out"]),
+                trajectories=tuple(int(n) for n in body["trajectories"]),
+                seed=int(body["seed"]),
+                beam_sigma={n: float(e["beam_sigma"]) for n, e in body["networks"].items()},
+            )
+        except OSError as err:
+            raise ModelError(f"{path}: cannot read it: {err}") from err
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            raise ModelError(f"{path}: not a fold description: {err!r}") from err
+        if fold.held_out not in fold.trajectories:
+            raise ModelError(f"{path}: trajectory {fold.held_out} is not among the run's")
+        return fold
+
+    def networks(self, folder: Path) -> dict[str, Estimator]:
+        """The fold's networks, from their ONNX files in ``folder``."""
+        return {
+            name: OnnxEstimator(name, sigma, HISTORY, open_session(folder / f"{name}.onnx"))
+            for name, sigma in self.beam_sigma.items()
+        }
+
+
+def fold_stages(trained: Mapping[str, Estimator]) -> tuple[list[Estimator], list[str]]:
+    """The default chain's stages, the ``trained`` networks where given and the shipped
+    stages otherwise (an unavailable shipped stage is left out), and the names of the
+    shipped ones it holds."""
+    shipped = [n for n in DEFAULT_ORDER if n not in trained]
+    loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
+    stages = [trained.get(n) or loaded[n] for n in DEFAULT_ORDER if n in trained or n in loaded]
+    return stages, [n for n in shipped if n in loaded]
+
+
+def kept_folds(root: Path) -> list[Path]:
+    """The fold folders under ``root``, by held-out trajectory."""
+    entries = list(root.iterdir()) if root.is_dir() else []
+    found = sorted(
+        (int(m.group(1)), p) for p in entries if p.is_dir() and (m := _FOLDER.fullmatch(p.name))
+    )
+    if not found:
+        raise ModelError(f"{root}: no kept folds (without-N/ folders) in it")
+    return [p for _, p in found]
+
+
+def score_kept_folds(
+    root: Path,
+    geometry: BeamGeometry,
+    *,
+    intervals: Sequence[float] = INTERVALS,
+    settings: ShadowSettings | None = None,
+) -> list[TailScores]:
+    """Every kept fold's default chain and its stages on the fold's held-out trajectory,
+    as recorded and resampled at ``intervals``."""
+    scores: list[TailScores] = []
+    for folder in kept_folds(root):
+        fold = Fold.read(folder)
+        stages, _ = fold_stages(fold.networks(folder))
+        tails = validation_tails(fold.trajectories, geometry=geometry, seed=fold.seed)
+        scored = validation_tails(
+            [fold.held_out], geometry=geometry, seed=fold.seed, intervals=intervals
+        )
+        scores += held_out(
+            stages, tails, fold.held_out, geometry, settings or ShadowSettings(), scored=scored
+        )
+    return scores
