@@ -15,6 +15,7 @@ on the other trajectories' validation tails at the shipped intervals
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
-from dvlbridge.repair.registry import DEFAULT_ORDER
+from dvlbridge.repair.registry import DEFAULT_ORDER, network_names
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge_lab.evaluation.validation import TailScores, held_out
@@ -76,6 +77,11 @@ class Fold:
             raise ModelError(f"{path}: not a fold description: {err!r}") from err
         if fold.held_out not in fold.trajectories:
             raise ModelError(f"{path}: trajectory {fold.held_out} is not among the run's")
+        unknown = sorted(set(fold.beam_sigma) - set(network_names()))
+        if unknown:
+            raise ModelError(f"{path}: no such networks: {', '.join(unknown)}")
+        if not all(math.isfinite(s) and s > 0 for s in fold.beam_sigma.values()):
+            raise ModelError(f"{path}: every beam_sigma must be a positive number of m/s")
         return fold
 
     def networks(self, folder: Path) -> dict[str, Estimator]:

@@ -227,6 +227,12 @@ def test_a_fold_description_reads_back_and_bad_ones_are_refused(tmp_path: Path) 
     Fold(4, (1, 2, 3), 0, {}).write(tmp_path)
     with pytest.raises(ModelError, match="trajectory 4 is not among"):
         Fold.read(tmp_path)
+    Fold(3, (1, 2, 3), 0, {"average": 0.1, "bignet": 0.1}).write(tmp_path)
+    with pytest.raises(ModelError, match="no such networks: average, bignet"):
+        Fold.read(tmp_path)
+    Fold(3, (1, 2, 3), 0, {"libeamsnet": math.nan}).write(tmp_path)
+    with pytest.raises(ModelError, match="positive"):
+        Fold.read(tmp_path)
     with pytest.raises(ModelError, match=r"libeamsnet\.onnx"):  # its network's file is missing
         fold.networks(tmp_path)
 
