@@ -16,6 +16,7 @@ outages, and the calibration of the covariance the bridge would send. The
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -49,6 +50,8 @@ from dvlbridge_lab.training.priors import validation_tails
 
 #: The paper's three first, then every other stage.
 DEFAULT_ESTIMATORS = (*DEFAULT_ORDER, *(n for n in STAGE_NAMES if n not in DEFAULT_ORDER), CHAIN)
+#: The chain's shadow settings that ``--shadow`` can change.
+SHADOW_KEYS = tuple(f.name for f in dataclasses.fields(ShadowSettings))
 #: Seed of the synthesised test beams (independent of the training noise by construction).
 DEFAULT_SEED = 2024
 
@@ -91,6 +94,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"scored at, comma-separated (default: {','.join(f'{i:g}' for i in INTERVALS)})",
     )
     parser.add_argument(
+        "--shadow",
+        type=_shadow_setting,
+        action="append",
+        metavar="KEY=VALUE",
+        help="a shadow-scoring setting of the `chain` estimator other than the shipped one, "
+        f"repeatable; KEY one of {', '.join(SHADOW_KEYS)} (agitation_floor_m_s=none: no "
+        "agitation scaling)",
+    )
+    parser.add_argument(
         "--chain-priors",
         choices=("loro", "none"),
         default="loro",
@@ -103,6 +115,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stages of the `chain` estimator, in order (default: the configured default, "
         f"{','.join(RepairConfig().order)})",
     )
+
+
+def _shadow_setting(text: str) -> tuple[str, float | None]:
+    key, sep, value = text.partition("=")
+    if not sep or key not in SHADOW_KEYS:
+        raise argparse.ArgumentTypeError(
+            f"need KEY=VALUE, KEY one of {', '.join(SHADOW_KEYS)}; got {text!r}"
+        )
+    if key == "agitation_floor_m_s" and value == "none":
+        return key, None
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not number >= 0:
+        raise argparse.ArgumentTypeError(f"{key} needs a number >= 0, got {value!r}")
+    return key, number
+
+
+def _settings(args: argparse.Namespace) -> ShadowSettings:
+    """The chain's shadow settings: the shipped ones with ``--shadow``'s changes."""
+    return ShadowSettings(**dict(args.shadow or []))
 
 
 def _intervals(text: str) -> tuple[float, ...]:
@@ -141,10 +175,12 @@ def _recordings(
     return out, intervals
 
 
-def _chain_factory(order: Sequence[str], models: Path | None) -> Callable[[], RepairChain]:
+def _chain_factory(
+    order: Sequence[str], models: Path | None, settings: ShadowSettings
+) -> Callable[[], RepairChain]:
     """Fresh chains of the ``order`` stages (loaded once) with the manifest's shadow priors,
     each with its own shadow state."""
-    return chain_factory(*load_chain_stages(order, models))
+    return chain_factory(*load_chain_stages(order, models), settings)
 
 
 def _available(stages: Sequence[Estimator | UnavailableStage]) -> list[Estimator]:
@@ -159,7 +195,10 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
     if args.loro_models is not None:
         try:
             scores = score_kept_folds(
-                args.loro_models, paper_geometry(), intervals=args.intervals or INTERVALS
+                args.loro_models,
+                paper_geometry(),
+                intervals=args.intervals or INTERVALS,
+                settings=_settings(args),
             )
         except ModelError as err:
             sys.stderr.write(f"{err}\n")
@@ -183,7 +222,7 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
         stages,
         validation_tails(),
         paper_geometry(),
-        settings=ShadowSettings(),
+        settings=_settings(args),
         priors=args.chain_priors,
     )
     return _write_validation(args, scores)
@@ -309,7 +348,9 @@ def run(args: argparse.Namespace) -> int:
             load_stages([n for n in names if n != CHAIN], args.models) if names != [CHAIN] else []
         )
         make_chain = (
-            _chain_factory([n for n in args.chain_order.split(",") if n], args.models)
+            _chain_factory(
+                [n for n in args.chain_order.split(",") if n], args.models, _settings(args)
+            )
             if CHAIN in names
             else None
         )

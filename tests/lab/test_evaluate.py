@@ -265,3 +265,25 @@ def test_rescoring_kept_folds_refuses_what_it_cannot_do(
     for bad in ("0", "-1,1", "x", "nan"):
         with pytest.raises(SystemExit):
             main(["eval", "--validation", "--loro-models", str(tmp_path), "--intervals", bad])
+
+
+def test_shadow_settings_reach_the_chain(
+    recording_csv: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--shadow`` changes the chain's shadow scoring: without the agitation scaling its
+    covariance, and so its calibration, is another; the single stages are untouched."""
+    argv = ["eval", "--json", "--estimators", "constrained,chain"]
+    argv += ["--chain-order", "constrained,average", "--velocity-csv", str(recording_csv)]
+    runs = []
+    for extra in ([], ["--shadow", "agitation_floor_m_s=none", "--shadow", "margin=1.5"]):
+        assert main([*argv, *extra]) == 0
+        runs.append(json.loads(capsys.readouterr().out)["estimators"])
+    shipped, changed = runs
+    assert changed["constrained"] == shipped["constrained"]
+    assert changed["chain"]["calibration"] != shipped["chain"]["calibration"]
+
+
+@pytest.mark.parametrize("bad", ["margin", "margin=x", "bogus=1", "z=-1", "z=nan", "z=none"])
+def test_bad_shadow_settings_are_refused(bad: str) -> None:
+    with pytest.raises(SystemExit):
+        main(["eval", "--estimators", "chain", "--shadow", bad])
