@@ -85,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --validation: score again the folds that `dvlbridge train --loro FILE --chain "
         "--loro-models DIR` kept in DIR, each fold's default chain and its stages on its "
         "held-out trajectory, the chain's priors measured on the other trajectories' tails "
-        "(--estimators, --chain-order and --chain-priors do not apply)",
+        "(--estimators and --chain-priors do not apply)",
     )
     parser.add_argument(
         "--intervals",
@@ -132,6 +132,11 @@ def _shadow_setting(text: str) -> tuple[str, float | None]:
     if not number >= 0:
         raise argparse.ArgumentTypeError(f"{key} needs a number >= 0, got {value!r}")
     return key, number
+
+
+def _order(args: argparse.Namespace) -> list[str]:
+    """The ``chain`` estimator's stages, in order."""
+    return [n for n in args.chain_order.split(",") if n]
 
 
 def _settings(args: argparse.Namespace) -> ShadowSettings:
@@ -199,15 +204,17 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
                 paper_geometry(),
                 intervals=args.intervals or INTERVALS,
                 settings=_settings(args),
+                order=_order(args),
+                warn=lambda text: sys.stderr.write(f"warning: {text}\n"),
             )
-        except ModelError as err:
+        except (ConfigError, ModelError) as err:
             sys.stderr.write(f"{err}\n")
             return 2
         return _write_validation(args, scores)
     if args.intervals is not None:
         sys.stderr.write("--intervals needs --loro-models\n")
         return 2
-    order = [n for n in args.chain_order.split(",") if n]
+    order = _order(args)
     try:
         chain_stages = _available(load_stages(order, args.models))
         stages = _available(load_stages([n for n in names if n != CHAIN], args.models))
@@ -348,11 +355,7 @@ def run(args: argparse.Namespace) -> int:
             load_stages([n for n in names if n != CHAIN], args.models) if names != [CHAIN] else []
         )
         make_chain = (
-            _chain_factory(
-                [n for n in args.chain_order.split(",") if n], args.models, _settings(args)
-            )
-            if CHAIN in names
-            else None
+            _chain_factory(_order(args), args.models, _settings(args)) if CHAIN in names else None
         )
     except ConfigError as err:
         sys.stderr.write(f"{err}\n")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,13 +92,15 @@ class Fold:
         }
 
 
-def fold_stages(trained: Mapping[str, Estimator]) -> tuple[list[Estimator], list[str]]:
-    """The default chain's stages, the ``trained`` networks where given and the shipped
+def fold_stages(
+    trained: Mapping[str, Estimator], order: Sequence[str] = DEFAULT_ORDER
+) -> tuple[list[Estimator], list[str]]:
+    """The chain's stages in ``order``, the ``trained`` networks where given and the shipped
     stages otherwise (an unavailable shipped stage is left out), and the names of the
     shipped ones it holds."""
-    shipped = [n for n in DEFAULT_ORDER if n not in trained]
+    shipped = [n for n in order if n not in trained]
     loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
-    stages = [trained.get(n) or loaded[n] for n in DEFAULT_ORDER if n in trained or n in loaded]
+    stages = [trained.get(n) or loaded[n] for n in order if n in trained or n in loaded]
     return stages, [n for n in shipped if n in loaded]
 
 
@@ -119,13 +121,21 @@ def score_kept_folds(
     *,
     intervals: Sequence[float] = INTERVALS,
     settings: ShadowSettings | None = None,
+    order: Sequence[str] = DEFAULT_ORDER,
+    warn: Callable[[str], object] = lambda _: None,
 ) -> list[TailScores]:
-    """Every kept fold's default chain and its stages on the fold's held-out trajectory,
-    as recorded and resampled at ``intervals``."""
+    """Every kept fold's chain of ``order`` and its stages on the fold's held-out trajectory,
+    as recorded and resampled at ``intervals``. A network of ``order`` the fold did not
+    train is the shipped one, which has seen every trajectory: ``warn`` is told."""
     scores: list[TailScores] = []
     for folder in kept_folds(root):
         fold = Fold.read(folder)
-        stages, _ = fold_stages(fold.networks(folder))
+        stages, shipped = fold_stages(fold.networks(folder), order)
+        if seen := [n for n in shipped if n in network_names()]:
+            warn(
+                f"{folder.name}: {', '.join(seen)} shipped, not trained without "
+                f"trajectory {fold.held_out}: it has seen the recording it is scored on"
+            )
         tails = validation_tails(fold.trajectories, geometry=geometry, seed=fold.seed)
         scored = validation_tails(
             [fold.held_out], geometry=geometry, seed=fold.seed, intervals=intervals

@@ -19,7 +19,7 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.chain import CHAIN
-from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, kept_folds
+from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds
 from dvlbridge_lab.evaluation.validation import (
     held_out,
     loro_priors,
@@ -287,3 +287,21 @@ def test_shadow_settings_reach_the_chain(
 def test_bad_shadow_settings_are_refused(bad: str) -> None:
     with pytest.raises(SystemExit):
         main(["eval", "--estimators", "chain", "--shadow", bad])
+
+
+def test_a_folds_chain_takes_the_given_order_and_names_what_it_did_not_train() -> None:
+    trained: dict[str, Estimator] = {"constrained": ConstrainedEstimator(paper_geometry(), 0.5)}
+    stages, shipped = fold_stages(trained, ["average", "constrained"])
+    assert [s.name for s in stages] == ["average", "constrained"]
+    assert stages[1] is trained["constrained"] and shipped == ["average"]
+
+
+def test_rescoring_kept_folds_refuses_an_unknown_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "without-1"
+    folder.mkdir()
+    Fold(1, (1, 2, 3), 0, {}).write(folder)
+    argv = ["eval", "--validation", "--loro-models", str(tmp_path), "--chain-order", "bignet"]
+    assert main(argv) == 2
+    assert "bignet" in capsys.readouterr().err

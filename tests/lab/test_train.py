@@ -199,7 +199,10 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     assert set(summary["mean_vector_rmse"]) == {"chain", *chain["order"]}
     rescore = ["eval", "--validation", "--loro-models", str(kept), "--json"]
     assert main([*rescore, "--intervals", "2,1.5"]) == 0  # the shortest tails, to keep it quick
-    again = json.loads(capfd.readouterr().out)
+    printed = capfd.readouterr()
+    again = json.loads(printed.out)
+    warned = "without-3: missbeamnet, outagenet shipped, not trained without trajectory 3"
+    assert warned in printed.err
     run = [t for fold in result["folds"].values() for t in fold["chain"]["tails"]]
     scored = [t for t in again["tails"] if t["variant"] == "2s"]
     assert scored == [t for t in run if t["variant"] == "2s"]
