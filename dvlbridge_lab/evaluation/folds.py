@@ -28,6 +28,7 @@ from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.registry import DEFAULT_ORDER, network_names
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
+from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.validation import TailScores, held_out
 from dvlbridge_lab.training.dataset import INTERVALS
 from dvlbridge_lab.training.priors import validation_tails
@@ -115,6 +116,29 @@ def kept_folds(root: Path) -> list[Path]:
     return [p for _, p in found]
 
 
+def score_fold(
+    fold: Fold,
+    networks: Mapping[str, Estimator],
+    geometry: BeamGeometry,
+    *,
+    settings: ShadowSettings,
+    order: Sequence[str] = DEFAULT_ORDER,
+    intervals: Sequence[float] = INTERVALS,
+    model: BeamModel | None = None,
+) -> tuple[list[Estimator], list[str], list[TailScores]]:
+    """The chain of ``order`` (the fold's ``networks`` where it has them, the shipped stages
+    otherwise) and each of its stages on the fold's held-out trajectory, as recorded and
+    resampled at ``intervals``, the chain's priors measured on the other trajectories'
+    tails at the shipped intervals: the stages, the names of the shipped ones, the scores."""
+    stages, shipped = fold_stages(networks, order)
+    others = [n for n in fold.trajectories if n != fold.held_out]
+    tails = validation_tails(others, geometry=geometry, model=model, seed=fold.seed)
+    tails += validation_tails(
+        [fold.held_out], geometry=geometry, model=model, seed=fold.seed, intervals=intervals
+    )
+    return stages, shipped, held_out(stages, tails, fold.held_out, geometry, settings)
+
+
 def score_kept_folds(
     root: Path,
     geometry: BeamGeometry,
@@ -124,23 +148,23 @@ def score_kept_folds(
     order: Sequence[str] = DEFAULT_ORDER,
     warn: Callable[[str], object] = lambda _: None,
 ) -> list[TailScores]:
-    """Every kept fold's chain of ``order`` and its stages on the fold's held-out trajectory,
-    as recorded and resampled at ``intervals``. A network of ``order`` the fold did not
-    train is the shipped one, which has seen every trajectory: ``warn`` is told."""
+    """:func:`score_fold` of every kept fold. A network of ``order`` the fold did not train
+    is the shipped one, which has seen every trajectory: ``warn`` is told."""
     scores: list[TailScores] = []
     for folder in kept_folds(root):
         fold = Fold.read(folder)
-        stages, shipped = fold_stages(fold.networks(folder), order)
+        _, shipped, fold_scores = score_fold(
+            fold,
+            fold.networks(folder),
+            geometry,
+            settings=settings or ShadowSettings(),
+            order=order,
+            intervals=intervals,
+        )
         if seen := [n for n in shipped if n in network_names()]:
             warn(
                 f"{folder.name}: {', '.join(seen)} shipped, not trained without "
                 f"trajectory {fold.held_out}: it has seen the recording it is scored on"
             )
-        tails = validation_tails(fold.trajectories, geometry=geometry, seed=fold.seed)
-        scored = validation_tails(
-            [fold.held_out], geometry=geometry, seed=fold.seed, intervals=intervals
-        )
-        scores += held_out(
-            stages, tails, fold.held_out, geometry, settings or ShadowSettings(), scored=scored
-        )
+        scores += fold_scores
     return scores

@@ -65,16 +65,11 @@ def held_out(
     number: int,
     geometry: BeamGeometry,
     settings: ShadowSettings,
-    *,
-    scored: Sequence[Tail] | None = None,
 ) -> list[TailScores]:
-    """The chain of ``stages`` and each of them on trajectory ``number``'s tails (or on
-    ``scored``, that trajectory's at other sampling intervals), the chain's priors
-    measured on the other trajectories' ``tails`` (leave-one-recording-out with networks
-    that never saw ``number``)."""
-    held = [t for t in tails if t.number == number] if scored is None else list(scored)
-    if any(t.number != number for t in held):
-        raise ValueError(f"held_out: every scored tail must be trajectory {number}'s")
+    """The chain of ``stages`` and each of them on trajectory ``number``'s tails, the
+    chain's priors measured on the other trajectories' tails (leave-one-recording-out
+    with networks that never saw ``number``)."""
+    held = [t for t in tails if t.number == number]
     others = [t for t in tails if t.number != number]
     priors = shadow_priors(others, [tail_rmse(stages, t) for t in others])
     return _scored(stages, stages, held, geometry, settings=settings, priors=[priors] * len(held))

@@ -30,11 +30,10 @@ from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
-from dvlbridge_lab.evaluation.folds import Fold, fold_folder, fold_stages
+from dvlbridge_lab.evaluation.folds import Fold, fold_folder, score_fold
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
-from dvlbridge_lab.evaluation.validation import TailScores, held_out, summary
+from dvlbridge_lab.evaluation.validation import TailScores, summary
 from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
-from dvlbridge_lab.training.priors import validation_tails
 from dvlbridge_lab.training.rollout import protocol_rmse
 from dvlbridge_lab.training.trainer import TrainConfig, export, fit_network_on
 
@@ -102,22 +101,20 @@ def _fold(
         if chain:
             fold = Fold(number, tuple(config.trajectories), config.seed, sigma)
             fold.write(exported)
-            out["chain"], scores = _chain_fold(number, fold.networks(exported), config, geometry)
+            out["chain"], scores = _chain_fold(fold, fold.networks(exported), config, geometry)
             progress.write(f"chain without {held.number}: {out['chain']['ratio']}\n")
     return out, scores
 
 
 def _chain_fold(
-    number: int, trained: dict[str, Estimator], config: TrainConfig, geometry: BeamGeometry
+    fold: Fold, trained: dict[str, Estimator], config: TrainConfig, geometry: BeamGeometry
 ) -> tuple[dict[str, Any], list[TailScores]]:
     """The default chain, its networks this fold's (the stages it did not train are the
-    shipped ones), on trajectory ``number``'s validation tails (:func:`held_out`): what
+    shipped ones), on the held-out trajectory's validation tails (:func:`score_fold`): what
     the fold reports of it, and its scores."""
-    stages, shipped = fold_stages(trained)
-    tails = validation_tails(
-        config.trajectories, geometry=geometry, model=config.beam_model, seed=config.seed
+    stages, shipped, scores = score_fold(
+        fold, trained, geometry, settings=ShadowSettings(), model=config.beam_model
     )
-    scores = held_out(stages, tails, number, geometry, ShadowSettings())
     report = {
         "order": [s.name for s in stages],
         "shipped": shipped,

@@ -248,13 +248,6 @@ def test_kept_folds_are_found_by_held_out_trajectory(tmp_path: Path) -> None:
         kept_folds(tmp_path / "nowhere")
 
 
-def test_held_out_scores_only_the_held_out_trajectory(tmp_path: Path) -> None:
-    tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
-    stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0)]
-    with pytest.raises(ValueError, match="trajectory 1's"):
-        held_out(stages, tails, 1, paper_geometry(), ShadowSettings(), scored=tails[1:])
-
-
 def test_rescoring_kept_folds_refuses_what_it_cannot_do(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
