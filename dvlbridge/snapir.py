@@ -41,7 +41,10 @@ def snapir_dir() -> Path:
 
 def velocity_csv(path: Path) -> tuple[Array, Array]:
     """Read a ``DVL_trajectoryN.csv``-style file: (time, velocity (T, 3))."""
-    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    try:
+        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from err
     if table.shape[1] < 4:
         raise ValueError(f"{path}: need columns time, vx, vy, vz; got {table.shape[1]}")
     return table[:, 0].copy(), table[:, 1:4].copy()

@@ -173,9 +173,20 @@ def _recordings(
     out, intervals = [], []
     for number, path in enumerate(args.velocity_csv):
         time, velocity = velocity_csv(path)
-        if not np.all(np.isfinite(velocity)):
-            raise ValueError(f"{path}: non-finite velocity values")
-        intervals.append(sampling_interval(time, path))
+        if (bad := ~np.isfinite(velocity).all(axis=1)).any():
+            raise ValueError(
+                f"{path}: {int(bad.sum())} rows with a non-finite velocity (the first on line "
+                f"{int(np.argmax(bad)) + 2}, after the header); every row needs the velocity "
+                "it is scored on"
+            )
+        interval = sampling_interval(time, path)
+        if n := int((np.diff(time) > 2.0 * interval).sum()):
+            sys.stderr.write(
+                f"warning: {path}: {n} {'gap' if n == 1 else 'gaps'} longer than twice the "
+                f"sampling interval of {interval:.3g} s (the longest {np.diff(time).max():.3g} s); "
+                "the samples on either side are taken as consecutive\n"
+            )
+        intervals.append(interval)
         out.append(recording(number, velocity, geometry, model, args.seed))
     return out, intervals
 
@@ -205,6 +216,7 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
                 intervals=args.intervals or INTERVALS,
                 settings=_settings(args),
                 order=_order(args),
+                models=args.models,
                 warn=lambda text: sys.stderr.write(f"warning: {text}\n"),
             )
         except (ConfigError, ModelError) as err:

@@ -94,13 +94,17 @@ class Fold:
 
 
 def fold_stages(
-    trained: Mapping[str, Estimator], order: Sequence[str] = DEFAULT_ORDER
+    trained: Mapping[str, Estimator],
+    order: Sequence[str] = DEFAULT_ORDER,
+    models: Path | None = None,
 ) -> tuple[list[Estimator], list[str]]:
-    """The chain's stages in ``order``, the ``trained`` networks where given and the shipped
-    stages otherwise (an unavailable shipped stage is left out), and the names of the
-    shipped ones it holds."""
+    """The chain's stages in ``order``, the ``trained`` networks where given and the stages of
+    the ``models`` folder (by default the shipped one) otherwise (an unavailable one is left
+    out), and the names of those it holds."""
     shipped = [n for n in order if n not in trained]
-    loaded = {s.name: s for s in load_stages(shipped) if not isinstance(s, UnavailableStage)}
+    loaded = {
+        s.name: s for s in load_stages(shipped, models) if not isinstance(s, UnavailableStage)
+    }
     stages = [trained.get(n) or loaded[n] for n in order if n in trained or n in loaded]
     return stages, [n for n in shipped if n in loaded]
 
@@ -125,12 +129,14 @@ def score_fold(
     order: Sequence[str] = DEFAULT_ORDER,
     intervals: Sequence[float] = INTERVALS,
     model: BeamModel | None = None,
+    models: Path | None = None,
 ) -> tuple[list[Estimator], list[str], list[TailScores]]:
-    """The chain of ``order`` (the fold's ``networks`` where it has them, the shipped stages
-    otherwise) and each of its stages on the fold's held-out trajectory, as recorded and
-    resampled at ``intervals``, the chain's priors measured on the other trajectories'
-    tails at the shipped intervals: the stages, the names of the shipped ones, the scores."""
-    stages, shipped = fold_stages(networks, order)
+    """The chain of ``order`` (the fold's ``networks`` where it has them, the stages of
+    ``models``, by default the shipped ones, otherwise) and each of its stages on the fold's
+    held-out trajectory, as recorded and resampled at ``intervals``, the chain's priors
+    measured on the other trajectories' tails at the shipped intervals: the stages, the
+    names of those not trained by the fold, the scores."""
+    stages, shipped = fold_stages(networks, order, models)
     others = [n for n in fold.trajectories if n != fold.held_out]
     tails = validation_tails(others, geometry=geometry, model=model, seed=fold.seed)
     tails += validation_tails(
@@ -146,10 +152,12 @@ def score_kept_folds(
     intervals: Sequence[float] = INTERVALS,
     settings: ShadowSettings | None = None,
     order: Sequence[str] = DEFAULT_ORDER,
+    models: Path | None = None,
     warn: Callable[[str], object] = lambda _: None,
 ) -> list[TailScores]:
     """:func:`score_fold` of every kept fold. A network of ``order`` the fold did not train
-    is the shipped one, which has seen every trajectory: ``warn`` is told."""
+    is the one in ``models`` (by default the shipped one), which may have seen every
+    trajectory: ``warn`` is told."""
     scores: list[TailScores] = []
     for folder in kept_folds(root):
         fold = Fold.read(folder)
@@ -160,11 +168,13 @@ def score_kept_folds(
             settings=settings or ShadowSettings(),
             order=order,
             intervals=intervals,
+            models=models,
         )
         if seen := [n for n in shipped if n in network_names()]:
+            where, has = ("the shipped models", "has") if models is None else (models, "may have")
             warn(
-                f"{folder.name}: {', '.join(seen)} shipped, not trained without "
-                f"trajectory {fold.held_out}: it has seen the recording it is scored on"
+                f"{folder.name}: {', '.join(seen)} from {where}, not trained without "
+                f"trajectory {fold.held_out}: it {has} seen the recording it is scored on"
             )
         scores += fold_scores
     return scores

@@ -17,6 +17,7 @@ from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
+from dvlbridge.resources import models_dir
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.chain import CHAIN
 from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds
@@ -156,6 +157,37 @@ def test_time_column_must_increase(tmp_path: Path) -> None:
     assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 1
 
 
+def test_a_gap_in_the_time_column_is_warned_of(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_recording(tmp_path, 100, 1.0)
+    lines = path.read_text().splitlines()
+    for i in range(51, len(lines)):  # a 10 s gap after the 50th sample
+        t, *rest = lines[i].split(",")
+        lines[i] = ",".join([str(float(t) + 9.0), *rest])
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert "1 gap longer than twice the sampling interval of 1 s (the longest 10 s)" in err
+
+
+@pytest.mark.parametrize(
+    ("field", "says"), [("", "could not convert"), ("nan", "1 rows with a non-finite velocity")]
+)
+def test_a_row_without_a_velocity_is_refused_naming_the_file_and_row(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, says: str
+) -> None:
+    path = write_recording(tmp_path, 100, 1.0)
+    lines = path.read_text().splitlines()
+    cells = lines[7].split(",")
+    lines[7] = ",".join([*cells[:2], field, cells[3]])
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot read the recording: {path}: " in err and says in err
+    assert not field or "the first on line 8" in err
+
+
 def _tail(number: int, samples: int, interval_s: float) -> Tail:
     t = np.arange(samples) * interval_s
     velocity = np.column_stack(
@@ -287,6 +319,14 @@ def test_a_folds_chain_takes_the_given_order_and_names_what_it_did_not_train() -
     stages, shipped = fold_stages(trained, ["average", "constrained"])
     assert [s.name for s in stages] == ["average", "constrained"]
     assert stages[1] is trained["constrained"] and shipped == ["average"]
+
+
+def test_a_folds_other_stages_come_from_the_given_models_folder(tmp_path: Path) -> None:
+    (tmp_path / "manifest.json").write_text((models_dir() / "manifest.json").read_text())
+    order = ["libeamsnet", "average"]
+    assert [s.name for s in fold_stages({}, order)[0]] == order
+    stages, shipped = fold_stages({}, order, tmp_path)  # no libeamsnet.onnx in it
+    assert [s.name for s in stages] == shipped == ["average"]
 
 
 def test_rescoring_kept_folds_refuses_an_unknown_stage(

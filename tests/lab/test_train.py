@@ -201,7 +201,8 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     assert main([*rescore, "--intervals", "2,1.5"]) == 0  # the shortest tails, to keep it quick
     printed = capfd.readouterr()
     again = json.loads(printed.out)
-    warned = "without-3: missbeamnet, outagenet shipped, not trained without trajectory 3"
+    warned = "without-3: missbeamnet, outagenet from the shipped models, not trained without "
+    warned += "trajectory 3"
     assert warned in printed.err
     run = [t for fold in result["folds"].values() for t in fold["chain"]["tails"]]
     scored = [t for t in again["tails"] if t["variant"] == "2s"]
