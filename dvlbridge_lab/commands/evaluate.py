@@ -144,6 +144,11 @@ def _settings(args: argparse.Namespace) -> ShadowSettings:
     return ShadowSettings(**dict(args.shadow or []))
 
 
+#: Sampling intervals (s) a DVL's recording can have; outside them the time column is
+#: probably not in seconds.
+PLAUSIBLE_INTERVAL_S = (0.02, 10.0)
+
+
 def _intervals(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(x) for x in text.split(","))
@@ -160,6 +165,25 @@ def sampling_interval(time: np.ndarray[Any, Any], path: Path) -> float:
     if len(time) <= HISTORY or not np.all(np.isfinite(steps)) or not np.all(steps > 0):
         raise ValueError(f"{path}: the time column must increase, over more than {HISTORY} rows")
     return float(np.median(steps))
+
+
+def time_warnings(time: np.ndarray[Any, Any], interval_s: float) -> list[str]:
+    """What looks wrong in a recording's time column of median step ``interval_s``."""
+    out = []
+    lo, hi = PLAUSIBLE_INTERVAL_S
+    if not lo <= interval_s <= hi:
+        out.append(
+            f"a sampling interval of {interval_s:.3g} s, outside the {lo}-{hi} s at which a DVL "
+            "pings: is the time column in seconds?"
+        )
+    steps = np.diff(time)
+    if n := int((steps > 2.0 * interval_s).sum()):
+        out.append(
+            f"{n} {'gap' if n == 1 else 'gaps'} longer than twice the sampling interval of "
+            f"{interval_s:.3g} s (the longest {steps.max():.3g} s); the samples on either side "
+            "are taken as consecutive"
+        )
+    return out
 
 
 def _recordings(
@@ -180,12 +204,8 @@ def _recordings(
                 "it is scored on"
             )
         interval = sampling_interval(time, path)
-        if n := int((np.diff(time) > 2.0 * interval).sum()):
-            sys.stderr.write(
-                f"warning: {path}: {n} {'gap' if n == 1 else 'gaps'} longer than twice the "
-                f"sampling interval of {interval:.3g} s (the longest {np.diff(time).max():.3g} s); "
-                "the samples on either side are taken as consecutive\n"
-            )
+        for text in time_warnings(time, interval):
+            sys.stderr.write(f"warning: {path}: {text}\n")
         intervals.append(interval)
         out.append(recording(number, velocity, geometry, model, args.seed))
     return out, intervals

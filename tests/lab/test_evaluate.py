@@ -19,6 +19,7 @@ from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import BeamModel
+from dvlbridge_lab.commands.evaluate import time_warnings
 from dvlbridge_lab.evaluation.chain import CHAIN
 from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds
 from dvlbridge_lab.evaluation.validation import (
@@ -169,6 +170,14 @@ def test_a_gap_in_the_time_column_is_warned_of(
     assert main(["eval", "--estimators", "average", "--velocity-csv", str(path)]) == 0
     err = capsys.readouterr().err
     assert "1 gap longer than twice the sampling interval of 1 s (the longest 10 s)" in err
+
+
+@pytest.mark.parametrize(("interval_s", "says"), [(0.01, True), (0.02, False), (10.0, False)])
+def test_an_interval_no_dvl_has_is_warned_of(interval_s: float, says: bool) -> None:
+    time = np.arange(100) * interval_s
+    warned = time_warnings(time, interval_s)
+    assert bool(warned) is says and all("is the time column in seconds?" in w for w in warned)
+    assert time_warnings(np.arange(100) * 1000.0, 1000.0)  # a 1 s recording in milliseconds
 
 
 @pytest.mark.parametrize(
