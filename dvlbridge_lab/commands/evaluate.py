@@ -246,10 +246,13 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
     if args.intervals is not None:
         sys.stderr.write("--intervals needs --loro-models\n")
         return 2
-    order = _order(args)
+    singles = [n for n in names if n != CHAIN]
+    if not singles:
+        sys.stderr.write("--validation needs a single stage besides the chain to compare it with\n")
+        return 2
     try:
-        chain_stages = _available(load_stages(order, args.models))
-        stages = _available(load_stages([n for n in names if n != CHAIN], args.models))
+        chain_stages = _available(load_stages(_order(args), args.models))
+        stages = _available(load_stages(singles, args.models))
     except ConfigError as err:
         sys.stderr.write(f"{err}\n")
         return 2

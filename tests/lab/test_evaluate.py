@@ -301,6 +301,13 @@ def test_rescoring_kept_folds_refuses_what_it_cannot_do(
             main(["eval", "--validation", "--loro-models", str(tmp_path), "--intervals", bad])
 
 
+def test_validation_of_the_chain_alone_says_what_it_needs(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["eval", "--validation", "--estimators", "chain"]) == 2
+    assert "needs a single stage besides the chain" in capsys.readouterr().err
+
+
 def test_shadow_settings_reach_the_chain(
     recording_csv: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
