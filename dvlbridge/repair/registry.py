@@ -38,13 +38,14 @@ PROJECTED = {"missbeamnet_projected": "missbeamnet"}
 #: Projected networks blended with the constrained stage; training chooses the members
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
-#: The paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) with the
-#: model-based constrained stage before the average (by leave-one-recording-out validation on
-#: trajectories 1-11 it beats the average one step ahead and in outages up to 10 s) and OutageNet
-#: before it: the best stage in long outages by leave-one-recording-out, and, with the shadow
-#: priors handing long outages over by age, the chain's 30 s outage error on the validation
-#: tails falls from 0.2069 to 0.1744 m/s at 1 s sampling (docs/repair.md).
-DEFAULT_ORDER = ("missbeamnet", "libeamsnet", "outagenet", "constrained", "average")
+#: OutageNet (``constrained`` with a heave prior) and the model-based ``constrained`` first, then
+#: the paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) in the paper's
+#: order. Leave-one-recording-out on trajectories 1-11, every network retrained per fold, puts
+#: this order ahead of the paper networks first, at 10 and at 30 epochs, on the share of
+#: recordings where the chain is within 1.05 of its best stage and on the geometric mean of that
+#: ratio, with calibration even: one stage begins and continues each outage, as its shadow
+#: scores assume (docs/repair.md).
+DEFAULT_ORDER = ("outagenet", "constrained", "missbeamnet", "libeamsnet", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
 FALLBACK_BEAM_SIGMA = 0.2

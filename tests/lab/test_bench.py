@@ -111,12 +111,12 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
     # often enough by the first stage of the default chain
     chain = d["chain"]
     answered, n = chain["answered_by"], chain["ensembles"]
-    assert answered["missbeamnet"] >= bench.MIN_FIRST_STAGE_SHARE * n
+    assert answered[bench.FIRST_STAGE] >= bench.MIN_FIRST_STAGE_SHARE * n
     assert chain["fallbacks"] <= (1.0 - bench.MIN_TRUSTED_SHARE) * n
     assert sum(answered.values()) == n
     assert set(chain["latency_by_stage_us"]) == set(answered)
     assert d["decode"]["vmdas02_os"]["ensembles"] == 690
-    assert d["startup"]["stages"].get("missbeamnet", 0) > 0
+    assert d["startup"]["stages"].get(bench.FIRST_STAGE, 0) > 0
     e2e = d["e2e"]
     runs = [e2e["max_speed"], *e2e["sweep"]]
     assert all(run["offered"] > 0 and run["messages"] > 0 for run in e2e["sweep"])
@@ -133,7 +133,7 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
         assert entry["matched"] == entry["messages"] > 0
         assert entry["written"] == latency["seconds_per_run"] * latency["rate_hz"]
         assert entry["written"] >= entry["messages"]
-        assert entry["stages"].get("missbeamnet", 0) > 0
+        assert entry["stages"].get(bench.FIRST_STAGE, 0) > 0
         assert 0.0 < entry["repaired_share"] < 1.0
         assert entry["load_processes"] == load
         # the daemon's own account of each matched ensemble: every step of it, for each kind

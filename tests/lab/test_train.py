@@ -21,7 +21,7 @@ from dvlbridge.repair.manifest import (
     sha256_file,
     write_manifest,
 )
-from dvlbridge.repair.registry import NETWORKS
+from dvlbridge.repair.registry import DEFAULT_ORDER, NETWORKS
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
 from dvlbridge.repair.shadow import BUCKET_LABELS
 
@@ -188,7 +188,7 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     for number, fold in result["folds"].items():
         assert {"constrained", "average", "libeamsnet", "chain"} <= fold.keys()
         chain = fold["chain"]
-        assert chain["order"][:2] == ["missbeamnet", "libeamsnet"]
+        assert chain["order"] == list(DEFAULT_ORDER)
         assert "libeamsnet" not in chain["shipped"] and "missbeamnet" in chain["shipped"]
         assert [t["trajectory"] for t in chain["tails"]] == [int(number)] * 3
         assert all(r is not None and r > 0 for v in chain["ratio"].values() for r in v.values())
@@ -201,7 +201,7 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     assert main([*rescore, "--intervals", "2,1.5"]) == 0  # the shortest tails, to keep it quick
     printed = capfd.readouterr()
     again = json.loads(printed.out)
-    warned = "without-3: missbeamnet, outagenet from the shipped models, not trained without "
+    warned = "without-3: outagenet, missbeamnet from the shipped models, not trained without "
     warned += "trajectory 3"
     assert warned in printed.err
     run = [t for fold in result["folds"].values() for t in fold["chain"]["tails"]]
