@@ -43,8 +43,8 @@ BLEND = "blend"
 #: order. Leave-one-recording-out on trajectories 1-11, every network retrained per fold, puts
 #: this order ahead of the paper networks first, at 10 and at 30 epochs, on the share of
 #: recordings where the chain is within 1.05 of its best stage and on the geometric mean of that
-#: ratio, with calibration even: one stage begins and continues each outage, as its shadow
-#: scores assume (docs/repair.md).
+#: ratio, with calibration even. With the paper networks first, outages were begun by MissBeamNet
+#: and continued by OutageNet, a mix that no stage's shadow outage scores (docs/repair.md).
 DEFAULT_ORDER = ("outagenet", "constrained", "missbeamnet", "libeamsnet", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
