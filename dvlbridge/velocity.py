@@ -236,9 +236,12 @@ class VelocitySolver:
         if geometry is None:
             return self._fail(NoVelocity.NO_BEAM_ANGLE)
         now = ensemble.variable.time
+        interval_s: float | None = None  # since the previous ensemble, where the history holds
         if self._last_time is not None:
             gap = (now - self._last_time).total_seconds()
-            if not 0.0 < gap <= self.config.max_history_gap_s:
+            if 0.0 < gap <= self.config.max_history_gap_s:
+                interval_s = gap
+            else:
                 self._history.clear()
         self._last_time = now
 
@@ -249,7 +252,7 @@ class VelocitySolver:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
             a, b = (int(i) for i in np.flatnonzero(~valid))
-            request = RepairRequest(self.history, beams, (a, b), geometry)
+            request = RepairRequest(self.history, beams, (a, b), geometry, interval_s)
             return PendingRepair(request, ensemble, geometry)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
         return self._solved(

@@ -28,7 +28,7 @@ def test_defaults_need_only_a_port() -> None:
     assert c.serial.port == "/dev/ttyUSB0"
     assert c.serial.baud == 115_200
     assert c.mavlink.url == "udpout:127.0.0.1:14550"
-    assert c.repair.order == ("outagenet", "constrained", "missbeamnet", "libeamsnet", "average")
+    assert c.repair.order == ("level", "constrained", "missbeamnet", "libeamsnet", "average")
     assert c.budget_s == pytest.approx(0.010)
     assert c.dvl.beam_angle_deg is None and c.dvl.convex is None
     assert c.models_path is None

@@ -119,6 +119,18 @@ def test_a_repaired_beam_is_never_surer_than_a_measured_one() -> None:
     np.testing.assert_allclose(out.covariance, PAPER.covariance(np.full(4, 0.002)), rtol=1e-9)
 
 
+def test_a_repair_request_carries_the_time_since_the_previous_ensemble() -> None:
+    solver = VelocitySolver(DvlConfig())
+    solver.begin(ensemble(1, beams_of(V), seconds=0.0))
+    step = solver.begin(ensemble(2, beams_of(V, drop=(0, 1)), seconds=0.5))
+    assert isinstance(step, PendingRepair) and step.request.interval_s == 0.5
+    solver.begin(ensemble(3, beams_of(V), seconds=10.0))  # a gap: the history is forgotten
+    step = solver.begin(ensemble(4, beams_of(V, drop=(0, 1)), seconds=12.0))
+    assert isinstance(step, PendingRepair) and step.request.interval_s == 2.0
+    first = VelocitySolver(DvlConfig()).begin(ensemble(5, beams_of(V, drop=(2, 3))))
+    assert isinstance(first, PendingRepair) and first.request.interval_s is None
+
+
 def test_short_history_is_passed_as_is() -> None:
     solver = VelocitySolver(DvlConfig())
     solver.begin(ensemble(1, beams_of(V)))

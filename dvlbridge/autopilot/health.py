@@ -50,6 +50,7 @@ STAGE_CODES: dict[str, int] = {
     "outagenet_seeds": 19,
     "constrained": 20,
     "average": 21,
+    "level": 22,
 }
 
 

@@ -54,12 +54,16 @@ class RepairRequest:
     raises :class:`NotEnoughHistoryError`). ``beams`` is (4,) with NaN at
     the two ``missing`` indices. ``geometry`` is the DVL's, when the caller
     knows it (from the fixed leader): the model-based stages solve with it.
+    ``interval_s`` is the time since the previous ensemble (the last history
+    row), when the caller knows it: a stage whose model runs in time
+    (``level``) steps by it.
     """
 
     history: Array
     beams: Array
     missing: tuple[int, int]
     geometry: BeamGeometry | None = None
+    interval_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.history.ndim != 2 or self.history.shape[1] != 4:
@@ -72,6 +76,8 @@ class RepairRequest:
         finite = np.isfinite(self.beams)
         if finite[a] or finite[b] or int(finite.sum()) != 2:
             raise ValueError("beams must be NaN exactly at the missing indices")
+        if self.interval_s is not None and not self.interval_s > 0:
+            raise ValueError(f"interval_s must be a positive number of s, got {self.interval_s}")
 
     @classmethod
     def masking(
@@ -80,10 +86,11 @@ class RepairRequest:
         beams: npt.ArrayLike,
         pair: tuple[int, int],
         geometry: BeamGeometry | None = None,
+        interval_s: float | None = None,
     ) -> RepairRequest:
         """The request a stage gets for ``beams`` with ``pair`` missing: how a repair is
         asked where the pair's values are known (shadow scoring, evaluation)."""
-        return cls(history, masked_beams(beams, pair), pair, geometry)
+        return cls(history, masked_beams(beams, pair), pair, geometry, interval_s)
 
     @property
     def measured(self) -> tuple[int, int]:

@@ -10,7 +10,7 @@ Kinds:
   LiBeamsNet, the constrained net, and each averaged over training seeds);
 * ``derived``: built from networks, projected onto the measured beams'
   constraint line (``missbeamnet_projected``, ``blend``);
-* ``model``: model-based, no file needed (``constrained``, ``average``).
+* ``model``: model-based, no file needed (``constrained``, ``level``, ``average``).
 """
 
 from __future__ import annotations
@@ -38,14 +38,15 @@ PROJECTED = {"missbeamnet_projected": "missbeamnet"}
 #: Projected networks blended with the constrained stage; training chooses the members
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
-#: OutageNet (``constrained`` with a heave prior) and the model-based ``constrained`` first, then
-#: the paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) in the paper's
-#: order. Leave-one-recording-out on trajectories 1-11, every network retrained per fold, puts
-#: this order ahead of the paper networks first, at 10 and at 30 epochs, on the share of
-#: recordings where the chain is within 1.05 of its best stage and on the geometric mean of that
-#: ratio, with calibration even. With the paper networks first, outages were begun by MissBeamNet
-#: and continued by OutageNet, a mix that no stage's shadow outage scores (docs/repair.md).
-DEFAULT_ORDER = ("outagenet", "constrained", "missbeamnet", "libeamsnet", "average")
+#: ``level`` (``constrained`` with a heave prior per second) and ``constrained`` first, then the
+#: paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) in the paper's
+#: order. Leave-one-recording-out on trajectories 1-11, every network retrained per fold, at the
+#: recorded and the resampled intervals: with ``level`` in OutageNet's place the chain is within
+#: 1.05 of the best single stage in 135 of 275 (recording, interval, protocol) cells against
+#: 121, with calibration even (docs/repair.md). OutageNet's selected weights are its untrained
+#: ones, which ``level`` computes exactly at 1 s sampling, with the pull per second instead of
+#: per sample and no network call.
+DEFAULT_ORDER = ("level", "constrained", "missbeamnet", "libeamsnet", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
 FALLBACK_BEAM_SIGMA = 0.2
@@ -134,6 +135,12 @@ def _constrained(name: str, ctx: LoadContext) -> Estimator:
     return ConstrainedEstimator(ctx.geometry, beam_sigma=ctx.model_based_sigma(name))
 
 
+def _level(name: str, ctx: LoadContext) -> Estimator:
+    from dvlbridge.repair.stages.constrained import LevelEstimator  # noqa: PLC0415
+
+    return LevelEstimator(ctx.geometry, beam_sigma=ctx.model_based_sigma(name))
+
+
 def _average(name: str, ctx: LoadContext) -> Estimator:
     from dvlbridge.repair.stages.average import AverageEstimator  # noqa: PLC0415
 
@@ -146,6 +153,7 @@ REGISTRY: dict[str, StageSpec] = {
         *(StageSpec(n, Kind.NETWORK, _network) for n in (*NETWORKS, *SEED_AVERAGED)),
         *(StageSpec(n, Kind.DERIVED, _projected) for n in (*PROJECTED, BLEND)),
         StageSpec("constrained", Kind.MODEL, _constrained),
+        StageSpec("level", Kind.MODEL, _level),
         StageSpec("average", Kind.MODEL, _average),
     )
 }

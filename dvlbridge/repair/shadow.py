@@ -277,13 +277,16 @@ class ShadowRound:
         verdicts: Sequence[tuple[tuple[int, int], float]] = (),
         *,
         geometry: BeamGeometry | None = None,
+        interval_s: float | None = None,
     ) -> None:
         """``verdicts``: the (pair, outage age) whose verdicts the round works out last;
-        ``geometry``: the ensemble's, which its masked requests carry as a real one would."""
+        ``geometry`` and ``interval_s`` (since the previous ensemble): the ensemble's, which
+        its masked requests carry as a real one would."""
         self._scorer = scorer
         self.time_s = time_s
         self.beams = beams
         self.geometry = geometry
+        self.interval_s = interval_s
         self.targets = tuple(t for t, _ in targets)
         self._histories = tuple(histories for _, histories in targets)
         self._jobs = deque(range(len(scorer.names)) if targets else ())
@@ -315,7 +318,11 @@ class ShadowRound:
         stage = self._jobs.popleft()
         requests = [
             RepairRequest.masking(
-                np.array(histories[stage]), self.beams, PAIRS[target.pair], self.geometry
+                np.array(histories[stage]),
+                self.beams,
+                PAIRS[target.pair],
+                self.geometry,
+                self.interval_s,
             )
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
@@ -425,7 +432,15 @@ class ShadowScorer:
         self._measured.append(beams.copy())
         # a dropout starting with the next ensemble: its age would be the last interval
         verdicts = [(pair, self._interval_s) for pair in PAIRS] if targets else []
-        self._open = ShadowRound(self, time_s, beams.copy(), targets, verdicts, geometry=geometry)
+        self._open = ShadowRound(
+            self,
+            time_s,
+            beams.copy(),
+            targets,
+            verdicts,
+            geometry=geometry,
+            interval_s=None if previous is None else time_s - previous,
+        )
         return self._open
 
     def after_repair(self, pair: tuple[int, int], time_s: float) -> ShadowRound:

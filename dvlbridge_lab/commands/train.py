@@ -97,9 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--priors-only",
         action="store_true",
-        help="train nothing: measure the shadow priors (each stage's validation beam RMSE per "
-        "outage age) of the models already in --out and store them in its manifest; needs "
-        "no PyTorch",
+        help="train nothing: validate the model-based stages, measure the shadow priors (each "
+        "stage's validation beam RMSE per outage age) of the models already in --out, and "
+        "store both in its manifest; needs no PyTorch",
     )
     parser.add_argument(
         "--no-augmentation",
@@ -203,6 +203,8 @@ def _checked_trajectories(text: str) -> tuple[int, ...] | None:
 
 
 def _priors_only(args: argparse.Namespace) -> int:
+    from dvlbridge.geometry import paper_geometry  # noqa: PLC0415
+    from dvlbridge_lab.training.model_based import write_model_based  # noqa: PLC0415
     from dvlbridge_lab.training.priors import validation_tails, write_age_priors  # noqa: PLC0415
 
     trajectories = _checked_trajectories(args.trajectories)
@@ -214,8 +216,11 @@ def _priors_only(args: argparse.Namespace) -> int:
     except ModelError as err:
         sys.stderr.write(f"--priors-only needs the manifest of a training run in {out}: {err}\n")
         return 2
-    write_age_priors(out, validation_tails(trajectories, seed=args.seed))
-    sys.stderr.write(f"wrote the shadow priors into {out}\n")
+    tails = validation_tails(trajectories, seed=args.seed)
+    recorded = [t.tail for t in tails if t.variant == "1s"]  # the training's validation data
+    write_model_based(out, recorded, paper_geometry())
+    write_age_priors(out, tails)
+    sys.stderr.write(f"wrote the model-based stages' entries and the shadow priors into {out}\n")
     return 0
 
 

@@ -91,8 +91,10 @@ def collect(rows: Sequence[Row]) -> Repairs:
     return Repairs(np.array(v), np.array(t), np.array(e), np.array(q))
 
 
-def _repair(stage: Estimator, history: Array, beams: Array, pair: tuple[int, int]) -> Array:
-    out = stage.estimate(RepairRequest.masking(history, beams, pair))
+def _repair(
+    stage: Estimator, history: Array, beams: Array, pair: tuple[int, int], interval_s: float
+) -> Array:
+    out = stage.estimate(RepairRequest.masking(history, beams, pair, interval_s=interval_s))
     measured = [i for i in range(4) if i not in pair]
     out[measured] = beams[measured]
     return out
@@ -104,11 +106,15 @@ def paper_protocol(
     geometry: BeamGeometry,
     pair: tuple[int, int],
     n: int = HISTORY,
+    *,
+    interval_s: float = 1.0,
 ) -> Repairs:
+    """One step ahead, the history measured, at every sample of ``recordings`` (sampled every
+    ``interval_s``)."""
     rows = []
     for rec in recordings:
         for k in range(n, len(rec.beams)):
-            out = _repair(stage, rec.beams[k - n : k], rec.beams[k], pair)
+            out = _repair(stage, rec.beams[k - n : k], rec.beams[k], pair, interval_s)
             rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
     return collect(rows)
 
@@ -131,14 +137,15 @@ def outage_protocol(
     duration: int,
     *,
     n: int = HISTORY,
+    interval_s: float = 1.0,
 ) -> Repairs:
-    """Outages of ``duration`` samples."""
+    """Outages of ``duration`` samples (sampled every ``interval_s``)."""
     rows = []
     for rec in recordings:
         for start in outage_starts(len(rec.beams), duration, n):
             history = rec.beams[start - n : start].copy()
             for k in range(start, start + duration):
-                out = _repair(stage, history, rec.beams[k], pair)
+                out = _repair(stage, history, rec.beams[k], pair, interval_s)
                 history = np.vstack([history[1:], out])
                 rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
     return collect(rows)
@@ -200,16 +207,31 @@ def evaluate_stage(
     durations: Sequence[int] = OUTAGE_DURATIONS,
     *,
     intervals: Sequence[float] | None = None,
+    in_samples: bool = False,
 ) -> StageReport:
-    """Both protocols; ``intervals`` are the recordings' sampling intervals (default 1 s)."""
-    steps = intervals or [1.0] * len(recordings)
-    paper = {pair: paper_protocol(stage, recordings, geometry, pair) for pair in PAIRS}
+    """Both protocols; ``intervals`` are the recordings' sampling intervals (default 1 s),
+    which the requests carry; the outage ``durations`` are in seconds, or with
+    ``in_samples`` in samples."""
+    steps = list(zip(recordings, intervals or [1.0] * len(recordings), strict=True))
+    paper = {
+        pair: Repairs.concatenate(
+            [paper_protocol(stage, [rec], geometry, pair, interval_s=dt) for rec, dt in steps]
+        )
+        for pair in PAIRS
+    }
     outage = {
         str(d): {
             p: Repairs.concatenate(
                 [
-                    outage_protocol(stage, [rec], geometry, p, outage_samples(d, dt))
-                    for rec, dt in zip(recordings, steps, strict=True)
+                    outage_protocol(
+                        stage,
+                        [rec],
+                        geometry,
+                        p,
+                        d if in_samples else outage_samples(d, dt),
+                        interval_s=dt,
+                    )
+                    for rec, dt in steps
                 ]
             )
             for p in PAIRS

@@ -28,22 +28,31 @@ from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.manifest import Normalisation
 from dvlbridge.repair.shadow import ShadowSettings
-from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.repair.stages.constrained import ConstrainedEstimator
 from dvlbridge_lab.evaluation.folds import Fold, fold_folder, score_fold
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
 from dvlbridge_lab.evaluation.validation import TailScores, summary
-from dvlbridge_lab.training.dataset import Recording, snapir_recordings, split, variants, windows
+from dvlbridge_lab.training.dataset import (
+    INTERVALS,
+    Recording,
+    snapir_recordings,
+    split,
+    variants,
+    windows,
+)
+from dvlbridge_lab.training.model_based import model_based_stages
 from dvlbridge_lab.training.rollout import protocol_rmse
 from dvlbridge_lab.training.trainer import TrainConfig, export, fit_network_on
 
 Scores = dict[str, float]
 
 
-def stage_scores(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> Scores:
-    """A stage's vector RMSE in each protocol, by the evaluation's own code (an outage
-    longer than the recording allows is left out)."""
-    report = evaluate_stage(stage, [rec], geometry)
+def stage_scores(
+    stage: Estimator, rec: Recording, geometry: BeamGeometry, interval_s: float = 1.0
+) -> Scores:
+    """A stage's vector RMSE in each protocol, outages in samples as the networks' are
+    scored, by the evaluation's own code (an outage longer than the recording allows is left
+    out); the requests carry the recording's sampling interval."""
+    report = evaluate_stage(stage, [rec], geometry, intervals=[interval_s], in_samples=True)
     outage = {k: m.vector_rmse for k, m in report.outage.items() if m is not None}
     return {"paper": report.mean.vector_rmse} | outage
 
@@ -66,12 +75,12 @@ def _fold(
     train_windows = windows(data[0], config.history)
     norm = Normalisation.fit(train_windows.history, train_windows.current)
     scored = variants(held, geometry, config.beam_model, config.seed)
-    model_based: dict[str, Estimator] = {
-        "constrained": ConstrainedEstimator(geometry, 1.0),
-        "average": AverageEstimator(1.0, config.history),
-    }
+    model_based = {s.name: s for s in model_based_stages(geometry, config.history)}
     out: dict[str, Any] = {
-        name: {v: stage_scores(stage, rec, geometry) for v, rec in scored.items()}
+        name: {
+            v: stage_scores(stage, rec, geometry, interval)
+            for interval, (v, rec) in zip(INTERVALS, scored.items(), strict=True)
+        }
         for name, stage in model_based.items()
     }
     rng = np.random.default_rng([config.seed, held.number])

@@ -31,7 +31,6 @@ from dvlbridge.repair.manifest import (
 from dvlbridge.repair.registry import BLEND as BLEND_STAGE
 from dvlbridge.repair.registry import PROJECTED as PROJECTED_STAGES
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
-from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.stages.onnx import (
     INPUTS,
@@ -44,8 +43,6 @@ from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
 from dvlbridge_lab.evaluation.metrics import geometric_mean
 from dvlbridge_lab.evaluation.protocols import (
     Repairs,
-    StageReport,
-    evaluate_stage,
     paper_protocol,
 )
 from dvlbridge_lab.training.blend import choose_blend
@@ -57,6 +54,8 @@ from dvlbridge_lab.training.dataset import (
     split,
     windows,
 )
+from dvlbridge_lab.training.model_based import model_based_stages
+from dvlbridge_lab.training.model_based import validate as validate_stage
 from dvlbridge_lab.training.networks import (
     ConstrainedNet,
     OutageNet,
@@ -253,10 +252,6 @@ def export(net: torch.nn.Module, path: Path, history: int) -> None:
     onnx.checker.check_model(onnx.load(str(path)))
 
 
-def _report_json(report: StageReport) -> dict[str, Any]:
-    return {"beam_rmse": report.beam_rmse, **report.as_json()}
-
-
 def _blend(
     constrained: Estimator,
     networks: dict[str, OnnxEstimator],
@@ -402,26 +397,6 @@ def rollout_description(config: TrainConfig) -> dict[str, Any]:
     }
 
 
-def _beam_rms(stage: Estimator, rec: Recording, geometry: BeamGeometry) -> float:
-    """RMS of the estimated beams' errors on one recording, every pair (paper protocol)."""
-    errors = [paper_protocol(stage, [rec], geometry, p).beam_error for p in PAIRS]
-    return float(np.sqrt(np.mean(np.square(np.concatenate(errors)))))
-
-
-def _validate(
-    stage: Estimator, val_recs: Sequence[Recording], geometry: BeamGeometry, progress: TextIO
-) -> tuple[float, dict[str, Any]]:
-    """(estimated-beam RMSE, validation metrics with the epoch-selection score) of ``stage``."""
-    report = evaluate_stage(stage, val_recs, geometry)
-    score = geometric_mean([_beam_rms(stage, rec, geometry) for rec in val_recs])
-    progress.write(
-        f"{stage.name}: validation RMSE {report.mean.rmse:.5f} m/s, "
-        f"vector RMSE {report.mean.vector_rmse:.5f} m/s, beam RMSE {report.beam_rmse:.5f}, "
-        f"score {score:.5f}\n"
-    )
-    return report.beam_rmse, {**_report_json(report), "score": score}
-
-
 def _training_record(config: TrainConfig, windows: int) -> dict[str, Any]:
     """The manifest's ``training`` table: the data and settings the networks were trained with."""
     return {
@@ -476,7 +451,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     shapes = expected_shapes(config.history)
 
     def validate(stage: Estimator) -> tuple[float, dict[str, Any]]:
-        return _validate(stage, val_recs, geometry, progress)
+        return validate_stage(stage, val_recs, geometry, progress)
 
     def fit_network(name: str, label: str, fit_rng: np.random.Generator) -> FitResult:
         return fit_network_on(
@@ -525,7 +500,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
     networks: dict[str, OnnxEstimator] = {}
     stages: dict[str, StageEntry | ModelError] = {
         probe.name: StageEntry(*validate(probe))
-        for probe in (AverageEstimator(beam_sigma=1.0, history=config.history), constrained)
+        for probe in model_based_stages(geometry, config.history)
     }
     trained: dict[str, list[FitResult]] = {}
     for name in config.networks:

@@ -11,6 +11,7 @@ import pytest
 
 from dvlbridge.cli import main
 from dvlbridge.errors import ModelError
+from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import PAIRS, RepairRequest
 from dvlbridge.repair.chain import InlineStageRunner, RepairResult, build_chain
 from dvlbridge.repair.manifest import (
@@ -24,6 +25,10 @@ from dvlbridge.repair.manifest import (
 from dvlbridge.repair.registry import DEFAULT_ORDER, NETWORKS
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
 from dvlbridge.repair.shadow import BUCKET_LABELS
+from dvlbridge.snapir import BeamModel
+from dvlbridge_lab.evaluation.protocols import evaluate_stage
+from dvlbridge_lab.training.dataset import VALIDATION_FRACTION, snapir_recordings, split
+from dvlbridge_lab.training.model_based import model_based_stages
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
@@ -142,7 +147,11 @@ def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Pa
     assert chain.unavailable == ()
 
 
-def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path) -> None:
+def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
+    tmp_path: Path,
+) -> None:
+    """Each model-based stage (one added since, ``level``, included) gets the entry training
+    would write, from the training's validation data; the priors are measured too."""
     entries = {
         name: StageEntry(beam_sigma=0.1, validation={"beam_rmse": 0.1})
         for name in ("constrained", "average")
@@ -153,9 +162,14 @@ def test_priors_only_measures_the_priors_and_changes_nothing_else(tmp_path: Path
     assert main(["train", "--priors-only", "--out", str(tmp_path / "absent")]) == 2
     assert main(["train", "--priors-only", "--trajectories", "1", "--out", str(tmp_path)]) == 0
     after = read_manifest(tmp_path)
-    for name, entry in entries.items():
-        measured = replace(after.stage(name), age_beam_rmse={}, age_beam_rmse_by_interval={})
-        assert measured == entry
+    assert set(after.stages) == {"constrained", "average", "level"}
+    geometry = paper_geometry()
+    _, validation = split(snapir_recordings([1], geometry, BeamModel(), 0)[0], VALIDATION_FRACTION)
+    for stage in model_based_stages(geometry):
+        entry = after.stage(stage.name)
+        expected = evaluate_stage(stage, [validation], geometry).beam_rmse
+        assert entry.beam_sigma == expected == entry.validation["beam_rmse"]
+        assert set(entry.age_beam_rmse) == set(BUCKET_LABELS)
     assert replace(after, stages=stages, training={}) == before
     assert "age_beam_rmse" in after.training
     priors = after.shadow_priors()
@@ -201,7 +215,7 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     assert main([*rescore, "--intervals", "2,1.5"]) == 0  # the shortest tails, to keep it quick
     printed = capfd.readouterr()
     again = json.loads(printed.out)
-    warned = "without-3: outagenet, missbeamnet from the shipped models, not trained without "
+    warned = "without-3: missbeamnet from the shipped models, not trained without "
     warned += "trajectory 3"
     assert warned in printed.err
     run = [t for fold in result["folds"].values() for t in fold["chain"]["tails"]]

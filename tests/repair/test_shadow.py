@@ -529,23 +529,27 @@ def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | No
 
 @dataclass(frozen=True)
 class Geometries:
-    """Holds the last value of each missing beam, and keeps the beam angle of every request."""
+    """Holds the last value of each missing beam, and keeps the beam angle and the interval of
+    every request."""
 
     angles: list[float | None]
+    intervals: list[float | None]
     name: str = "geometries"
     beam_sigma: float = 0.05
     inline: bool = True
 
     def estimate(self, request: RepairRequest) -> Array:
         self.angles.append(None if request.geometry is None else request.geometry.beam_angle_deg)
+        self.intervals.append(request.interval_s)
         return Offset(self.name, 0.0).estimate(request)
 
 
-def test_the_shadows_requests_carry_the_ensembles_geometry_as_a_repairs_does() -> None:
+def test_the_shadows_requests_carry_the_ensembles_geometry_and_interval_as_a_repairs_do() -> None:
     config = config_module.load({"port": "loop", "attitude": "dvl"}, env={})
     assert config.dvl.beam_angle_deg is None  # from each ensemble's fixed leader
     angles: list[float | None] = []
-    stage = Geometries(angles)
+    intervals: list[float | None] = []
+    stage = Geometries(angles, intervals)
     chain = RepairChain(
         [stage], 0.01, InlineStageRunner(), clock=lambda: 0.0, shadow=ShadowSettings()
     )
@@ -557,15 +561,16 @@ def test_the_shadows_requests_carry_the_ensembles_geometry_as_a_repairs_does() -
         beams[list(drop)] = np.nan
         return Ensemble(
             FixedLeader(beam_angle_byte=30),
-            VariableLeader(ensemble_number=n, time=T0 + timedelta(seconds=n)),
+            VariableLeader(ensemble_number=n, time=T0 + timedelta(seconds=n / 2)),
             BottomTrack.from_si(beams, (10.0,) * 4),
         )
 
     for n in range(1, 11):
-        pipeline.handle(ensemble(n), n * 1_000_000, float(n))
+        pipeline.handle(ensemble(n), n * 500_000, n / 2)
         if (work := pipeline.shadow_round()) is not None:
             work.run()
     shadow_angles = list(angles)
-    assert shadow_angles and set(shadow_angles) == {30.0}
-    pipeline.handle(ensemble(11, drop=(0, 1)), 11_000_000, 11.0)
+    assert shadow_angles and set(shadow_angles) == {30.0} and set(intervals) == {0.5}
+    pipeline.handle(ensemble(11, drop=(0, 1)), 5_500_000, 5.5)
     assert angles[len(shadow_angles) :] == [30.0]  # the real repair's
+    assert intervals[len(shadow_angles) :] == [0.5]

@@ -21,12 +21,14 @@ from dvlbridge.repair.base import (
     RepairRequest,
     estimate_many,
 )
-from dvlbridge.repair.chain import InlineStageRunner, build_chain, load_stages
+from dvlbridge.repair.chain import InlineStageRunner, UnavailableStage, build_chain, load_stages
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
 from dvlbridge.repair.registry import network_names
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
+    LEVEL_GAIN_PER_S,
     ConstrainedEstimator,
+    LevelEstimator,
     ProjectedEstimator,
     constraint_line,
 )
@@ -93,6 +95,78 @@ def test_constrained_keeps_measured_beams_and_uses_only_the_free_direction() -> 
     assert v_hat @ n == pytest.approx(previous @ n)
     # the four beams agree exactly with the repaired velocity
     np.testing.assert_allclose(GEOMETRY.beams(v_hat), out, atol=1e-12)
+
+
+def _level_request(pair: tuple[int, int], interval_s: float | None) -> RepairRequest:
+    """The vehicle was level (no heave) and now climbs: the constrained estimate keeps the
+    old free component, the heave-free one is the level velocity on the line."""
+    history = np.tile(GEOMETRY.beams(np.array([2.0, 0.3, 0.0])), (3, 1))
+    return RepairRequest.masking(
+        history, GEOMETRY.beams(np.array([2.2, 0.1, 0.15])), pair, interval_s=interval_s
+    )
+
+
+def _free(request: RepairRequest, beams: np.ndarray[Any, Any]) -> float:
+    n = constraint_line(GEOMETRY.matrix, request.missing).direction
+    return float(n @ GEOMETRY.least_squares(beams))
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_level_pulls_the_free_component_towards_no_heave_by_the_gain_per_second(
+    pair: tuple[int, int],
+) -> None:
+    line = constraint_line(GEOMETRY.matrix, pair)
+    level = LevelEstimator(GEOMETRY, beam_sigma=0.01)
+    request = _level_request(pair, 1.0)
+    t0 = _free(request, ConstrainedEstimator(GEOMETRY, 0.01).estimate(request))
+    v_p = line.solve @ request.beams[list(request.measured)]
+    out = level.estimate(request)
+    measured = list(request.measured)
+    np.testing.assert_array_equal(out[measured], request.beams[measured])
+    if abs(line.direction[2]) <= 0.05:  # a horizontal line: no heave-free velocity on it
+        assert _free(request, out) == pytest.approx(t0, abs=1e-12)
+        return
+    t_z = -v_p[2] / line.direction[2]
+    assert _free(request, out) == pytest.approx(t0 + LEVEL_GAIN_PER_S * (t_z - t0), abs=1e-12)
+    # the pull is per second: a 0.5 s step leaves sqrt(1 - gain) of the way, two of them as
+    # much as one 1 s step
+    half = level.estimate(_level_request(pair, 0.5))
+    t_half = _free(request, half)
+    assert t_z - t_half == pytest.approx((t0 - t_z) * -((1 - LEVEL_GAIN_PER_S) ** 0.5), abs=1e-12)
+    # without an interval the request is taken as 1 s apart
+    np.testing.assert_allclose(level.estimate(_level_request(pair, None)), out, atol=1e-12)
+
+
+def test_level_with_no_gain_is_constrained_and_a_gain_outside_zero_to_one_is_refused() -> None:
+    request = _level_request((0, 2), 1.0)
+    np.testing.assert_allclose(
+        LevelEstimator(GEOMETRY, 0.01, gain_per_s=0.0).estimate(request),
+        ConstrainedEstimator(GEOMETRY, 0.01).estimate(request),
+        atol=1e-12,
+    )
+    for gain in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="gain_per_s"):
+            LevelEstimator(GEOMETRY, 0.01, gain_per_s=gain)
+
+
+def test_level_answers_as_the_shipped_outagenet_at_one_second() -> None:
+    """OutageNet's selected weights are its untrained ones: the same pull, per sample."""
+    level, outagenet = load_stages(["level", "outagenet"])
+    assert not isinstance(level, UnavailableStage) and not isinstance(outagenet, UnavailableStage)
+    beams = GEOMETRY.beams(load_trajectory(3).velocity[:60].T).T
+    for k in range(3, len(beams)):
+        for pair in PAIRS:
+            request = RepairRequest.masking(beams[k - 3 : k], beams[k], pair, interval_s=1.0)
+            np.testing.assert_allclose(
+                level.estimate(request), outagenet.estimate(request), atol=1e-5
+            )
+
+
+def test_a_request_refuses_an_interval_that_is_not_a_positive_time() -> None:
+    history = np.zeros((1, 4))
+    for interval in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="interval_s"):
+            RepairRequest.masking(history, np.zeros(4), (0, 1), interval_s=interval)
 
 
 @dataclass(frozen=True)

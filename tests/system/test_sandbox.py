@@ -200,10 +200,12 @@ DROP_AT_S, DROP_S = 200, 30
 RECORD_DIR = f"/var/lib/{UNIT.state_directories[0]}/recordings"
 #: Velocities repaired by the network to wait for.
 REPAIRS = 20
-#: Shadow scoring off: which stage answers is then the chain's order, not the trust rule's
-#: evidence, which depends on how many shadow rounds the machine's load lets finish (under
-#: load it handed all but 13 of 360 repairs of this stream to `constrained`).
-FIXED_ORDER = "shadow = false\n"
+#: Shadow scoring off and a network first: which stage answers is then the chain's order, not
+#: the trust rule's evidence, which depends on how many shadow rounds the machine's load lets
+#: finish (under load it handed all but 13 of 360 repairs of this stream to `constrained`), and
+#: the repairs go through onnxruntime, which the sandbox must allow (the default order begins
+#: with two model-based stages).
+FIXED_ORDER = 'shadow = false\norder = ["missbeamnet", "constrained", "average"]\n'
 
 
 def _network_repairs(log: Path) -> int:

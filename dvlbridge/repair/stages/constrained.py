@@ -136,7 +136,56 @@ class ConstrainedEstimator:
         if len(request.history) < 1:
             raise NotEnoughHistoryError(self.name, 1, 0)
         lines = self.lines(request)
-        return lines.complete(request, lines.last_component(request))
+        return lines.complete(request, self.free_component(lines, request))
+
+    def free_component(self, lines: ConstraintLines, request: RepairRequest) -> float:
+        """The answer's ``t``: the last velocity's."""
+        return lines.last_component(request)
+
+
+#: The heave prior's pull: the fraction of the way to the heave-free velocity the estimate
+#: moves in one second. OutageNet's gain before training, per sample, chosen by
+#: leave-one-recording-out on the 1 s recordings 1-11 (docs/networks.md).
+LEVEL_GAIN_PER_S = 0.1
+#: Below this ``|n_z|`` a constraint line is (nearly) horizontal: it holds no heave-free
+#: velocity to pull towards (OutageNet's threshold).
+MIN_HEAVE_DIRECTION = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class LevelEstimator(ConstrainedEstimator):
+    """``constrained`` with a heave prior that runs in time.
+
+    A vehicle that flies level hardly moves along the DVL's vertical axis.
+    Where the pair's constraint line is not horizontal it holds one velocity
+    without heave, at ``t_z = -v_p,z / n_z``. The answer's free component is
+    the last velocity's, ``t0``, pulled towards it: ``t0 + g (t_z - t0)``, with
+    ``g = 1 - (1 - gain_per_s) ** dt`` for the request's ``interval_s`` ``dt``
+    (1 s when the request does not know it). Within an outage the history holds
+    the repairs, so the pull repeats every sample and the estimate settles on
+    the heave-free velocity at the same rate per second whatever the DVL's
+    sampling interval, instead of drifting with the last measured one. It is
+    OutageNet's structure (:class:`dvlbridge_lab.training.networks.OutageNet`)
+    without its learned correction, which did not earn its place on
+    validation, and with the pull per second instead of per sample.
+    """
+
+    name: str = "level"
+    gain_per_s: float = LEVEL_GAIN_PER_S
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 <= self.gain_per_s < 1.0:
+            raise ValueError(f"gain_per_s must be in [0, 1), got {self.gain_per_s}")
+
+    def free_component(self, lines: ConstraintLines, request: RepairRequest) -> float:
+        t0 = lines.last_component(request)
+        n_z = float(lines.line(request.missing).direction[2])
+        if abs(n_z) <= MIN_HEAVE_DIRECTION:
+            return t0
+        t_z = -float(lines.point(request)[2]) / n_z
+        gain = 1.0 - (1.0 - self.gain_per_s) ** (request.interval_s or 1.0)
+        return float(t0 + gain * (t_z - t0))
 
 
 @dataclass(frozen=True, eq=False)
