@@ -105,8 +105,8 @@ FIRST_STAGE = DEFAULT_ORDER[0]
 #: up to the rest, not an error) ...
 MIN_TRUSTED_SHARE = 0.9
 #: ... and the first stage of the default order must answer at least this share, so that the
-#: figure times that network and not only the stages the trust rule prefers on this data (OutageNet
-#: answered about half of the benchmark's stream: 1,503 of 3,000).
+#: figure times that stage and not only the stages the trust rule prefers on this data (``level``
+#: answered about half of the benchmark's stream, 1,503 of 3,000, as OutageNet did before it).
 MIN_FIRST_STAGE_SHARE = 0.15
 VMDAS = "vmdas02_os"
 #: The ensemble rate at which the shadow rounds' CPU share is stated: 0.1 s per ensemble.
