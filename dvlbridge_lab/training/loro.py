@@ -74,7 +74,7 @@ def _fold(
     data = ([head for head, _ in parts], [tail for _, tail in parts])
     train_windows = windows(data[0], config.history)
     norm = Normalisation.fit(train_windows.history, train_windows.current)
-    scored = variants(held, geometry, config.beam_model, config.seed)
+    scored = variants(held, geometry, config.beam_model, config.seed, INTERVALS)
     model_based = {s.name: s for s in model_based_stages(geometry, config.history)}
     out: dict[str, Any] = {
         name: {

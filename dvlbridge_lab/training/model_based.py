@@ -37,7 +37,7 @@ def model_based_stages(geometry: BeamGeometry, history: int = HISTORY) -> list[E
     ]
 
 
-def report_json(report: StageReport) -> dict[str, Any]:
+def _report_json(report: StageReport) -> dict[str, Any]:
     return {"beam_rmse": report.beam_rmse, **report.as_json()}
 
 
@@ -58,7 +58,7 @@ def validate(
         f"vector RMSE {report.mean.vector_rmse:.5f} m/s, beam RMSE {report.beam_rmse:.5f}, "
         f"score {score:.5f}\n"
     )
-    return report.beam_rmse, {**report_json(report), "score": score}
+    return report.beam_rmse, {**_report_json(report), "score": score}
 
 
 def model_based_entries(

@@ -27,7 +27,11 @@ from torch import Tensor, nn
 
 from dvlbridge.repair.base import PAIRS, Array
 from dvlbridge.repair.manifest import Normalisation
-from dvlbridge.repair.stages.constrained import constraint_line
+from dvlbridge.repair.stages.constrained import (
+    LEVEL_GAIN_PER_S,
+    MIN_HEAVE_DIRECTION,
+    constraint_line,
+)
 
 INPUT_NAMES = ("history", "current", "pair")
 OUTPUT_NAME = "missing"
@@ -254,9 +258,10 @@ class ConstrainedNet(RepairNet):
         )
 
 
-#: The gain of the heave prior before training: on the 1 s recordings 1-11 a fixed gain of
-#: 0.1 per sample is about the best single value for outages of 5-30 samples.
-HEAVE_GAIN = 0.1
+#: The gain of the heave prior before training, per sample: ``level``'s gain per second, so that
+#: an untrained OutageNet answers as ``level`` does at 1 s (on the 1 s recordings 1-11 a fixed
+#: gain of 0.1 per sample is about the best single value for outages of 5-30 samples).
+HEAVE_GAIN = LEVEL_GAIN_PER_S
 
 
 class OutageNet(ConstrainedNet):
@@ -288,7 +293,8 @@ class OutageNet(ConstrainedNet):
         heave = self.direction[:, 2]
         # 0 where the line is (nearly) horizontal: no heave-free velocity to pull towards.
         self.register_buffer(
-            "inverse_heave", torch.where(heave.abs() > 0.05, 1.0 / heave, torch.zeros_like(heave))
+            "inverse_heave",
+            torch.where(heave.abs() > MIN_HEAVE_DIRECTION, 1.0 / heave, torch.zeros_like(heave)),
         )
         self.gain_logit = float(np.log(HEAVE_GAIN / (1.0 - HEAVE_GAIN)))
 

@@ -13,7 +13,7 @@ from dvlbridge.cli import main
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import Estimator
-from dvlbridge.repair.registry import STAGE_NAMES
+from dvlbridge.repair.registry import REGISTRY, STAGE_NAMES, Kind
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator
@@ -30,6 +30,7 @@ from dvlbridge_lab.evaluation.validation import (
     validate,
 )
 from dvlbridge_lab.training.dataset import recording
+from dvlbridge_lab.training.model_based import model_based_stages
 from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
@@ -354,3 +355,10 @@ def test_rescoring_kept_folds_refuses_an_unknown_stage(
     argv = ["eval", "--validation", "--loro-models", str(tmp_path), "--chain-order", "bignet"]
     assert main(argv) == 2
     assert "bignet" in capsys.readouterr().err
+
+
+def test_every_model_based_stage_of_the_registry_is_validated_as_one() -> None:
+    """Training and ``--priors-only`` write an entry for each model-based stage: the list they
+    validate is the registry's."""
+    model = {name for name, spec in REGISTRY.items() if spec.kind is Kind.MODEL}
+    assert {stage.name for stage in model_based_stages(paper_geometry())} == model
