@@ -196,6 +196,10 @@ class DvlPort:
                     )
                     continue
                 self._events.ensemble(event, arrival_us)
+            # let the processor take what was queued before the read is asked for again: the
+            # read wakes the reader thread, which would otherwise compete with the processor
+            # for the interpreter while the ensemble is on its way (its bytes wait in the port)
+            await asyncio.sleep(0)
 
     def stats_fields(self) -> dict[str, object]:
         """The port's counters in the bridge's ``stats`` event."""

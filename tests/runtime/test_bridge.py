@@ -69,9 +69,15 @@ def make_config(tmp_path: Path, **env: str) -> Config:
 class Harness:
     """A bridge on a loopback source and endpoint; the test is the DVL and the autopilot."""
 
-    def __init__(self, config: Config, **kwargs: Any) -> None:
-        self.source = LoopbackSource()
-        self.endpoint = LoopbackEndpoint()
+    def __init__(
+        self,
+        config: Config,
+        source: LoopbackSource | None = None,
+        endpoint: LoopbackEndpoint | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self.source = LoopbackSource() if source is None else source
+        self.endpoint = LoopbackEndpoint() if endpoint is None else endpoint
         self.bridge = Bridge(
             config,
             sources=Sources(lambda c: self.source, lambda c: self.endpoint),
@@ -193,6 +199,53 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert stats.ensembles == 9 and stats.velocities_sent == 7
     assert stats.stages == {"measured": 5, "average": 1, "three_beam": 1}
     assert stats.no_velocity == {"too_few_beams": 2}
+
+
+class NotingSource(LoopbackSource):
+    """A port that notes, as each read begins, how many VISION_SPEED_ESTIMATE the bridge has
+    sent by then, and how many bytes the read brought."""
+
+    def __init__(self, endpoint: LoopbackEndpoint) -> None:
+        super().__init__()
+        self._endpoint = endpoint
+        self.reads: list[tuple[int, int]] = []  # (estimates sent as it began, bytes read)
+
+    def read(self) -> bytes:
+        sent = self._endpoint.speed_estimates
+        data = super().read()
+        self.reads.append((sent, len(data)))
+        return data
+
+
+class NotingEndpoint(LoopbackEndpoint):
+    """A loopback endpoint that counts the VISION_SPEED_ESTIMATE frames sent through it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.speed_estimates = 0
+
+    def send(self, data: bytes) -> bool:
+        sent = super().send(data)
+        msgid = data[7] | data[8] << 8 | data[9] << 16  # a MAVLink 2 frame's message id
+        self.speed_estimates += sent and msgid == mavlink2.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE
+        return sent
+
+
+def test_the_port_reads_again_only_once_the_ensembles_message_is_out(tmp_path: Path) -> None:
+    """The next read wakes the reader thread, which would compete with the ensemble's
+    processing for the interpreter: it is asked for once the ensemble's message is sent."""
+    endpoint = NotingEndpoint()
+    source = NotingSource(endpoint)
+    h = Harness(make_config(tmp_path), source, endpoint)
+
+    async def script(h: Harness) -> None:
+        await h.feed(pd0(1) + pd0(2) + pd0(3))  # three ensembles in one read
+        await until(lambda: source.reads[-1][1] == 0)  # and a read after it
+
+    run_with(h, script)
+    brought = [i for i, (_, nbytes) in enumerate(source.reads) if nbytes]
+    assert len(brought) == 1
+    assert source.reads[brought[0] + 1][0] == 3
 
 
 REAL_PD0 = Path(__file__).resolve().parents[2] / "data" / "pd0" / "vmdas02_os.ENR"
