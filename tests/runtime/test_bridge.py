@@ -201,22 +201,6 @@ def test_one_message_per_ensemble_outage_and_repair(tmp_path: Path) -> None:
     assert stats.no_velocity == {"too_few_beams": 2}
 
 
-class NotingSource(LoopbackSource):
-    """A port that notes, as each read begins, how many VISION_SPEED_ESTIMATE the bridge has
-    sent by then, and how many bytes the read brought."""
-
-    def __init__(self, endpoint: LoopbackEndpoint) -> None:
-        super().__init__()
-        self._endpoint = endpoint
-        self.reads: list[tuple[int, int]] = []  # (estimates sent as it began, bytes read)
-
-    def read(self) -> bytes:
-        sent = self._endpoint.speed_estimates
-        data = super().read()
-        self.reads.append((sent, len(data)))
-        return data
-
-
 class NotingEndpoint(LoopbackEndpoint):
     """A loopback endpoint that counts the VISION_SPEED_ESTIMATE frames sent through it."""
 
@@ -227,8 +211,25 @@ class NotingEndpoint(LoopbackEndpoint):
     def send(self, data: bytes) -> bool:
         sent = super().send(data)
         msgid = data[7] | data[8] << 8 | data[9] << 16  # a MAVLink 2 frame's message id
-        self.speed_estimates += sent and msgid == mavlink2.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE
+        if sent and msgid == mavlink2.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE:
+            self.speed_estimates += 1
         return sent
+
+
+class NotingSource(LoopbackSource):
+    """A port that notes, as each read begins, how many VISION_SPEED_ESTIMATE the bridge has
+    sent by then, and how many bytes the read brought."""
+
+    def __init__(self, endpoint: NotingEndpoint) -> None:
+        super().__init__()
+        self._endpoint = endpoint
+        self.reads: list[tuple[int, int]] = []  # (estimates sent as it began, bytes read)
+
+    def read(self) -> bytes:
+        sent = self._endpoint.speed_estimates
+        data = super().read()
+        self.reads.append((sent, len(data)))
+        return data
 
 
 def test_the_port_reads_again_only_once_the_ensembles_message_is_out(tmp_path: Path) -> None:
