@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from support.loopback import LoopbackEndpoint, LoopbackSource
-from support.mavlink_wire import judged
+from support.mavlink_wire import decode, judged
 from support.sockets import free_port
 from support.waiting import until
 
@@ -210,8 +210,7 @@ class NotingEndpoint(LoopbackEndpoint):
 
     def send(self, data: bytes) -> bool:
         sent = super().send(data)
-        msgid = data[7] | data[8] << 8 | data[9] << 16  # a MAVLink 2 frame's message id
-        if sent and msgid == mavlink2.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE:
+        if sent and [m.get_type() for m in decode(data)] == ["VISION_SPEED_ESTIMATE"]:
             self.speed_estimates += 1
         return sent
 
