@@ -229,7 +229,7 @@ class BottomTrack:
 
     def recorded_m_s(self) -> np.ndarray:
         """The four values in m/s as recorded, NaN only for :data:`BAD_VELOCITY`."""
-        return self._m_s(tuple(v != BAD_VELOCITY for v in self.velocity_mm_s))
+        return self.values_m_s(tuple(v != BAD_VELOCITY for v in self.velocity_mm_s))
 
     def valid(self, coordinates: CoordinateSystem) -> tuple[bool, ...]:
         """The bridge's judgement of each of the four values (see docs/coordinates.md).
@@ -261,9 +261,10 @@ class BottomTrack:
 
     def velocity_m_s(self, coordinates: CoordinateSystem = CoordinateSystem.BEAM) -> np.ndarray:
         """The four values in m/s, NaN where :meth:`valid` rejects them."""
-        return self._m_s(self.valid(coordinates))
+        return self.values_m_s(self.valid(coordinates))
 
-    def _m_s(self, use: tuple[bool, ...]) -> np.ndarray:
+    def values_m_s(self, use: tuple[bool, ...]) -> np.ndarray:
+        """The four values in m/s, NaN where ``use`` is False."""
         # four values: plain Python, then one array, costs a fraction of numpy's masking
         pairs = zip(self.velocity_mm_s, use, strict=True)
         values = [v / 1000.0 if ok else math.nan for v, ok in pairs]

@@ -25,7 +25,9 @@ the *bottom's* velocity, hence the vehicle's velocity is its negative.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from operator import mul
 from typing import Literal
 
 import numpy as np
@@ -34,6 +36,8 @@ import numpy.typing as npt
 from dvlbridge.frames import N_BEAMS
 
 Array = npt.NDArray[np.float64]
+#: A small matrix as rows of plain floats: what the per-ensemble path multiplies.
+Rows = tuple[tuple[float, ...], ...]
 Layout = Literal["paper", "janus"]
 #: Beam angle (deg) of the paper's layout: the geometry of the Snapir beams and of the
 #: shipped models, and the model-based stages' default when nothing else is known.
@@ -135,10 +139,10 @@ class BeamGeometry:
         square, so the error velocity is zero by construction.
         """
         finite = np.isfinite(beams)
-        out: Array = self._pseudo_inverse(finite) @ beams[finite]
+        out: Array = self.pseudo_inverse(finite) @ beams[finite]
         return out
 
-    def _pseudo_inverse(self, valid: Array) -> Array:
+    def pseudo_inverse(self, valid: Array | tuple[bool, ...]) -> Array:
         """The pseudo-inverse of the ``valid`` beams' rows (at least three), cached."""
         key = tuple(np.asarray(valid, dtype=bool).tolist())
         pinv = self._pinv.get(key)
@@ -178,9 +182,56 @@ class BeamGeometry:
         """Covariance of the least-squares velocity over the ``valid`` beams (default: all
         four) for independent beam errors of std ``beam_sigma`` (4,)."""
         use = np.ones(4, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-        pinv = self._pseudo_inverse(use)
+        pinv = self.pseudo_inverse(use)
         out: Array = (pinv * np.square(beam_sigma[use])) @ pinv.T
         return out
+
+
+def rows(matrix: Array) -> Rows:
+    """A matrix as :data:`Rows` of plain floats."""
+    return tuple(tuple(row) for row in matrix.tolist())
+
+
+# Products of the 3x3 and 3x4 matrices each ensemble needs, on plain floats: one numpy call
+# on so small an operand costs more than the arithmetic, and with the caches cold between
+# ensembles the per-ensemble solve took about twice as long in numpy (docs/latency.md).
+
+
+def mat_vec(m: Rows, x: Sequence[float]) -> tuple[float, ...]:
+    """``m @ x``."""
+    return tuple([sum(map(mul, row, x)) for row in m])
+
+
+def _symmetric(left: Sequence[Sequence[float]], right: Rows) -> Rows:
+    """``left @ right.T`` where it is known to be symmetric: the upper triangle, mirrored,
+    so that the result is exactly symmetric."""
+    n = len(right)
+    upper = [[sum(map(mul, left[i], right[j])) for j in range(i, n)] for i in range(n)]
+    return tuple([tuple([upper[min(i, j)][abs(j - i)] for j in range(n)]) for i in range(n)])
+
+
+def scaled_gram(m: Rows, w: Sequence[float]) -> Rows:
+    """``m @ diag(w) @ m.T``: the covariance of ``m @ x`` for independent ``x`` of variance
+    ``w``."""
+    return _symmetric([tuple(map(mul, row, w)) for row in m], m)
+
+
+def congruence(r: Rows, c: Sequence[Sequence[float]]) -> Rows:
+    """``r @ c @ r.T``: a symmetric ``c`` (a covariance) rotated by ``r``."""
+    columns = tuple(zip(*c, strict=True))
+    return _symmetric([tuple([sum(map(mul, row, col)) for col in columns]) for row in r], r)
+
+
+def rotation_rpy_rows(roll: float, pitch: float, yaw: float) -> Rows:
+    """:func:`rotation_rpy` as :data:`Rows`."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return (
+        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        (-sp, cp * sr, cp * cr),
+    )
 
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> Array:
@@ -189,16 +240,7 @@ def rotation_rpy(roll: float, pitch: float, yaw: float) -> Array:
     Maps vectors from the rotated frame to the reference frame: with vehicle
     roll/pitch/yaw it maps body (x fwd, y stbd, z down) to NED.
     """
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    return np.array(rotation_rpy_rows(roll, pitch, yaw))
 
 
 def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> Array:

@@ -211,11 +211,11 @@ class MavlinkEncoder:
         )
 
     def vision_speed_estimate(self, estimate: VelocityEstimate, reset_counter: int) -> bytes:
-        v = estimate.velocity_ned
-        cov = [float(c) for c in estimate.covariance_ned.reshape(9)]
+        north, east, down = estimate.velocity_ned.tolist()
+        cov = estimate.covariance_ned.ravel().tolist()
         return self._pack(
             mavlink2.MAVLink_vision_speed_estimate_message(
-                estimate.usec, float(v[0]), float(v[1]), float(v[2]), cov, reset_counter % 256
+                estimate.usec, north, east, down, cov, reset_counter % 256
             )
         )
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 
@@ -48,9 +49,15 @@ from dvlbridge.geometry import (
     Array,
     BeamGeometry,
     Layout,
+    Rows,
+    congruence,
+    mat_vec,
     rdi_earth_rotation,
     rotation_rpy,
     rotation_rpy_deg,
+    rotation_rpy_rows,
+    rows,
+    scaled_gram,
 )
 from dvlbridge.repair.base import HISTORY, RepairRequest
 
@@ -117,6 +124,9 @@ class Attitude:
     def matrix(self) -> Array:
         return rotation_rpy(self.roll, self.pitch, self.yaw)
 
+    def rows(self) -> Rows:
+        return rotation_rpy_rows(self.roll, self.pitch, self.yaw)
+
 
 def dvl_attitude(ensemble: Ensemble) -> Attitude:
     """The DVL's own heading, pitch and roll, taken as the vehicle's (aligned sensor)."""
@@ -151,6 +161,7 @@ class PendingRepair:
     request: RepairRequest
     ensemble: Ensemble
     geometry: BeamGeometry
+    judged: tuple[bool, ...]  # the bridge's judgement of the four measured beams
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,6 +202,8 @@ class VelocitySolver:
             config.mounting_roll_deg, config.mounting_pitch_deg, config.mounting_yaw_deg
         )
         self._geometries: dict[tuple[Layout, float, bool], BeamGeometry] = {}
+        #: Per geometry and set of valid beams: mounting @ pseudo-inverse, beams -> body.
+        self._to_body: dict[tuple[BeamGeometry, tuple[bool, ...]], Rows] = {}
         self._history: deque[Array] = deque(maxlen=HISTORY)
         self._last_time: datetime | None = None
 
@@ -245,21 +258,22 @@ class VelocitySolver:
                 self._history.clear()
         self._last_time = now
 
-        beams = bt.velocity_m_s()
-        valid = np.isfinite(beams)
-        n_valid = int(valid.sum())
+        judged = bt.valid(CoordinateSystem.BEAM)
+        beams = bt.values_m_s(judged)
+        n_valid = sum(judged)
         if n_valid < 2:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
-            a, b = (int(i) for i in np.flatnonzero(~valid))
+            a, b = (i for i, ok in enumerate(judged) if not ok)
             request = RepairRequest(self.history, beams, (a, b), geometry, interval_s)
-            return PendingRepair(request, ensemble, geometry)
+            return PendingRepair(request, ensemble, geometry, judged)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
         return self._solved(
             ensemble,
             geometry,
             beams,
-            np.full(4, self.config.beam_sigma_m_s),
+            (self.config.beam_sigma_m_s,) * 4,
+            judged,
             complete=complete,
             stage=MEASURED if n_valid == 4 else THREE_BEAM,
             beam_sigma=self.config.beam_sigma_m_s,
@@ -272,13 +286,14 @@ class VelocitySolver:
         less than a measured beam's: an estimate is not surer than the measurement it
         stands in for)."""
         beam_sigma = max(beam_sigma, self.config.beam_sigma_m_s)
-        sigma = np.full(4, self.config.beam_sigma_m_s)
-        sigma[list(pending.request.missing)] = beam_sigma
+        missing = pending.request.missing
+        sigma = [beam_sigma if i in missing else self.config.beam_sigma_m_s for i in range(4)]
         return self._solved(
             pending.ensemble,
             pending.geometry,
             beams,
             sigma,
+            pending.judged,
             complete=beams,
             stage=stage,
             beam_sigma=beam_sigma,
@@ -299,24 +314,31 @@ class VelocitySolver:
         ensemble: Ensemble,
         geometry: BeamGeometry,
         beams: Array,
-        sigma: Array,
+        sigma: Sequence[float],
+        judged: tuple[bool, ...],
         *,
         complete: Array,
         stage: str,
         beam_sigma: float,
     ) -> BodyVelocity:
-        """Least squares over the finite ``beams`` (each with error ``sigma``); keep history."""
-        velocity = geometry.least_squares(beams)
-        covariance = geometry.covariance(sigma, np.isfinite(beams))
+        """Least squares over the finite ``beams`` (each with error ``sigma``), in the body
+        frame; keep history. ``judged``: the measured beams the bridge accepted."""
+        values = beams.tolist()
+        valid = tuple(map(math.isfinite, values))
+        to_body = self._to_body.get((geometry, valid))
+        if to_body is None:
+            to_body = rows(self.mounting @ geometry.pseudo_inverse(valid))
+            self._to_body[geometry, valid] = to_body
+        used = [v for v, ok in zip(values, valid, strict=True) if ok]
+        variance = [s * s for s, ok in zip(sigma, valid, strict=True) if ok]
         self._history.append(complete.copy())
         bt = ensemble.bottom_track
         assert bt is not None
-        judged = ensemble.bt_valid
         return BodyVelocity(
             ensemble_number=ensemble.variable.ensemble_number,
             time=ensemble.variable.time,
-            velocity=self.mounting @ velocity,
-            covariance=rotate_covariance(self.mounting, covariance),
+            velocity=np.array(mat_vec(to_body, used)),
+            covariance=np.array(scaled_gram(to_body, variance)),
             beams=complete,
             stage=stage,
             n_valid=sum(judged),
@@ -417,12 +439,12 @@ def to_ned(body: BodyVelocity, attitude: Attitude, usec: int) -> VelocityEstimat
     if body.dvl_ned is not None:
         velocity, covariance = body.dvl_ned
         return VelocityEstimate(usec, body, velocity, covariance, body.dvl_attitude)
-    rotation = attitude.matrix()
+    rotation = attitude.rows()
     return VelocityEstimate(
         usec=usec,
         body=body,
-        velocity_ned=rotation @ body.velocity,
-        covariance_ned=rotate_covariance(rotation, body.covariance),
+        velocity_ned=np.array(mat_vec(rotation, body.velocity.tolist())),
+        covariance_ned=np.array(congruence(rotation, body.covariance.tolist())),
         attitude=attitude,
     )
 

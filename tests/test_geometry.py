@@ -8,14 +8,20 @@ import numpy as np
 import pytest
 
 from dvlbridge.geometry import (
+    Array,
     BeamGeometry,
     body_to_ned,
+    congruence,
     error_direction,
     janus_beam_matrix,
+    mat_vec,
     paper_beam_matrix,
     rdi_instrument_matrix,
     rotation_rpy,
     rotation_rpy_deg,
+    rotation_rpy_rows,
+    rows,
+    scaled_gram,
 )
 
 S20, C20 = math.sin(math.radians(20)), math.cos(math.radians(20))
@@ -192,3 +198,23 @@ def test_janus_mounting_beam_3_forward() -> None:
 def test_unknown_layout_is_refused() -> None:
     with pytest.raises(ValueError, match="layout"):
         BeamGeometry.create("cross", 20.0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_plain_float_products_are_numpys_and_covariances_exactly_symmetric(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    m = rng.normal(size=(3, 3 + seed % 2))  # the 3x4 and 3x3 pseudo-inverses
+    x, w = rng.normal(size=(m.shape[1],)), rng.random((m.shape[1],))
+    r, c = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    c = c @ c.T
+    np.testing.assert_allclose(mat_vec(rows(m), x.tolist()), m @ x, rtol=1e-12, atol=1e-14)
+    gram: Array = np.array(scaled_gram(rows(m), w.tolist()))
+    np.testing.assert_allclose(gram, m @ np.diag(w) @ m.T, rtol=1e-12, atol=1e-14)
+    rotated: Array = np.array(congruence(rows(r), rows(c)))
+    np.testing.assert_allclose(rotated, r @ c @ r.T, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(gram, gram.T) and np.array_equal(rotated, rotated.T)
+
+
+def test_rotation_rows_are_the_rotation() -> None:
+    angles = (0.3, -0.7, 2.9)
+    assert np.array_equal(np.array(rotation_rpy_rows(*angles)), rotation_rpy(*angles))

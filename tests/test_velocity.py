@@ -64,7 +64,8 @@ def test_four_beams_least_squares_and_covariance() -> None:
     out = solved(solver.begin(ensemble(1, beams_of(V))))
     assert out.stage == MEASURED and out.n_valid == 4
     np.testing.assert_allclose(out.velocity, V, atol=2e-3)
-    np.testing.assert_allclose(out.covariance, PAPER.covariance(np.full(4, 0.003)), rtol=1e-9)
+    expected = PAPER.covariance(np.full(4, 0.003))
+    np.testing.assert_allclose(out.covariance, expected, rtol=1e-9, atol=1e-18)
     assert out.altitude_m == pytest.approx(10.75)
     assert solver.history.shape == (1, 4)
 
@@ -103,7 +104,7 @@ def test_two_beams_go_to_repair_with_the_history() -> None:
     assert out.stage == "average" and out.n_valid == 2 and out.beam_sigma == 0.02
     np.testing.assert_allclose(out.velocity, V, atol=3e-3)
     sigma = np.array([0.02, 0.002, 0.002, 0.02])
-    np.testing.assert_allclose(out.covariance, PAPER.covariance(sigma), rtol=1e-9)
+    np.testing.assert_allclose(out.covariance, PAPER.covariance(sigma), rtol=1e-9, atol=1e-18)
     measured = solved(VelocitySolver(DvlConfig()).begin(ensemble(9, beams_of(V))))
     assert np.trace(out.covariance) > 10 * np.trace(measured.covariance)
     np.testing.assert_allclose(solver.history[-1], repaired)  # the outage protocol
@@ -116,7 +117,8 @@ def test_a_repaired_beam_is_never_surer_than_a_measured_one() -> None:
     repaired[[1, 2]] = step.request.history[-1, [1, 2]]
     out = solver.finish(step, repaired, "libeamsnet", 0.0005)
     assert out.beam_sigma == 0.002
-    np.testing.assert_allclose(out.covariance, PAPER.covariance(np.full(4, 0.002)), rtol=1e-9)
+    expected = PAPER.covariance(np.full(4, 0.002))
+    np.testing.assert_allclose(out.covariance, expected, rtol=1e-9, atol=1e-18)
 
 
 def test_a_repair_request_carries_the_time_since_the_previous_ensemble() -> None:
@@ -197,7 +199,7 @@ def test_janus_head_with_mounting_gives_body_velocity() -> None:
     # covariance is rotated with it: its trace is invariant
     cov_instrument = janus.covariance(np.full(4, config.beam_sigma_m_s))
     assert np.trace(out.covariance) == pytest.approx(np.trace(cov_instrument))
-    np.testing.assert_allclose(out.covariance, mounting @ cov_instrument @ mounting.T)
+    np.testing.assert_allclose(out.covariance, mounting @ cov_instrument @ mounting.T, atol=1e-18)
 
 
 def test_to_ned_with_dvl_attitude() -> None:
