@@ -15,7 +15,7 @@ steps so that the caller decides where the repair runs::
         result = pipeline.chain.repair(step.request, step.time_s)
         step = pipeline.complete(step, result, now_s)
     # send step.messages, then pipeline.flush_log(); then pipeline.shadow_round(),
-    # and while no ensemble waits: pipeline.chain.prepare(step.ahead) and round.step()
+    # and while no ensemble waits: pipeline.chain.prepare(pipeline.ahead()) and round.step()
 
 :meth:`Pipeline.handle` does the first part, in the calling thread; the daemon
 makes the same calls, timing each, and runs the prepare and the shadow steps
@@ -23,7 +23,7 @@ on its inference thread. ``arrival_us`` is the vehicle clock
 (CLOCK_REALTIME, microseconds) when the ensemble's bytes arrived; ``now_s`` a
 monotonic clock, for the attitude's age and the distance sensor's boot time.
 
-Each output's ``ahead`` is the beam history a repair of the next ensemble would
+:meth:`Pipeline.ahead` is the beam history a repair of the next ensemble would
 start from: the caller hands it to :meth:`RepairChain.prepare` after sending, so
 that the networks' history parts are ready if the next ensemble needs a repair.
 
@@ -40,10 +40,10 @@ clock is the ensemble's own time (the DVL's RTC, in seconds), the same
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import structlog
 
@@ -138,9 +138,6 @@ class Outputs:
     #: For a two-beam ensemble: what the chain was asked, and what it answered.
     request: RepairRequest | None = None
     repair: RepairResult | RepairFailure | None = None
-    #: The beam history a repair of the next ensemble would start from (``None``: empty),
-    #: for :meth:`RepairChain.prepare` after sending.
-    ahead: Array | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -184,7 +181,8 @@ class Pipeline:
         #: A measurement time (µs) in the autopilot's clock, None until time sync has converged
         #: (the runtime sets its estimate here); ODOMETRY carries it.
         self.autopilot_time: Callable[[int], int | None] = lambda _usec: None
-        self._later: list[tuple[str, dict[str, Any]]] = []
+        #: The debug lines held back until :meth:`flush_log`, each made only then.
+        self._later: list[Callable[[], None]] = []
         #: What the last ensemble brings the shadow scorer, until :meth:`shadow_round`.
         self._unobserved: _Unobserved | None = None
         self._take(config, chain)
@@ -285,11 +283,8 @@ class Pipeline:
         so that writing them never delays a message; the next :meth:`receive` flushes what
         a caller left."""
         later, self._later = self._later, []
-        for event, fields in later:
-            log.debug(event, **fields)
-
-    def _debug_later(self, event: str, **fields: Any) -> None:
-        self._later.append((event, fields))
+        for write in later:
+            write()
 
     def receive(self, ensemble: Ensemble, arrival_us: int, now_s: float) -> Outputs | RepairNeeded:
         """Solve what can be solved now; a two-beam ensemble comes back as :class:`RepairNeeded`."""
@@ -307,7 +302,6 @@ class Pipeline:
         """The chain's answer to :class:`RepairNeeded`, turned into outputs."""
         pending = needed.pending
         self.stats.budget_misses += sum(a.outcome.budget_miss for a in result.attempts)
-        attempts = [(a.stage, str(a.outcome), round(a.latency_s * 1e3, 3)) for a in result.attempts]
         number = pending.ensemble.variable.ensemble_number
         step: BodyVelocity | NoVelocity
         if isinstance(result, RepairFailure):
@@ -316,20 +310,12 @@ class Pipeline:
                 ensemble=number,
                 missing=pending.request.missing,
                 history=len(pending.request.history),
-                attempts=attempts,
+                attempts=_attempts(result),
             )
             step = self.solver.repair_failed()
         else:
             step = self.solver.finish(pending, result.beams, result.stage, result.beam_sigma)
-            self._debug_later(
-                "repair.done",
-                ensemble=number,
-                stage=result.stage,
-                missing=pending.request.missing,
-                latency_ms=round(result.latency_s * 1e3, 3),
-                attempts=attempts,
-                beam_sigma=step.beam_sigma,
-            )
+            self._later.append(functools.partial(_log_repaired, number, pending, result, step))
         return self._finish(
             pending.ensemble, step, needed.arrival_us, now_s, needed=needed, repair=result
         )
@@ -348,9 +334,7 @@ class Pipeline:
         request = None if needed is None else needed.request
         if isinstance(step, NoVelocity):
             messages = self._no_velocity(number, step)
-            return Outputs(
-                number, messages, reason=step, request=request, repair=repair, ahead=self._ahead()
-            )
+            return Outputs(number, messages, reason=step, request=request, repair=repair)
         usec, jump = self._clock.map(ensemble.variable.time, arrival_us)
         if jump:
             log.info("clock.rtc_discontinuity", ensemble=number)
@@ -359,11 +343,11 @@ class Pipeline:
         messages = self._velocity(estimate, now_s)
         if self.chain.shadow is not None:
             self._unobserved = _Unobserved(ensemble, step, request)
-        return Outputs(
-            number, messages, estimate=estimate, request=request, repair=repair, ahead=self._ahead()
-        )
+        return Outputs(number, messages, estimate=estimate, request=request, repair=repair)
 
-    def _ahead(self) -> Array | None:
+    def ahead(self) -> Array | None:
+        """The beam history a repair of the next ensemble would start from (``None``: empty),
+        for :meth:`RepairChain.prepare` once the last ensemble's messages are sent."""
         history = self.solver.history
         return history if len(history) else None
 
@@ -391,7 +375,9 @@ class Pipeline:
 
     def _no_velocity(self, number: int, reason: NoVelocity) -> tuple[bytes, ...]:
         self.stats.no_velocity[reason.value] += 1
-        self._debug_later("velocity.none", ensemble=number, reason=reason.value)
+        self._later.append(
+            functools.partial(log.debug, "velocity.none", ensemble=number, reason=reason.value)
+        )
         if self.velocity_ok is not False:
             self.velocity_ok = False
             log.warning(
@@ -425,16 +411,38 @@ class Pipeline:
             boot_ms = int((now_s - self._boot_s) * 1000)
             if (distance := encoder.distance_sensor(estimate, boot_ms)) is not None:
                 messages.append(distance)
-        v = estimate.velocity_ned
-        self._debug_later(
-            "velocity.sent",
-            ensemble=estimate.body.ensemble_number,
-            stage=estimate.body.stage,
-            n_valid=estimate.body.n_valid,
-            usec=estimate.usec,
-            ned=[round(float(x), 4) for x in v],
-            sigma=round(estimate.sigma, 5),
-            attitude=estimate.attitude.source,
-            reset_counter=self.reset_counter,
-        )
+        self._later.append(functools.partial(_log_sent, estimate, self.reset_counter))
         return tuple(messages)
+
+
+def _attempts(result: RepairResult | RepairFailure) -> list[tuple[str, str, float]]:
+    """Each stage the chain tried: its name, outcome and latency (ms)."""
+    return [(a.stage, str(a.outcome), round(a.latency_s * 1e3, 3)) for a in result.attempts]
+
+
+def _log_repaired(
+    number: int, pending: PendingRepair, result: RepairResult, body: BodyVelocity
+) -> None:
+    log.debug(
+        "repair.done",
+        ensemble=number,
+        stage=result.stage,
+        missing=pending.request.missing,
+        latency_ms=round(result.latency_s * 1e3, 3),
+        attempts=_attempts(result),
+        beam_sigma=body.beam_sigma,
+    )
+
+
+def _log_sent(estimate: VelocityEstimate, reset_counter: int) -> None:
+    log.debug(
+        "velocity.sent",
+        ensemble=estimate.body.ensemble_number,
+        stage=estimate.body.stage,
+        n_valid=estimate.body.n_valid,
+        usec=estimate.usec,
+        ned=[round(x, 4) for x in estimate.velocity_ned.tolist()],
+        sigma=round(estimate.sigma, 5),
+        attitude=estimate.attitude.source,
+        reset_counter=reset_counter,
+    )

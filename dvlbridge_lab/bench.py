@@ -269,8 +269,8 @@ def bench_chain(
             # round recorded on the complete beams below replaces its verdict
             pipeline.shadow_round()
             prepare_began = time.process_time()
-            if outputs.ahead is not None:
-                pipeline.chain.prepare(outputs.ahead)
+            if (ahead := pipeline.ahead()) is not None:
+                pipeline.chain.prepare(ahead)
             prepare_cpu = time.process_time() - prepare_began
             shadow_began = time.process_time()
             shadow.observe(

@@ -202,7 +202,7 @@ def test_restore_forgets_a_what_if(tmp_path: Path) -> None:
     assert asked.reset_counter == plain.reset_counter and asked.velocity_ok is True
 
 
-def test_each_output_says_the_history_the_next_repair_starts_from(tmp_path: Path) -> None:
+def test_the_pipeline_gives_the_history_the_next_repair_starts_from(tmp_path: Path) -> None:
     pipeline = make_pipeline(make_config(tmp_path))
     sequence = [
         *(ensemble(n) for n in range(1, 5)),
@@ -211,9 +211,10 @@ def test_each_output_says_the_history_the_next_repair_starts_from(tmp_path: Path
         ensemble(7, drop=(0, 1, 2)),  # no velocity: the history is gone
     ]
     out = run(pipeline, *sequence[:1])
-    assert out[0].ahead is not None and len(out[0].ahead) == 1
+    first = pipeline.ahead()
+    assert first is not None and len(first) == 1
     for e in sequence[1:]:
-        ahead = out[-1].ahead
+        ahead = pipeline.ahead()
         step = pipeline.receive(e, arrival_us(e.variable.ensemble_number), 0.0)
         if isinstance(step, RepairNeeded):
             assert ahead is not None
@@ -221,7 +222,7 @@ def test_each_output_says_the_history_the_next_repair_starts_from(tmp_path: Path
             step = pipeline.complete(step, pipeline.chain.repair(step.request), 0.0)
         out.append(step)
     assert [o.estimate is not None for o in out] == [True] * 6 + [False]
-    assert out[-1].ahead is None
+    assert pipeline.ahead() is None
 
 
 def test_debug_lines_are_written_once_the_caller_has_sent(tmp_path: Path) -> None:

@@ -150,7 +150,7 @@ class Processor:
             stage = None if outputs.estimate is None else outputs.estimate.body.stage
             number = outputs.ensemble_number
             log.debug("ensemble.timing", ensemble=number, stage=stage, **timing.fields())
-            await self._after(outputs)
+            await self._after()
 
     async def _process(self, ensemble: Ensemble, arrival_us: int, timing: Timing) -> Outputs:
         step = self.pipeline.receive(ensemble, arrival_us, time.monotonic())
@@ -165,15 +165,16 @@ class Processor:
             return outputs
         return step
 
-    async def _after(self, outputs: Outputs) -> None:
+    async def _after(self) -> None:
         """After the messages are sent: the shadow scorer observes the ensemble (bookkeeping,
         on the loop); then on the inference thread, each step given up as soon as an
         ensemble is waiting, the chain prepares the next repair and the shadow round runs,
         one stage's call (all its masked requests) at a time."""
         loop = asyncio.get_running_loop()
         work = self.pipeline.shadow_round()
-        if outputs.ahead is not None and not self.waiting:
-            await loop.run_in_executor(self._inference, self.pipeline.chain.prepare, outputs.ahead)
+        ahead = self.pipeline.ahead()
+        if ahead is not None and not self.waiting:
+            await loop.run_in_executor(self._inference, self.pipeline.chain.prepare, ahead)
         if work is None:
             return
         while work.pending:
