@@ -1,8 +1,10 @@
 """The DVL's port as the bridge reads it: open with backoff, set the DVL up, record, decode.
 
-:class:`DvlPort` owns the byte source, its reader thread, the raw-capture
-recorder and the sans-IO PD0 decoder. Its :meth:`DvlPort.run` task reads
-until cancelled: a vanished port is reopened with capped exponential backoff,
+:class:`DvlPort` owns the byte source, the raw-capture recorder and the
+sans-IO PD0 decoder. Its :meth:`DvlPort.run` task reads until cancelled: a
+serial device in the event loop, whenever its descriptor is readable; any
+other source (a pyserial URL without a descriptor) with blocking reads on a
+reader thread. A vanished port is reopened with capped exponential backoff,
 and with ``[dvl] configure`` the DVL is set up
 (:mod:`dvlbridge.runtime.configure`) after every (re)connect. What the bridge
 does with an ensemble, a reconnect or a failed set-up is the
@@ -29,9 +31,9 @@ from dvlbridge.frames import Ensemble
 from dvlbridge.pd0 import DecodeError, Pd0Decoder
 from dvlbridge.runtime.configure import configure
 from dvlbridge.runtime.threads import DaemonExecutor
-from dvlbridge.transport import ByteSource, CommandPort
+from dvlbridge.transport import ByteSource, CommandPort, DescriptorSource
 from dvlbridge.transport.recorder import Recorder
-from dvlbridge.transport.serial_source import Backoff
+from dvlbridge.transport.serial_source import READ_TIMEOUT_S, Backoff
 
 log = structlog.get_logger("dvlbridge")
 
@@ -179,27 +181,67 @@ class DvlPort:
             self.recorder.write(data)
 
     async def _read_until_lost(self, loop: asyncio.AbstractEventLoop) -> None:
+        source = self.source
+        if isinstance(source, DescriptorSource) and (fd := source.fileno()) is not None:
+            await self._read_in_loop(loop, source, fd)
+        else:
+            await self._read_on_thread(loop)
+
+    async def _read_on_thread(self, loop: asyncio.AbstractEventLoop) -> None:
+        """A source without a descriptor: each blocking read on the reader thread."""
         while not self._reopen:
-            data = await loop.run_in_executor(self._io, self.source.read)
-            self._record(data)  # an empty read still lets the recorder flush on time
-            if not data:
-                continue
-            arrival_us = wall_us()
-            self.decoder.feed(data)
-            for event in self.decoder.events():
-                if isinstance(event, DecodeError):
-                    log.debug(
-                        "frame.decode_error",
-                        kind=event.kind.value,
-                        offset=event.offset,
-                        skipped=event.skipped,
-                    )
-                    continue
-                self._events.ensemble(event, arrival_us)
+            self._received(await loop.run_in_executor(self._io, self.source.read))
             # let the processor take what was queued before the read is asked for again: the
             # read wakes the reader thread, which would otherwise compete with the processor
             # for the interpreter while the ensemble is on its way (its bytes wait in the port)
             await asyncio.sleep(0)
+
+    async def _read_in_loop(
+        self, loop: asyncio.AbstractEventLoop, source: DescriptorSource, fd: int
+    ) -> None:
+        """A serial device: read in the loop whenever its descriptor is readable. The bytes
+        reach the decoder with no thread to wake and no hand-over to the loop, and the
+        processor runs right after, in the same loop."""
+        lost: asyncio.Future[None] = loop.create_future()
+
+        def readable() -> None:
+            try:
+                data = source.read_ready()
+            except TransportError as err:
+                loop.remove_reader(fd)
+                if not lost.done():
+                    lost.set_exception(err)
+                return
+            if data:
+                self._received(data)
+
+        loop.add_reader(fd, readable)
+        try:
+            while not self._reopen and not lost.done():
+                await asyncio.wait((lost,), timeout=READ_TIMEOUT_S)
+                self._record(b"")  # the recorder flushes on time while the line is quiet
+        finally:
+            loop.remove_reader(fd)
+        if lost.done():
+            lost.result()  # the TransportError that ended the reading
+
+    def _received(self, data: bytes) -> None:
+        """A read's bytes: recorded, decoded, each ensemble handed on."""
+        self._record(data)  # an empty read still lets the recorder flush on time
+        if not data:
+            return
+        arrival_us = wall_us()
+        self.decoder.feed(data)
+        for event in self.decoder.events():
+            if isinstance(event, DecodeError):
+                log.debug(
+                    "frame.decode_error",
+                    kind=event.kind.value,
+                    offset=event.offset,
+                    skipped=event.skipped,
+                )
+                continue
+            self._events.ensemble(event, arrival_us)
 
     def stats_fields(self) -> dict[str, object]:
         """The port's counters in the bridge's ``stats`` event."""

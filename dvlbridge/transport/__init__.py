@@ -39,6 +39,22 @@ class ByteSource(Protocol):
 
 
 @runtime_checkable
+class DescriptorSource(ByteSource, Protocol):
+    """A byte source the event loop can watch: the daemon reads it when its descriptor is
+    readable, with no thread in between."""
+
+    def fileno(self) -> int | None:
+        """The descriptor to watch while open; None where there is none (then :meth:`read`
+        on a thread)."""
+        ...
+
+    def read_ready(self) -> bytes:
+        """Once the descriptor is readable: what has arrived, without waiting;
+        TransportError when the source is gone."""
+        ...
+
+
+@runtime_checkable
 class CommandPort(ByteSource, Protocol):
     """A byte source that can also talk to the DVL's command interface."""
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from dataclasses import dataclass, field
 
 import serial
@@ -52,6 +53,32 @@ class SerialSource:
         except (serial.SerialException, OSError, TypeError, AttributeError) as err:
             # TypeError/AttributeError: pyserial touching a descriptor closed under it
             raise TransportError(f"{self.url}: {err}") from err
+        return data
+
+    def fileno(self) -> int | None:
+        """The descriptor of a local serial device, for the event loop to watch; None for
+        other pyserial URLs (a socket, RFC 2217), which are read with :meth:`read`."""
+        port = self._port
+        if not isinstance(port, serial.Serial) or not port.is_open:
+            return None
+        fd: int = port.fileno()
+        return fd
+
+    def read_ready(self) -> bytes:
+        """What has arrived, without waiting, once the descriptor is readable. A readable
+        device that gives nothing is gone, as pyserial judges a disconnected port; a read
+        that would block (the bytes already taken) gives b""."""
+        fd = self.fileno()
+        if fd is None:
+            raise TransportError(f"{self.url} is not open")
+        try:
+            data = os.read(fd, READ_MAX)
+        except BlockingIOError:
+            return b""
+        except OSError as err:
+            raise TransportError(f"{self.url}: {err}") from err
+        if not data:
+            raise TransportError(f"{self.url}: the device reports data but gives none (gone?)")
         return data
 
     def write(self, data: bytes) -> None:

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import asyncio
 import os
+import pty
 import signal
 import socket
 import threading
 import time
+import tty
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
@@ -36,6 +38,7 @@ from dvlbridge.runtime.bridge import Bridge, Sources
 from dvlbridge.runtime.processor import MAX_AGE_US, QUEUE_SIZE
 from dvlbridge.signing import ticks
 from dvlbridge.transport.mavlink_endpoints import open_endpoint
+from dvlbridge.transport.serial_source import SerialSource
 
 T0 = datetime(2022, 6, 8, 12, 0, tzinfo=UTC)
 V = np.array([1.5, 0.2, 0.05])
@@ -66,13 +69,43 @@ def make_config(tmp_path: Path, **env: str) -> Config:
     return config_module.load({"port": "loop", "attitude": "dvl"}, env=values)
 
 
+class PtySource(SerialSource):
+    """The DVL on a pty: a serial device with a descriptor, which the bridge reads in its loop.
+    Reads through :meth:`read`, the reader thread's way, are counted."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.slave)
+        super().__init__(os.ttyname(self.slave), 115_200)
+        self.opens = self.thread_reads = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self.fileno() is not None
+
+    def open(self) -> None:
+        super().open()
+        self.opens += 1
+
+    def read(self) -> bytes:
+        self.thread_reads += 1
+        return super().read()
+
+    def push(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+    def unplug(self) -> None:
+        """The device's other side goes away: reading the port fails."""
+        os.close(self.master)
+
+
 class Harness:
     """A bridge on a loopback source and endpoint; the test is the DVL and the autopilot."""
 
     def __init__(
         self,
         config: Config,
-        source: LoopbackSource | None = None,
+        source: LoopbackSource | PtySource | None = None,
         endpoint: LoopbackEndpoint | None = None,
         **kwargs: Any,
     ) -> None:
@@ -354,21 +387,42 @@ def test_stale_ensembles_are_dropped_oldest_first(
 
 
 def test_port_vanishes_and_returns(tmp_path: Path) -> None:
-    h = Harness(make_config(tmp_path))
+    source = LoopbackSource()
+    h = Harness(make_config(tmp_path), source=source)
 
     async def script(h: Harness) -> None:
         await h.feed(pd0(1), pd0(2))
-        h.source.unplug()
-        await until(lambda: not h.source.is_open)  # the read failed: the port is gone
-        h.source.replug()
-        await until(lambda: h.source.opens == 2)  # reopened after the backoff
+        source.unplug()
+        await until(lambda: not source.is_open)  # the read failed: the port is gone
+        source.replug()
+        await until(lambda: source.opens == 2)  # reopened after the backoff
         await h.feed(pd0(3), pd0(4))
 
     run_with(h, script)
     vse = h.of_type("VISION_SPEED_ESTIMATE")
     assert len(vse) == 4
     assert [m.reset_counter for m in vse] == [0, 0, 1, 1]
-    assert h.bridge.port.stats.reconnects == 1 and h.source.opens == 2
+    assert h.bridge.port.stats.reconnects == 1 and source.opens == 2
+
+
+def test_a_serial_device_is_read_in_the_loop_and_its_hangup_is_a_lost_port(
+    tmp_path: Path,
+) -> None:
+    source = PtySource()
+    h = Harness(make_config(tmp_path), source=source)
+
+    async def script(h: Harness) -> None:
+        await h.feed(*(pd0(n) for n in range(1, 4)), pd0(4, drop=(0, 1)) + pd0(5))
+        source.unplug()
+        await until(lambda: "DVL: port lost" in [m.text for m in h.of_type("STATUSTEXT")])
+
+    try:
+        run_with(h, script)
+    finally:
+        os.close(source.slave)
+    assert len(h.of_type("VISION_SPEED_ESTIMATE")) == 5
+    assert h.bridge.pipeline.stats.stages == {"measured": 4, "average": 1}
+    assert source.thread_reads == 0  # every byte was read in the loop
 
 
 def test_autopilot_attitude_used_and_fallback_when_stale(tmp_path: Path) -> None:

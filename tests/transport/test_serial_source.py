@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pty
+import select
 import socket
 import time
 import tty
@@ -12,6 +13,37 @@ import pytest
 
 from dvlbridge.errors import TransportError
 from dvlbridge.transport.serial_source import Backoff, SerialSource
+
+
+def test_a_serial_device_is_read_in_the_loop_when_its_descriptor_is_readable() -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    source = SerialSource(os.ttyname(slave), 115_200)
+    assert source.fileno() is None  # not open
+    source.open()
+    fd = source.fileno()
+    assert fd is not None
+    os.write(master, b"\x7f\x7fabc")
+    select.select([fd], [], [], 5.0)
+    assert source.read_ready() == b"\x7f\x7fabc"
+    os.close(master)  # the device goes away
+    with pytest.raises(TransportError):
+        source.read_ready()
+    source.close()
+    os.close(slave)
+    assert source.fileno() is None
+    with pytest.raises(TransportError):
+        source.read_ready()
+
+
+def test_a_url_without_a_descriptor_is_read_on_a_thread() -> None:
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        url = SerialSource(f"socket://127.0.0.1:{server.getsockname()[1]}", 115_200)
+        url.open()
+        assert url.fileno() is None
+        url.close()
 
 
 def test_serial_source_on_a_pty_and_its_hangup() -> None:
