@@ -206,24 +206,22 @@ class DvlPort:
 
         def readable() -> None:
             try:
-                data = source.read_ready()
-            except TransportError as err:
+                if data := source.read_ready():
+                    self._received(data)
+            except Exception as err:  # raised in this task, as a read on the thread would be
                 loop.remove_reader(fd)
                 if not lost.done():
                     lost.set_exception(err)
-                return
-            if data:
-                self._received(data)
 
         loop.add_reader(fd, readable)
         try:
             while not self._reopen and not lost.done():
                 await asyncio.wait((lost,), timeout=READ_TIMEOUT_S)
-                self._record(b"")  # the recorder flushes on time while the line is quiet
+                self._record(b"")  # as an empty read on the thread: the recorder flushes on time
         finally:
             loop.remove_reader(fd)
         if lost.done():
-            lost.result()  # the TransportError that ended the reading
+            lost.result()  # what ended the reading: a TransportError when the port is gone
 
     def _received(self, data: bytes) -> None:
         """A read's bytes: recorded, decoded, each ensemble handed on."""
