@@ -197,29 +197,33 @@ def rows(matrix: Array) -> Rows:
 # ensembles the per-ensemble solve took about twice as long in numpy (docs/latency.md).
 
 
-def mat_vec(m: Rows, x: Sequence[float]) -> tuple[float, ...]:
+def mat_vec(m: Sequence[Sequence[float]], x: Sequence[float]) -> tuple[float, ...]:
     """``m @ x``."""
     return tuple([sum(map(mul, row, x)) for row in m])
 
 
 def _symmetric(left: Sequence[Sequence[float]], right: Rows) -> Rows:
-    """``left @ right.T`` where it is known to be symmetric: the upper triangle, mirrored,
-    so that the result is exactly symmetric."""
-    n = len(right)
-    upper = [[sum(map(mul, left[i], right[j])) for j in range(i, n)] for i in range(n)]
-    return tuple([tuple([upper[min(i, j)][abs(j - i)] for j in range(n)]) for i in range(n)])
+    """``left @ right.T`` for three rows each, where it is known to be symmetric: the upper
+    triangle, mirrored, so that the result is exactly symmetric."""
+    (l0, l1, l2), (r0, r1, r2) = left, right
+    d01, d02, d12 = sum(map(mul, l0, r1)), sum(map(mul, l0, r2)), sum(map(mul, l1, r2))
+    return (
+        (sum(map(mul, l0, r0)), d01, d02),
+        (d01, sum(map(mul, l1, r1)), d12),
+        (d02, d12, sum(map(mul, l2, r2))),
+    )
 
 
 def scaled_gram(m: Rows, w: Sequence[float]) -> Rows:
-    """``m @ diag(w) @ m.T``: the covariance of ``m @ x`` for independent ``x`` of variance
-    ``w``."""
+    """``m @ diag(w) @ m.T`` for a ``m`` of three rows: the covariance of ``m @ x`` for
+    independent ``x`` of variance ``w``."""
     return _symmetric([tuple(map(mul, row, w)) for row in m], m)
 
 
 def congruence(r: Rows, c: Sequence[Sequence[float]]) -> Rows:
-    """``r @ c @ r.T``: a symmetric ``c`` (a covariance) rotated by ``r``."""
-    columns = tuple(zip(*c, strict=True))
-    return _symmetric([tuple([sum(map(mul, row, col)) for col in columns]) for row in r], r)
+    """``r @ c @ r.T`` for 3x3 ``r`` and a symmetric ``c`` (a covariance): ``c`` rotated by
+    ``r``."""
+    return _symmetric([mat_vec(c, row) for row in r], r)
 
 
 def rotation_rpy_rows(roll: float, pitch: float, yaw: float) -> Rows:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, cast, runtime_checkable
@@ -73,8 +74,8 @@ class RepairRequest:
         a, b = self.missing
         if not (0 <= a < b < 4):
             raise ValueError(f"missing must be two sorted beam indices, got {self.missing}")
-        finite = np.isfinite(self.beams)
-        if finite[a] or finite[b] or int(finite.sum()) != 2:
+        finite = [math.isfinite(v) for v in self.beams.tolist()]
+        if finite[a] or finite[b] or sum(finite) != 2:
             raise ValueError("beams must be NaN exactly at the missing indices")
         if self.interval_s is not None and not self.interval_s > 0:
             raise ValueError(f"interval_s must be a positive number of s, got {self.interval_s}")

@@ -266,20 +266,30 @@ def network_inputs(
     requests: Sequence[RepairRequest], history: int
 ) -> dict[str, npt.NDArray[np.float32]]:
     """The networks' inputs, one row of the batch axis per request: the last ``history``
-    rows, the measured beams (0 where missing) and the one-hot of the missing pair."""
-    current = np.array([r.beams for r in requests], dtype=np.float32)
-    pair = np.zeros((len(requests), len(PAIRS)), dtype=np.float32)
-    for i, request in enumerate(requests):
-        current[i, list(request.missing)] = 0.0
-        pair[i, PAIRS.index(request.missing)] = 1.0
-    rows = np.array([r.history[-history:] for r in requests], dtype=np.float32)
-    return {"history": rows, "current": current, "pair": pair}
+    rows, the measured beams (0 where missing) and the one-hot of the missing pair.
+    Built as lists, one array each: on the repair's path a request is one row, where
+    numpy's per-call cost is most of the work."""
+    current = [
+        [0.0 if i in r.missing else v for i, v in enumerate(r.beams.tolist())] for r in requests
+    ]
+    pair = [[0.0] * len(PAIRS) for _ in requests]
+    for one_hot, r in zip(pair, requests, strict=True):
+        one_hot[PAIRS.index(r.missing)] = 1.0
+    rows = [r.history[-history:] for r in requests]
+    return {
+        "history": np.array(rows, dtype=np.float32),
+        "current": np.array(current, dtype=np.float32),
+        "pair": np.array(pair, dtype=np.float32),
+    }
 
 
 def with_missing(requests: Sequence[RepairRequest], result: object) -> Array:
     """(n, 4): each request's beams with the missing ones from a network's (n, 2) output."""
-    out = np.array([r.beams for r in requests], dtype=np.float64)
-    values = np.asarray(result, dtype=np.float64).reshape(len(requests), -1)
-    for i, request in enumerate(requests):
-        out[i, list(request.missing)] = values[i, :2]
-    return out
+    values = np.asarray(result, dtype=np.float64).reshape(len(requests), -1).tolist()
+    out = []
+    for request, (x, y) in zip(requests, (v[:2] for v in values), strict=True):
+        beams = request.beams.tolist()
+        a, b = request.missing
+        beams[a], beams[b] = x, y
+        out.append(beams)
+    return np.array(out, dtype=np.float64).reshape(len(requests), 4)
