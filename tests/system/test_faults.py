@@ -345,9 +345,12 @@ def test_daemon_runs_on_with_broken_models(tmp_path: Path) -> None:
     networks = [n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.NETWORK]
     assert sorted(e["stage"] for e in disabled) == sorted(networks)
     final = _events(r.bridge, "stats.final")[0]
-    # the dropout was repaired by the first model-based stage of the default order
-    first_model_based = next(n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.MODEL)
-    assert final["stages"].get(first_model_based, 0) >= 20
+    # the dropout was repaired by the model-based stages of the default order, whichever of
+    # them the shadow scores trusted (the rounds that make those scores are given up when an
+    # ensemble waits, so how far they got depends on the machine's load)
+    model_based = [n for n in DEFAULT_ORDER if REGISTRY[n].kind is Kind.MODEL]
+    assert sum(final["stages"].get(n, 0) for n in model_based) >= 20
+    assert not set(final["stages"]) & set(networks)
     assert listener.speeds == final["velocities_sent"]
 
 
