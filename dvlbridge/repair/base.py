@@ -40,8 +40,9 @@ def masked_beams(beams: npt.ArrayLike, pair: tuple[int, int]) -> Array:
     return out
 
 
-def pair_one_hot(pair: tuple[int, int]) -> Array:
-    out = np.zeros(len(PAIRS))
+def pair_one_hot(pair: tuple[int, int]) -> list[float]:
+    """The one-hot of ``pair`` over :data:`PAIRS`: a row of the networks' ``pair`` input."""
+    out = [0.0] * len(PAIRS)
     out[PAIRS.index(pair)] = 1.0
     return out
 

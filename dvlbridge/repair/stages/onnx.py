@@ -39,7 +39,14 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from dvlbridge.errors import ModelError
-from dvlbridge.repair.base import PAIRS, Array, NotEnoughHistoryError, RepairRequest, Stop
+from dvlbridge.repair.base import (
+    PAIRS,
+    Array,
+    NotEnoughHistoryError,
+    RepairRequest,
+    Stop,
+    pair_one_hot,
+)
 from dvlbridge.repair.manifest import Manifest, sha256_file
 
 INPUTS = ("history", "current", "pair")
@@ -272,9 +279,7 @@ def network_inputs(
     current = [
         [0.0 if i in r.missing else v for i, v in enumerate(r.beams.tolist())] for r in requests
     ]
-    pair = [[0.0] * len(PAIRS) for _ in requests]
-    for one_hot, r in zip(pair, requests, strict=True):
-        one_hot[PAIRS.index(r.missing)] = 1.0
+    pair = [pair_one_hot(r.missing) for r in requests]
     rows = [r.history[-history:] for r in requests]
     return {
         "history": np.array(rows, dtype=np.float32),
