@@ -52,7 +52,7 @@ from typing import Any
 
 from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge_lab import scheduled
-from dvlbridge_lab.bench import FIRST_STAGE, BenchError, percentiles, replay
+from dvlbridge_lab.bench import BenchError, percentiles, replay
 from dvlbridge_lab.harness import (
     Arrival,
     BridgeLog,
@@ -310,8 +310,10 @@ def latency_run(
     latency, ensembles = match(kernel, run.bridge.sent_usec, began)
     read, _ = match([(a.usec, a.received_ns) for a in run.arrivals], run.bridge.sent_usec, began)
     stages = Counter(run.bridge.sent_stage[e] for e in ensembles)
-    if not latency or not stages[FIRST_STAGE]:
-        raise BenchError(f"no message repaired by {FIRST_STAGE}: {dict(stages)}; see {workdir}")
+    # Which stage answers is the trust rule's verdict on a few dozen shadow rounds here (ten
+    # seconds in a quick run): the chain run times the default's first stage on 3,000 repairs.
+    if not latency or not any(stages[name] for name in STAGE_NAMES):
+        raise BenchError(f"no message repaired: {dict(stages)}; see {workdir}")
     return LatencyRun(
         latency_s=latency,
         written=len(run.sim.write_ns),

@@ -126,14 +126,13 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
         assert max(lossless) == quick_result["e2e_ensembles_per_s"]
         assert quick_result["e2e_lost"] == 0
     assert set(d["targets"]) == set(bench.TARGETS)
-    # every latency is of a message matched to its ensemble, some of them network repairs
+    # every latency is of a message matched to its ensemble, some of them repairs
     latency = d["e2e_latency"]
     for run, load in (("quiet", 0), ("loaded", 2), ("loaded_default_scheduling", 2)):
         entry = latency[run]
         assert entry["matched"] == entry["messages"] > 0
         assert entry["written"] == latency["seconds_per_run"] * latency["rate_hz"]
         assert entry["written"] >= entry["messages"]
-        assert entry["stages"].get(bench.FIRST_STAGE, 0) > 0
         assert 0.0 < entry["repaired_share"] < 1.0
         assert entry["load_processes"] == load
         # the daemon's own account of each matched ensemble: every step of it, for each kind
