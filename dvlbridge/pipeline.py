@@ -361,7 +361,8 @@ class Pipeline:
         body, request, time_s = due.body, due.request, ensemble_time_s(due.ensemble)
         if body.stage == MEASURED:
             priors = shadow.prior_interval_s
-            work = shadow.observe(time_s, body.beams, self.solver.geometry(due.ensemble))
+            geometry = self.solver.geometry(due.ensemble)
+            work = shadow.observe(time_s, body.beams, geometry, self.solver.heave_m_s)
             if shadow.prior_interval_s != priors:
                 log.info(
                     "repair.priors_interval",

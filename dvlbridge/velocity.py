@@ -37,8 +37,9 @@ import enum
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime
+from operator import mul
 
 import numpy as np
 
@@ -59,7 +60,7 @@ from dvlbridge.geometry import (
     rows,
     scaled_gram,
 )
-from dvlbridge.repair.base import HISTORY, RepairRequest
+from dvlbridge.repair.base import HISTORY, HeaveMean, RepairRequest
 
 #: Beam angle for the covariance of transformed data when neither the configuration nor the
 #: fixed leader gives one: the WorkHorse Navigator's (TRDI DVLs are 20 or 30 degrees).
@@ -187,10 +188,13 @@ def rotate_covariance(rotation: Array, covariance: Array) -> Array:
 
 @dataclass(frozen=True, eq=False)
 class SolverState:
-    """What :meth:`VelocitySolver.save` keeps: the beam history and the last ensemble's time."""
+    """What :meth:`VelocitySolver.save` keeps: the beam history, the last ensemble's time and
+    the mean heave."""
 
     history: tuple[Array, ...]
     last_time: datetime | None
+    heave: HeaveMean
+    unfolded: tuple[float, float] | None
 
 
 class VelocitySolver:
@@ -204,25 +208,46 @@ class VelocitySolver:
         self._geometries: dict[tuple[Layout, float, bool], BeamGeometry] = {}
         #: Per geometry and set of valid beams: mounting @ pseudo-inverse, beams -> body.
         self._to_body: dict[tuple[BeamGeometry, tuple[bool, ...]], Rows] = {}
+        #: The DVL frame's z axis in the body frame: a body velocity's heave is its dot product.
+        self._dvl_z = tuple(self.mounting[:, 2].tolist())
         self._history: deque[Array] = deque(maxlen=HISTORY)
         self._last_time: datetime | None = None
+        self._heave = HeaveMean()
+        #: The last measured ensemble's heave and time (s), until the next ensemble begins.
+        self._unfolded: tuple[float, float] | None = None
 
     @property
     def history(self) -> Array:
         return np.array(self._history, dtype=np.float64).reshape(-1, 4)
 
+    @property
+    def heave_m_s(self) -> float | None:
+        """The slow mean of the measured heave before the last ensemble (a measured
+        ensemble's own heave joins it when the next one begins): what a repair request
+        carries, and what the shadow scorer's masked requests of the last ensemble carry."""
+        return self._heave.value
+
     def reset(self) -> None:
-        """Forget the history (an outage, a reconnect, a reload)."""
+        """Forget the history (an outage, a reconnect, a reload). The mean heave is kept: it is
+        the vehicle's over the last minute, which a lost ensemble does not change, and after a
+        long gap what is measured next takes over by its weight in time."""
         self._history.clear()
         self._last_time = None
 
     def save(self) -> SolverState:
-        return SolverState(tuple(h.copy() for h in self._history), self._last_time)
+        return SolverState(
+            tuple(h.copy() for h in self._history),
+            self._last_time,
+            replace(self._heave),
+            self._unfolded,
+        )
 
     def restore(self, state: SolverState) -> None:
         """Go back to a :meth:`save`: later ensembles are forgotten."""
         self._history = deque((h.copy() for h in state.history), maxlen=HISTORY)
         self._last_time = state.last_time
+        self._heave = replace(state.heave)
+        self._unfolded = state.unfolded
 
     def geometry(self, ensemble: Ensemble) -> BeamGeometry | None:
         angle = self.config.beam_angle_deg or ensemble.fixed.beam_angle_deg
@@ -257,6 +282,9 @@ class VelocitySolver:
             else:
                 self._history.clear()
         self._last_time = now
+        if self._unfolded is not None:
+            self._heave.update(*self._unfolded)
+            self._unfolded = None
 
         judged = bt.valid(CoordinateSystem.BEAM)
         beams = bt.values_m_s(judged)
@@ -265,10 +293,12 @@ class VelocitySolver:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
             a, b = (i for i, ok in enumerate(judged) if not ok)
-            request = RepairRequest(self.history, beams, (a, b), geometry, interval_s)
+            request = RepairRequest(
+                self.history, beams, (a, b), geometry, interval_s, self._heave.value
+            )
             return PendingRepair(request, ensemble, geometry, judged)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
-        return self._solved(
+        body = self._solved(
             ensemble,
             geometry,
             beams,
@@ -278,6 +308,8 @@ class VelocitySolver:
             stage=MEASURED if n_valid == 4 else THREE_BEAM,
             beam_sigma=self.config.beam_sigma_m_s,
         )
+        self._unfolded = (sum(map(mul, self._dvl_z, body.velocity.tolist())), now.timestamp())
+        return body
 
     def finish(
         self, pending: PendingRepair, beams: Array, stage: str, beam_sigma: float

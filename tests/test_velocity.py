@@ -133,6 +133,39 @@ def test_a_repair_request_carries_the_time_since_the_previous_ensemble() -> None
     assert isinstance(first, PendingRepair) and first.request.interval_s is None
 
 
+def test_a_repair_request_carries_the_mean_heave_of_the_dvls_measured_velocities() -> None:
+    """The heave is the DVL frame's z (the mounting taken back out); a measured ensemble's own
+    heave joins the mean only when the next ensemble begins, so that until then the mean is
+    the one a masked request of that ensemble carries; repairs leave it as it was."""
+    janus = BeamGeometry.create("janus", 20.0, convex=True)
+    config = DvlConfig(layout="janus", mounting_roll_deg=180.0, mounting_yaw_deg=90.0)
+    solver = VelocitySolver(config)
+    heaves = (0.05, 0.11, 0.08)
+    for n, heave in enumerate(heaves, start=1):
+        instrument = np.array([1.5, -0.2, heave])
+        solver.begin(ensemble(n, beams_of(instrument, geometry=janus)))
+        expected = None if n == 1 else np.mean(heaves[: n - 1])
+        assert solver.heave_m_s == pytest.approx(expected, abs=2e-3)
+    step = solver.begin(ensemble(4, beams_of(np.array([1.5, -0.2, 0.3]), (0, 1), janus)))
+    assert isinstance(step, PendingRepair)
+    assert step.request.heave_m_s == pytest.approx(np.mean(heaves), abs=2e-3)
+    solver.finish(step, step.request.history[-1], "constrained", 0.01)
+    step = solver.begin(ensemble(5, beams_of(np.array([1.5, -0.2, 0.3]), (0, 1), janus)))
+    assert isinstance(step, PendingRepair)
+    assert step.request.heave_m_s == pytest.approx(np.mean(heaves), abs=2e-3)
+    saved = solver.save()
+    solver.begin(ensemble(6, beams_of(np.array([1.5, -0.2, 0.5]), geometry=janus)))
+    solver.begin(ensemble(7, beams_of(np.array([1.5, -0.2, 0.5]), geometry=janus)))
+    # each sample weighs by the time since the measured one before it: 3 s for ensemble 6
+    assert solver.heave_m_s == pytest.approx((sum(heaves) + 3 * 0.5) / 6, abs=2e-3)
+    solver.restore(saved)
+    assert solver.heave_m_s == pytest.approx(np.mean(heaves), abs=2e-3)
+    solver.reset()  # a lost ensemble, a reconnect: the history goes, the vehicle's heave stays
+    assert solver.history.shape == (0, 4)
+    assert solver.heave_m_s == pytest.approx(np.mean(heaves), abs=2e-3)
+    assert VelocitySolver(config).heave_m_s is None  # a reload builds a new solver
+
+
 def test_short_history_is_passed_as_is() -> None:
     solver = VelocitySolver(DvlConfig())
     solver.begin(ensemble(1, beams_of(V)))

@@ -58,7 +58,11 @@ class RepairRequest:
     knows it (from the fixed leader): the model-based stages solve with it.
     ``interval_s`` is the time since the previous ensemble (the last history
     row), when the caller knows it: a stage whose model runs in time
-    (``level``) steps by it.
+    (``level``) steps by it. ``heave_m_s`` is the slow mean of the measured
+    velocity's component along the DVL's z axis before this ensemble
+    (:class:`HeaveMean`), when the caller tracks it: the heave a vehicle
+    flying as it has been flying keeps (a climb, a dive, a trim or a mounting
+    tilt), which ``level`` pulls towards instead of none.
     """
 
     history: Array
@@ -66,6 +70,7 @@ class RepairRequest:
     missing: tuple[int, int]
     geometry: BeamGeometry | None = None
     interval_s: float | None = None
+    heave_m_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.history.ndim != 2 or self.history.shape[1] != 4:
@@ -80,6 +85,8 @@ class RepairRequest:
             raise ValueError("beams must be NaN exactly at the missing indices")
         if self.interval_s is not None and not self.interval_s > 0:
             raise ValueError(f"interval_s must be a positive number of s, got {self.interval_s}")
+        if self.heave_m_s is not None and not math.isfinite(self.heave_m_s):
+            raise ValueError(f"heave_m_s must be a finite number of m/s, got {self.heave_m_s}")
 
     @classmethod
     def masking(
@@ -88,16 +95,53 @@ class RepairRequest:
         beams: npt.ArrayLike,
         pair: tuple[int, int],
         geometry: BeamGeometry | None = None,
+        *,
         interval_s: float | None = None,
+        heave_m_s: float | None = None,
     ) -> RepairRequest:
         """The request a stage gets for ``beams`` with ``pair`` missing: how a repair is
         asked where the pair's values are known (shadow scoring, evaluation)."""
-        return cls(history, masked_beams(beams, pair), pair, geometry, interval_s)
+        return cls(history, masked_beams(beams, pair), pair, geometry, interval_s, heave_m_s)
 
     @property
     def measured(self) -> tuple[int, int]:
         a, b = (i for i in range(4) if i not in self.missing)
         return a, b
+
+
+#: :class:`HeaveMean`'s time constant (s), chosen on trajectories 1-11 (docs/networks.md).
+HEAVE_TIME_CONSTANT_S = 60.0
+
+
+@dataclass
+class HeaveMean:
+    """The slow mean of the measured velocity's z component (the DVL's frame, m/s).
+
+    An exponential mean in time with ``time_constant_s``: a sample weighs by
+    the time since the one before, so after a long gap the mean starts again
+    from what is measured now. Until it has covered that long it is the plain
+    mean of what it has seen, so the first samples are not held against a
+    made-up start. ``None`` before the first sample.
+    """
+
+    time_constant_s: float = HEAVE_TIME_CONSTANT_S
+    value: float | None = None
+    last_s: float | None = None  # the last sample's time
+    covered_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.time_constant_s > 0:
+            raise ValueError(f"time_constant_s must be positive, got {self.time_constant_s}")
+
+    def update(self, heave_m_s: float, time_s: float) -> None:
+        """One measured sample at ``time_s`` (one second after the last when the clock did
+        not move forward)."""
+        last, self.last_s = self.last_s, time_s
+        step = time_s - last if last is not None and time_s > last else 1.0
+        self.covered_s += step
+        weight = max(-math.expm1(-step / self.time_constant_s), step / self.covered_s)
+        previous = heave_m_s if self.value is None else self.value
+        self.value = previous + weight * (heave_m_s - previous)
 
 
 class Outcome(enum.StrEnum):

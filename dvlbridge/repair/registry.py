@@ -44,8 +44,9 @@ BLEND = "blend"
 #: recorded and the resampled intervals: with ``level`` in OutageNet's place the chain is within
 #: 1.05 of the best single stage in 135 of 275 (recording, interval, protocol) cells against
 #: 121, with calibration even (docs/repair.md). OutageNet's selected weights are its untrained
-#: ones, which ``level`` computes exactly at 1 s sampling, with the pull per second instead of
-#: per sample and no network call.
+#: ones, which ``level`` computes exactly at 1 s sampling on a vehicle with no mean heave, with
+#: the pull per second instead of per sample and no network call; ``level`` pulls towards the
+#: mean measured heave (docs/networks.md).
 DEFAULT_ORDER = ("level", "constrained", "missbeamnet", "libeamsnet", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.

@@ -247,6 +247,7 @@ class _Target:
     pair: int  # index into PAIRS
     age_s: float  # outage age of the request
     outage: int | None  # the shadow outage it steps (its pair index), None for a one-step
+    heave_m_s: float | None  # the mean measured heave its request carries
 
 
 @dataclass(eq=False)
@@ -255,6 +256,7 @@ class _ShadowOutage:
 
     start_s: float  # when the pair was last measured
     histories: list[deque[Array]]
+    heave_m_s: float | None  # the mean measured heave then: a real outage's stays as it was
 
 
 class ShadowRound:
@@ -322,7 +324,8 @@ class ShadowRound:
                 self.beams,
                 PAIRS[target.pair],
                 self.geometry,
-                self.interval_s,
+                interval_s=self.interval_s,
+                heave_m_s=target.heave_m_s,
             )
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
@@ -403,10 +406,15 @@ class ShadowScorer:
     # -- observing -------------------------------------------------------------------------
 
     def observe(
-        self, time_s: float, beams: Array, geometry: BeamGeometry | None = None
+        self,
+        time_s: float,
+        beams: Array,
+        geometry: BeamGeometry | None = None,
+        heave_m_s: float | None = None,
     ) -> ShadowRound:
         """A measured ensemble (four finite beams) at ``time_s``: the shadow work it brings.
-        ``geometry`` is the ensemble's (a real request's), else the stages' default.
+        ``geometry`` is the ensemble's (a real request's), else the stages' default;
+        ``heave_m_s`` the mean measured heave before it, which a real request would carry.
 
         An unfinished earlier round is abandoned first."""
         if beams.shape != (4,) or not np.all(np.isfinite(beams)):
@@ -427,8 +435,9 @@ class ShadowScorer:
             pair = self._turn % len(PAIRS)
             self._turn += 1
             measured = np.array(self._measured)
-            targets.append((_Target(pair, time_s - previous, None), [measured] * len(self._stages)))
-            targets += self._outage_targets(time_s, previous)
+            one_step = _Target(pair, time_s - previous, None, heave_m_s)
+            targets.append((one_step, [measured] * len(self._stages)))
+            targets += self._outage_targets(time_s, previous, heave_m_s)
         self._measured.append(beams.copy())
         # a dropout starting with the next ensemble: its age would be the last interval
         verdicts = [(pair, self._interval_s) for pair in PAIRS] if targets else []
@@ -459,7 +468,7 @@ class ShadowScorer:
         self._verdicts.clear()
 
     def _outage_targets(
-        self, time_s: float, previous: float
+        self, time_s: float, previous: float, heave_m_s: float | None
     ) -> list[tuple[_Target, Sequence[Iterable[Array]]]]:
         """One step of each pair's shadow outage (restarting those that have run their length):
         the target and each stage's history."""
@@ -468,10 +477,13 @@ class ShadowScorer:
             outage = running
             if outage is None or time_s - outage.start_s > self.settings.outage_s:
                 outage = _ShadowOutage(
-                    previous, [deque(self._measured, maxlen=HISTORY) for _ in self._stages]
+                    previous,
+                    [deque(self._measured, maxlen=HISTORY) for _ in self._stages],
+                    heave_m_s,
                 )
                 self._outages[p] = outage
-            out.append((_Target(p, time_s - outage.start_s, p), outage.histories))
+            target = _Target(p, time_s - outage.start_s, p, outage.heave_m_s)
+            out.append((target, outage.histories))
         return out
 
     def call(

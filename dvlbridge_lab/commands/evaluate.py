@@ -30,7 +30,7 @@ from dvlbridge import logs
 from dvlbridge.config import RepairConfig
 from dvlbridge.errors import ConfigError, ModelError
 from dvlbridge.geometry import BeamGeometry, paper_geometry
-from dvlbridge.repair.base import HISTORY, PAIRS, Estimator, pair_label
+from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, pair_label
 from dvlbridge.repair.chain import (
     RepairChain,
     UnavailableStage,
@@ -45,7 +45,13 @@ from dvlbridge_lab.evaluation.folds import score_kept_folds
 from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.evaluation.validation import TailScores, markdown, summary, validate
-from dvlbridge_lab.training.dataset import INTERVALS, Recording, recording, snapir_recordings
+from dvlbridge_lab.training.dataset import (
+    INTERVALS,
+    Recording,
+    recording,
+    rotation,
+    snapir_recordings,
+)
 from dvlbridge_lab.training.priors import validation_tails
 
 #: The paper's three first, then every other stage.
@@ -110,6 +116,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "other trajectories' tails (loro, default), or none (the age-blind beam_sigma)",
     )
     parser.add_argument(
+        "--tilt",
+        type=_tilt,
+        metavar="PITCH[,ROLL]",
+        help="evaluate as a DVL mounted tilted by these angles (degrees) would measure: each "
+        "evaluated recording's velocity is turned into the tilted frame before its beams are "
+        "synthesised (with --loro-models the chain's priors stay measured on the recordings "
+        "as recorded, as the shipped priors are)",
+    )
+    parser.add_argument(
         "--chain-order",
         default=",".join(RepairConfig().order),
         help="stages of the `chain` estimator, in order (default: the configured default, "
@@ -132,6 +147,20 @@ def _shadow_setting(text: str) -> tuple[str, float | None]:
     if not number >= 0:
         raise argparse.ArgumentTypeError(f"{key} needs a number >= 0, got {value!r}")
     return key, number
+
+
+def _tilt(text: str) -> Array:
+    """``PITCH[,ROLL]`` in degrees: the mounting's rotation."""
+    try:
+        angles = [float(v) for v in text.split(",")]
+    except ValueError:
+        angles = []
+    if not 1 <= len(angles) <= 2 or not all(abs(a) <= 90.0 for a in angles):
+        raise argparse.ArgumentTypeError(
+            f"expected PITCH[,ROLL] in degrees (at most 90), got {text!r}"
+        )
+    pitch, roll = (*angles, 0.0)[:2]
+    return rotation(0.0, pitch, roll)
 
 
 def _order(args: argparse.Namespace) -> list[str]:
@@ -192,7 +221,7 @@ def _recordings(
     """The recordings and their sampling intervals (s)."""
     model = BeamModel()
     if not args.velocity_csv:
-        recs = snapir_recordings(TEST_TRAJECTORIES, geometry, model, args.seed)
+        recs = snapir_recordings(TEST_TRAJECTORIES, geometry, model, args.seed, args.tilt)
         return recs, [1.0] * len(recs)
     out, intervals = [], []
     for number, path in enumerate(args.velocity_csv):
@@ -207,6 +236,8 @@ def _recordings(
         for text in time_warnings(time, interval):
             sys.stderr.write(f"warning: {path}: {text}\n")
         intervals.append(interval)
+        if args.tilt is not None:
+            velocity = velocity @ args.tilt
         out.append(recording(number, velocity, geometry, model, args.seed))
     return out, intervals
 
@@ -237,6 +268,7 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
                 settings=_settings(args),
                 order=_order(args),
                 models=args.models,
+                turn=args.tilt,
                 warn=lambda text: sys.stderr.write(f"warning: {text}\n"),
             )
         except (ConfigError, ModelError) as err:
@@ -262,7 +294,7 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
     scores = validate(
         chain_stages,
         stages,
-        validation_tails(),
+        validation_tails(turn=args.tilt),
         paper_geometry(),
         settings=_settings(args),
         priors=args.chain_priors,

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import HISTORY, Estimator
+from dvlbridge.repair.base import HISTORY, Array, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.registry import DEFAULT_ORDER, network_names
 from dvlbridge.repair.shadow import ShadowSettings
@@ -130,17 +130,24 @@ def score_fold(
     intervals: Sequence[float] = INTERVALS,
     model: BeamModel | None = None,
     models: Path | None = None,
+    turn: Array | None = None,
 ) -> tuple[list[Estimator], list[str], list[TailScores]]:
     """The chain of ``order`` (the fold's ``networks`` where it has them, the stages of
     ``models``, by default the shipped ones, otherwise) and each of its stages on the fold's
-    held-out trajectory, as recorded and resampled at ``intervals``, the chain's priors
-    measured on the other trajectories' tails at the shipped intervals: the stages, the
-    names of those not trained by the fold, the scores."""
+    held-out trajectory, as recorded and resampled at ``intervals`` (with ``turn``, as a DVL
+    mounted turned by it would have measured it), the chain's priors measured on the other
+    trajectories' tails at the shipped intervals, as recorded: the stages, the names of
+    those not trained by the fold, the scores."""
     stages, shipped = fold_stages(networks, order, models)
     others = [n for n in fold.trajectories if n != fold.held_out]
     tails = validation_tails(others, geometry=geometry, model=model, seed=fold.seed)
     tails += validation_tails(
-        [fold.held_out], geometry=geometry, model=model, seed=fold.seed, intervals=intervals
+        [fold.held_out],
+        geometry=geometry,
+        model=model,
+        seed=fold.seed,
+        intervals=intervals,
+        turn=turn,
     )
     return stages, shipped, held_out(stages, tails, fold.held_out, geometry, settings)
 
@@ -153,6 +160,7 @@ def score_kept_folds(
     settings: ShadowSettings | None = None,
     order: Sequence[str] = DEFAULT_ORDER,
     models: Path | None = None,
+    turn: Array | None = None,
     warn: Callable[[str], object] = lambda _: None,
 ) -> list[TailScores]:
     """:func:`score_fold` of every kept fold. A network of ``order`` the fold did not train
@@ -169,6 +177,7 @@ def score_kept_folds(
             order=order,
             intervals=intervals,
             models=models,
+            turn=turn,
         )
         if seen := [n for n in shipped if n in network_names()]:
             where, has = ("the shipped models", "has") if models is None else (models, "may have")

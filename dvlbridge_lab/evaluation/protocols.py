@@ -6,6 +6,12 @@
   the history then holds the stage's own repaired values, as in the daemon.
   Outages are separated by N complete samples, which refill the history.
 
+Each request carries the slow mean of the measured heave before it
+(:func:`heave_means`), as the daemon's do: over every sample before it, and in
+an outage as it was when the outage began. Each outage is its own what-if, as
+the chain's evaluation walks the recording
+(:mod:`dvlbridge_lab.evaluation.chain`).
+
 The repaired beams are turned into a velocity by least squares (paper
 eq. 5) and compared with the recording's true velocity.
 """
@@ -19,7 +25,15 @@ import numpy as np
 
 from dvlbridge.config import DvlConfig
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, RepairRequest, pair_label
+from dvlbridge.repair.base import (
+    HISTORY,
+    PAIRS,
+    Array,
+    Estimator,
+    HeaveMean,
+    RepairRequest,
+    pair_label,
+)
 from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
 from dvlbridge_lab.training.dataset import Recording
 
@@ -91,10 +105,30 @@ def collect(rows: Sequence[Row]) -> Repairs:
     return Repairs(np.array(v), np.array(t), np.array(e), np.array(q))
 
 
+def heave_means(rec: Recording, geometry: BeamGeometry, interval_s: float) -> list[float | None]:
+    """The mean measured heave (:class:`~dvlbridge.repair.base.HeaveMean`) before each sample
+    of ``rec``, sampled every ``interval_s``, every sample before it measured."""
+    mean = HeaveMean()
+    out: list[float | None] = []
+    for k, beams in enumerate(rec.beams):
+        out.append(mean.value)
+        mean.update(float(geometry.least_squares(beams)[2]), k * interval_s)
+    return out
+
+
 def _repair(
-    stage: Estimator, history: Array, beams: Array, pair: tuple[int, int], interval_s: float
+    stage: Estimator,
+    history: Array,
+    beams: Array,
+    pair: tuple[int, int],
+    *,
+    interval_s: float,
+    heave_m_s: float | None,
 ) -> Array:
-    out = stage.estimate(RepairRequest.masking(history, beams, pair, interval_s=interval_s))
+    request = RepairRequest.masking(
+        history, beams, pair, interval_s=interval_s, heave_m_s=heave_m_s
+    )
+    out = stage.estimate(request)
     measured = [i for i in range(4) if i not in pair]
     out[measured] = beams[measured]
     return out
@@ -113,8 +147,16 @@ def paper_protocol(
     ``interval_s``)."""
     rows = []
     for rec in recordings:
+        heave = heave_means(rec, geometry, interval_s)
         for k in range(n, len(rec.beams)):
-            out = _repair(stage, rec.beams[k - n : k], rec.beams[k], pair, interval_s)
+            out = _repair(
+                stage,
+                rec.beams[k - n : k],
+                rec.beams[k],
+                pair,
+                interval_s=interval_s,
+                heave_m_s=heave[k],
+            )
             rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
     return collect(rows)
 
@@ -142,10 +184,18 @@ def outage_protocol(
     """Outages of ``duration`` samples (sampled every ``interval_s``)."""
     rows = []
     for rec in recordings:
+        heave = heave_means(rec, geometry, interval_s)
         for start in outage_starts(len(rec.beams), duration, n):
             history = rec.beams[start - n : start].copy()
             for k in range(start, start + duration):
-                out = _repair(stage, history, rec.beams[k], pair, interval_s)
+                out = _repair(
+                    stage,
+                    history,
+                    rec.beams[k],
+                    pair,
+                    interval_s=interval_s,
+                    heave_m_s=heave[start],
+                )
                 history = np.vstack([history[1:], out])
                 rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
     return collect(rows)

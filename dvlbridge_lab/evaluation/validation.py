@@ -49,9 +49,11 @@ def calibration(report: StageReport) -> dict[str, float | None]:
     return {"paper": report.calibration} | dict(report.outage_calibration)
 
 
-def loro_priors(stages: Sequence[Estimator], tails: Sequence[Tail]) -> list[ShadowPriors]:
+def loro_priors(
+    stages: Sequence[Estimator], tails: Sequence[Tail], geometry: BeamGeometry
+) -> list[ShadowPriors]:
     """For each tail, the priors measured on the tails of the other trajectories."""
-    per_tail = [tail_rmse(stages, tail) for tail in tails]
+    per_tail = [tail_rmse(stages, tail, geometry) for tail in tails]
     out = []
     for t in tails:
         others = [(o, r) for o, r in zip(tails, per_tail, strict=True) if o.number != t.number]
@@ -71,7 +73,7 @@ def held_out(
     with networks that never saw ``number``)."""
     held = [t for t in tails if t.number == number]
     others = [t for t in tails if t.number != number]
-    priors = shadow_priors(others, [tail_rmse(stages, t) for t in others])
+    priors = shadow_priors(others, [tail_rmse(stages, t, geometry) for t in others])
     return _scored(stages, stages, held, geometry, settings=settings, priors=[priors] * len(held))
 
 
@@ -191,7 +193,9 @@ def validate(
 ) -> list[TailScores]:
     """Every tail's scores: the chain of ``chain_stages`` against each of ``stages``."""
     tail_priors = (
-        loro_priors(chain_stages, tails) if priors == "loro" else [ShadowPriors() for _ in tails]
+        loro_priors(chain_stages, tails, geometry)
+        if priors == "loro"
+        else [ShadowPriors() for _ in tails]
     )
     return _scored(chain_stages, stages, tails, geometry, settings=settings, priors=tail_priors)
 

@@ -41,9 +41,21 @@ def recording(
 
 
 def snapir_recordings(
-    numbers: Iterable[int], geometry: BeamGeometry, model: BeamModel, seed: int
+    numbers: Iterable[int],
+    geometry: BeamGeometry,
+    model: BeamModel,
+    seed: int,
+    turn: Array | None = None,
 ) -> list[Recording]:
-    return [recording(n, load_trajectory(n).velocity, geometry, model, seed) for n in numbers]
+    """The trajectories' recordings; with ``turn``, as a DVL mounted turned by it would have
+    measured them (each velocity taken into its frame before the beams are synthesised)."""
+    out = []
+    for n in numbers:
+        velocity = load_trajectory(n).velocity
+        out.append(
+            recording(n, velocity if turn is None else velocity @ turn, geometry, model, seed)
+        )
+    return out
 
 
 def split(rec: Recording, fraction: float = VALIDATION_FRACTION) -> tuple[Recording, Recording]:

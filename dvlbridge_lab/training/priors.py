@@ -34,6 +34,7 @@ from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write
 from dvlbridge.repair.registry import REGISTRY
 from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowPriors, ShadowScorer, ShadowSettings
 from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
+from dvlbridge_lab.evaluation.protocols import heave_means
 from dvlbridge_lab.training.dataset import (
     INTERVALS,
     VALIDATION_FRACTION,
@@ -81,14 +82,16 @@ def validation_tails(
     seed: int = 0,
     fraction: float = VALIDATION_FRACTION,
     intervals: Sequence[float] = INTERVALS,
+    turn: Array | None = None,
 ) -> list[Tail]:
     """Every trajectory as recorded and resampled (:func:`variants`, at ``intervals``), with
     its tail's start; the 1 s tails are the training's validation data (same seed, same
-    beams)."""
+    beams). With ``turn``, as measured by a DVL mounted turned by it
+    (:func:`~dvlbridge_lab.training.dataset.snapir_recordings`)."""
     geometry = geometry or paper_geometry()
     model = model or BeamModel()
     out = []
-    for rec in snapir_recordings(trajectories, geometry, model, seed):
+    for rec in snapir_recordings(trajectories, geometry, model, seed, turn):
         found = variants(rec, geometry, model, seed, intervals)
         for interval, (key, variant) in zip(intervals, found.items(), strict=True):
             head, _ = split(variant, fraction)
@@ -96,11 +99,16 @@ def validation_tails(
     return out
 
 
-def tail_rmse(stages: Sequence[Estimator], tail: Tail) -> dict[str, BucketRmse]:
-    """Each stage's shadow RMSE per age bucket on one validation tail, without forgetting."""
+def tail_rmse(
+    stages: Sequence[Estimator], tail: Tail, geometry: BeamGeometry | None = None
+) -> dict[str, BucketRmse]:
+    """Each stage's shadow RMSE per age bucket on one validation tail (beams of ``geometry``,
+    by default the paper's), without forgetting; the mean heave over the tail's own samples."""
+    geometry = geometry or paper_geometry()
     scorer = ShadowScorer(stages, ShadowSettings(forget_s=math.inf))
+    heave = heave_means(tail.tail, geometry, tail.interval_s)
     for k, beams in enumerate(tail.tail.beams):
-        scorer.observe(k * tail.interval_s, beams).run()
+        scorer.observe(k * tail.interval_s, beams, heave_m_s=heave[k]).run()
     return {s.name: scorer.pooled_rmse(s.name) for s in stages}
 
 

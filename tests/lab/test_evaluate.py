@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -12,16 +13,22 @@ import pytest
 from dvlbridge.cli import main
 from dvlbridge.errors import ModelError
 from dvlbridge.geometry import paper_geometry
-from dvlbridge.repair.base import Estimator
+from dvlbridge.repair.base import Array, Estimator, RepairRequest
 from dvlbridge.repair.registry import REGISTRY, STAGE_NAMES, Kind
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.repair.stages.constrained import ConstrainedEstimator
+from dvlbridge.repair.stages.constrained import ConstrainedEstimator, LevelEstimator
 from dvlbridge.resources import models_dir
-from dvlbridge.snapir import BeamModel
+from dvlbridge.snapir import BeamModel, velocity_csv
 from dvlbridge_lab.commands.evaluate import time_warnings
 from dvlbridge_lab.evaluation.chain import CHAIN
 from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds
+from dvlbridge_lab.evaluation.protocols import (
+    evaluate_stage,
+    heave_means,
+    outage_protocol,
+    paper_protocol,
+)
 from dvlbridge_lab.evaluation.validation import (
     held_out,
     loro_priors,
@@ -29,9 +36,9 @@ from dvlbridge_lab.evaluation.validation import (
     summary,
     validate,
 )
-from dvlbridge_lab.training.dataset import recording
+from dvlbridge_lab.training.dataset import recording, rotation
 from dvlbridge_lab.training.model_based import model_based_stages
-from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse
+from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse, validation_tails
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
@@ -229,7 +236,7 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     (1 mm/s: it runs inside the pipeline, on the ensembles the DVL would send)."""
     tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
     stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
-    priors = loro_priors(stages, tails)
+    priors = loro_priors(stages, tails, paper_geometry())
     other = age_priors([tail_rmse(stages, tails[1])])  # only the other trajectory's
     assert priors[0] == ShadowPriors(other, {1.0: other})
     scores = validate(
@@ -362,3 +369,76 @@ def test_every_model_based_stage_of_the_registry_is_validated_as_one() -> None:
     validate is the registry's."""
     model = {name for name, spec in REGISTRY.items() if spec.kind is Kind.MODEL}
     assert {stage.name for stage in model_based_stages(paper_geometry())} == model
+
+
+def test_each_evaluated_request_carries_the_mean_heave_before_it_frozen_in_an_outage() -> None:
+    """As the daemon's requests do: the slow mean of the measured heave before the sample, and
+    in an outage the mean when it began (nothing measured reaches it during a dropout)."""
+    geometry = paper_geometry()
+    t = np.arange(40.0)
+    velocity = np.column_stack([np.full(40, 1.5), np.zeros(40), 0.01 * t])  # climbing faster
+    rec = recording(1, velocity, geometry, BeamModel(), 0)
+    means = heave_means(rec, geometry, 1.0)
+    assert means[0] is None
+    assert means[10] == pytest.approx(np.mean(velocity[:10, 2]), abs=2e-3)
+    asked: list[float | None] = []
+
+    class Recorder(ConstrainedEstimator):
+        def estimate(self, request: RepairRequest) -> Array:
+            asked.append(request.heave_m_s)
+            return super().estimate(request)
+
+    stage = Recorder(geometry, 0.01)
+    outage_protocol(stage, [rec], geometry, (0, 1), 5)
+    starts = list(range(3, 40 - 5 + 1, 5 + 3))
+    assert asked == [means[s] for s in starts for _ in range(5)]
+    asked.clear()
+    paper_protocol(stage, [rec], geometry, (0, 1))
+    assert asked == means[3:]
+
+
+def test_on_a_tilted_mounting_level_keeps_its_outages_where_a_pull_to_no_heave_loses_them(
+    recording_csv: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """At 3 degrees of pitch a 2 m/s vehicle shows the DVL 0.1 m/s of heave that is not
+    there. ``level`` pulls towards the mean measured heave, so ``dvlbridge eval --tilt`` finds
+    its sustained outages as on a level mounting; the same pull towards no heave does worse
+    than ``constrained``, which keeps the last velocity."""
+    results = {}
+    for tilt in ([], ["--tilt", "3,1"]):
+        argv = ["eval", "--json", "--estimators", "level,constrained", *tilt]
+        assert main([*argv, "--velocity-csv", str(recording_csv)]) == 0
+        results[bool(tilt)] = json.loads(capsys.readouterr().out)["estimators"]
+    for d in ("5", "30"):
+        level = [r["level"]["outage"][d]["vector_rmse"] for r in results.values()]
+        assert level[1] == pytest.approx(level[0], rel=0.02)
+    geometry = paper_geometry()
+    _, velocity = velocity_csv(recording_csv)
+    tilted = recording(0, velocity @ rotation(0.0, 3.0, 1.0), geometry, BeamModel(), 0)
+
+    class NoHeave(LevelEstimator):
+        def estimate(self, request: RepairRequest) -> Array:
+            return super().estimate(dataclasses.replace(request, heave_m_s=None))
+
+    errors = {
+        s.name: evaluate_stage(s, [tilted], geometry).outage["30"]
+        for s in (LevelEstimator(geometry, 0.01), NoHeave(geometry, 0.01, name="none"))
+    }
+    constrained = evaluate_stage(ConstrainedEstimator(geometry, 0.01), [tilted], geometry)
+    limit = constrained.outage["30"]
+    assert errors["level"] is not None and errors["none"] is not None and limit is not None
+    assert errors["level"].vector_rmse < 0.8 * limit.vector_rmse < 0.8 * errors["none"].vector_rmse
+    for bad in ("3,1,2", "north", "95"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["eval", "--tilt", bad, "--velocity-csv", str(recording_csv)])
+        assert exit_info.value.code == 2
+
+
+def test_turned_validation_tails_are_the_recordings_as_a_tilted_dvl_measures_them() -> None:
+    turn = rotation(0.0, 3.0, 1.0)
+    level, tilted = (validation_tails([1], intervals=[1.0, 2.0], turn=t)[1] for t in (None, turn))
+    assert tilted.variant == level.variant == "2s" and tilted.cut == level.cut
+    np.testing.assert_allclose(tilted.recording.velocity, level.recording.velocity @ turn)
+    np.testing.assert_allclose(
+        tilted.recording.beams, tilted.recording.velocity @ paper_geometry().matrix.T, atol=0.05
+    )

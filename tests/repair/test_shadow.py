@@ -574,3 +574,37 @@ def test_the_shadows_requests_carry_the_ensembles_geometry_and_interval_as_a_rep
     pipeline.handle(ensemble(11, drop=(0, 1)), 5_500_000, 5.5)
     assert angles[len(shadow_angles) :] == [30.0]  # the real repair's
     assert intervals[len(shadow_angles) :] == [0.5]
+
+
+@dataclass(frozen=True)
+class Heaves:
+    """Holds the last value of each missing beam, and keeps the mean heave of every request."""
+
+    heaves: list[float | None]
+    name: str = "heaves"
+    beam_sigma: float = 0.05
+    inline: bool = True
+
+    def estimate(self, request: RepairRequest) -> Array:
+        self.heaves.append(request.heave_m_s)
+        return Offset(self.name, 0.0).estimate(request)
+
+
+def test_a_shadow_outage_keeps_the_mean_heave_it_began_with_as_a_real_one_does() -> None:
+    """No measured ensemble reaches the mean heave during a real dropout: a shadow outage's
+    requests carry the mean at its start, the one-step request the ensemble's own."""
+    heaves: list[float | None] = []
+    scorer = ShadowScorer([Heaves(heaves)])
+    rounds = []
+    for k in range(8):
+        scorer.observe(float(k), BEAMS.copy(), heave_m_s=0.01 * k).run()
+        rounds.append(list(heaves))
+        heaves.clear()
+    asked = [r for r in rounds if r]
+    assert len(asked) == 8 - HISTORY  # a round once the history is full
+    first = HISTORY  # the first round, when the six shadow outages begin
+    for k, requests in enumerate(asked, start=first):
+        one_step, *outages = requests
+        assert one_step == pytest.approx(0.01 * k)
+        assert len(outages) == len(PAIRS)
+        assert outages == pytest.approx([0.01 * first] * len(PAIRS))

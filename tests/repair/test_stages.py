@@ -137,6 +137,31 @@ def test_level_pulls_the_free_component_towards_no_heave_by_the_gain_per_second(
     np.testing.assert_allclose(level.estimate(_level_request(pair, None)), out, atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    "pair", [p for p in PAIRS if abs(constraint_line(GEOMETRY.matrix, p).direction[2]) > 0.05]
+)
+def test_in_an_outage_level_settles_on_the_velocity_with_the_requests_mean_heave(
+    pair: tuple[int, int],
+) -> None:
+    """A vehicle that has been climbing at 0.2 m/s (or a DVL tilted on its mounting) keeps
+    that heave: with the request's mean heave the outage settles on the true velocity, on
+    the zero heave prior it settles 0.2 m/s off along z."""
+    truth = np.array([1.8, -0.4, 0.2])
+    level = LevelEstimator(GEOMETRY, beam_sigma=0.01)
+    line = constraint_line(GEOMETRY.matrix, pair)
+    settled = {}
+    for heave in (0.2, None):
+        history = np.tile(GEOMETRY.beams(truth + 0.05 * line.direction), (3, 1))
+        for _ in range(200):
+            request = RepairRequest.masking(
+                history, GEOMETRY.beams(truth), pair, interval_s=1.0, heave_m_s=heave
+            )
+            history = np.vstack([history[1:], level.estimate(request)])
+        settled[heave] = GEOMETRY.least_squares(history[-1])
+    np.testing.assert_allclose(settled[0.2], truth, atol=1e-6)
+    assert settled[None][2] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_level_with_no_gain_is_constrained_and_a_gain_outside_zero_to_one_is_refused() -> None:
     request = _level_request((0, 2), 1.0)
     np.testing.assert_allclose(

@@ -814,9 +814,9 @@ def test_the_shadow_observes_an_ensemble_after_its_messages_are_sent(tmp_path: P
     observed: list[int] = []
     observe = shadow.observe
 
-    def recording(time_s: float, beams: Any, geometry: Any = None) -> Any:
+    def recording(time_s: float, beams: Any, geometry: Any = None, heave_m_s: Any = None) -> Any:
         observed.append(len(h.of_type("VISION_SPEED_ESTIMATE")))
-        return observe(time_s, beams, geometry)
+        return observe(time_s, beams, geometry, heave_m_s)
 
     shadow.observe = recording  # type: ignore[method-assign]
 

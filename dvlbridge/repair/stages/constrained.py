@@ -143,12 +143,12 @@ class ConstrainedEstimator:
         return lines.last_component(request)
 
 
-#: The heave prior's pull: the fraction of the way to the heave-free velocity the estimate
-#: moves in one second. OutageNet's gain before training, per sample, chosen by
+#: The heave prior's pull: the fraction of the way to the velocity with the prior's heave the
+#: estimate moves in one second. OutageNet's gain before training, per sample, chosen by
 #: leave-one-recording-out on the 1 s recordings 1-11 (docs/networks.md).
 LEVEL_GAIN_PER_S = 0.1
-#: Below this ``|n_z|`` a constraint line is (nearly) horizontal: it holds no heave-free
-#: velocity to pull towards (OutageNet's threshold).
+#: Below this ``|n_z|`` a constraint line is (nearly) horizontal: the heave does not fix a
+#: velocity on it to pull towards (OutageNet's threshold).
 MIN_HEAVE_DIRECTION = 0.05
 
 
@@ -156,18 +156,22 @@ MIN_HEAVE_DIRECTION = 0.05
 class LevelEstimator(ConstrainedEstimator):
     """``constrained`` with a heave prior that runs in time.
 
-    A vehicle that flies level hardly moves along the DVL's vertical axis.
-    Where the pair's constraint line is not horizontal it holds one velocity
-    without heave, at ``t_z = -v_p,z / n_z``. The answer's free component is
+    A vehicle that flies level hardly moves along the DVL's vertical axis, or
+    keeps moving along it as it has been: the request's ``heave_m_s``, the slow
+    mean of the measured heave (none when the request does not carry it), is
+    what a climb, a dive, a trim or a tilted mounting leaves there. Where the
+    pair's constraint line is not horizontal it holds one velocity with that
+    heave, at ``t_z = (h - v_p,z) / n_z``. The answer's free component is
     the last velocity's, ``t0``, pulled towards it: ``t0 + g (t_z - t0)``, with
     ``g = 1 - (1 - gain_per_s) ** dt`` for the request's ``interval_s`` ``dt``
     (1 s when the request does not know it). Within an outage the history holds
     the repairs, so the pull repeats every sample and the estimate settles on
-    the heave-free velocity at the same rate per second whatever the DVL's
-    sampling interval, instead of drifting with the last measured one. It is
+    that velocity at the same rate per second whatever the DVL's sampling
+    interval, instead of drifting with the last measured one. It is
     OutageNet's structure (:class:`dvlbridge_lab.training.networks.OutageNet`)
     without its learned correction, which did not earn its place on
-    validation, and with the pull per second instead of per sample.
+    validation, with the pull per second instead of per sample, and towards the
+    measured mean heave instead of none.
     """
 
     name: str = "level"
@@ -183,7 +187,7 @@ class LevelEstimator(ConstrainedEstimator):
         n_z = float(lines.line(request.missing).direction[2])
         if abs(n_z) <= MIN_HEAVE_DIRECTION:
             return t0
-        t_z = -float(lines.point(request)[2]) / n_z
+        t_z = ((request.heave_m_s or 0.0) - float(lines.point(request)[2])) / n_z
         gain = 1.0 - (1.0 - self.gain_per_s) ** (request.interval_s or 1.0)
         return float(t0 + gain * (t_z - t0))
 
