@@ -107,12 +107,14 @@ def collect(rows: Sequence[Row]) -> Repairs:
 
 def heave_means(rec: Recording, geometry: BeamGeometry, interval_s: float) -> list[float | None]:
     """The mean measured heave (:class:`~dvlbridge.repair.base.HeaveMean`) before each sample
-    of ``rec``, sampled every ``interval_s``, every sample before it measured."""
+    of ``rec``, sampled every ``interval_s``, every sample before it measured (its four beams:
+    the heave is their least-squares velocity's z, solved for the whole recording at once)."""
+    heave = rec.beams @ geometry.pseudo_inverse((True,) * 4)[2]
     mean = HeaveMean()
     out: list[float | None] = []
-    for k, beams in enumerate(rec.beams):
+    for k, z in enumerate(heave.tolist()):
         out.append(mean.value)
-        mean.update(float(geometry.least_squares(beams)[2]), k * interval_s)
+        mean.update(z, k * interval_s)
     return out
 
 
