@@ -144,13 +144,14 @@ def paper_protocol(
     n: int = HISTORY,
     *,
     interval_s: float = 1.0,
+    first: int = 0,
 ) -> Repairs:
     """One step ahead, the history measured, at every sample of ``recordings`` (sampled every
-    ``interval_s``)."""
+    ``interval_s``) from ``first`` on; the samples before it are measured history only."""
     rows = []
     for rec in recordings:
         heave = heave_means(rec, geometry, interval_s)
-        for k in range(n, len(rec.beams)):
+        for k in range(max(n, first), len(rec.beams)):
             out = _repair(
                 stage,
                 rec.beams[k - n : k],
@@ -182,12 +183,14 @@ def outage_protocol(
     *,
     n: int = HISTORY,
     interval_s: float = 1.0,
+    first: int = 0,
 ) -> Repairs:
-    """Outages of ``duration`` samples (sampled every ``interval_s``)."""
+    """Outages of ``duration`` samples (sampled every ``interval_s``), the first starting at
+    ``first`` at the earliest."""
     rows = []
     for rec in recordings:
         heave = heave_means(rec, geometry, interval_s)
-        for start in outage_starts(len(rec.beams), duration, n):
+        for start in outage_starts(len(rec.beams), duration, n, first):
             history = rec.beams[start - n : start].copy()
             for k in range(start, start + duration):
                 out = _repair(
@@ -260,14 +263,20 @@ def evaluate_stage(
     *,
     intervals: Sequence[float] | None = None,
     in_samples: bool = False,
+    first: int = 0,
 ) -> StageReport:
     """Both protocols; ``intervals`` are the recordings' sampling intervals (default 1 s),
     which the requests carry; the outage ``durations`` are in seconds, or with
-    ``in_samples`` in samples."""
+    ``in_samples`` in samples. Only samples from ``first`` on are evaluated (paper repairs,
+    outage starts): those before it are the measured past, which the requests' mean heave
+    is taken over too."""
     steps = list(zip(recordings, intervals or [1.0] * len(recordings), strict=True))
     paper = {
         pair: Repairs.concatenate(
-            [paper_protocol(stage, [rec], geometry, pair, interval_s=dt) for rec, dt in steps]
+            [
+                paper_protocol(stage, [rec], geometry, pair, interval_s=dt, first=first)
+                for rec, dt in steps
+            ]
         )
         for pair in PAIRS
     }
@@ -282,6 +291,7 @@ def evaluate_stage(
                         p,
                         d if in_samples else outage_samples(d, dt),
                         interval_s=dt,
+                        first=first,
                     )
                     for rec, dt in steps
                 ]

@@ -4,7 +4,10 @@ Every validation tail (:func:`~dvlbridge_lab.training.priors.validation_tails`:
 the last 20 % of trajectories 1-11, as recorded and resampled at 0.5 s and 2 s)
 is scored on its own:
 
-* each single stage on the tail, by :func:`~dvlbridge_lab.evaluation.protocols.evaluate_stage`;
+* each single stage on the tail, by :func:`~dvlbridge_lab.evaluation.protocols.evaluate_stage`,
+  the recording's first 80 % its measured past (the history before the tail's first
+  evaluated sample, and the mean heave its requests carry), as a bridge running since the
+  recording began would have it;
 * the chain with its shadow scoring, fresh for each tail, warmed on the recording's
   first 80 % (observed only) and evaluated on the same samples of the tail
   (:func:`~dvlbridge_lab.evaluation.chain.chain_recording`);
@@ -101,8 +104,15 @@ def chain_reports(
 def stage_reports(
     stages: Sequence[Estimator], tails: Sequence[Tail], geometry: BeamGeometry
 ) -> list[dict[str, StageReport]]:
+    """Each single stage on each tail: the same samples as the chain's, the recording's first
+    80 % their measured past (the beam history and the mean heave)."""
     return [
-        {s.name: evaluate_stage(s, [t.tail], geometry, intervals=[t.interval_s]) for s in stages}
+        {
+            s.name: evaluate_stage(
+                s, [t.recording], geometry, intervals=[t.interval_s], first=t.cut + HISTORY
+            )
+            for s in stages
+        }
         for t in tails
     ]
 

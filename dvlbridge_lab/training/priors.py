@@ -103,10 +103,11 @@ def tail_rmse(
     stages: Sequence[Estimator], tail: Tail, geometry: BeamGeometry | None = None
 ) -> dict[str, BucketRmse]:
     """Each stage's shadow RMSE per age bucket on one validation tail (beams of ``geometry``,
-    by default the paper's), without forgetting; the mean heave over the tail's own samples."""
+    by default the paper's), without forgetting; the mean heave over the whole recording
+    before each sample, as the daemon's scorer would have it."""
     geometry = geometry or paper_geometry()
     scorer = ShadowScorer(stages, ShadowSettings(forget_s=math.inf))
-    heave = heave_means(tail.tail, geometry, tail.interval_s)
+    heave = heave_means(tail.recording, geometry, tail.interval_s)[tail.cut :]
     for k, beams in enumerate(tail.tail.beams):
         scorer.observe(k * tail.interval_s, beams, heave_m_s=heave[k]).run()
     return {s.name: scorer.pooled_rmse(s.name) for s in stages}

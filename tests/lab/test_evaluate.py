@@ -33,6 +33,7 @@ from dvlbridge_lab.evaluation.validation import (
     held_out,
     loro_priors,
     markdown,
+    stage_reports,
     summary,
     validate,
 )
@@ -230,6 +231,26 @@ def test_a_drifting_stage_has_a_larger_prior_in_longer_outages() -> None:
     assert all(np.isfinite(constrained)) and constrained[3] > 2 * constrained[0]
 
 
+def test_a_tails_prior_is_scored_with_the_mean_heave_of_the_whole_recording() -> None:
+    """The shadow cells a prior stands in for are filled by a bridge that has measured the
+    recording from its start: the tail's shadow requests carry the mean heave before them
+    over the whole recording, not a mean begun with the tail."""
+    tail = _tail(1, 200, 1.0)
+    geometry = paper_geometry()
+    asked: list[float | None] = []
+
+    class Recorder(LevelEstimator):
+        def estimate(self, request: RepairRequest) -> Array:
+            asked.append(request.heave_m_s)
+            return super().estimate(request)
+
+    tail_rmse([Recorder(geometry, 0.01)], tail, geometry)
+    means = heave_means(tail.recording, geometry, 1.0)
+    first_round = tail.cut + 3  # the first sample with a measured history before it
+    assert asked[0] == means[first_round] != heave_means(tail.tail, geometry, 1.0)[3]
+    assert set(asked) <= set(means[first_round:])
+
+
 def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     """A chain of one stage repairs as that stage does on the tail: the same samples (warmed on
     the head), the same vector RMSE in every protocol up to the chain's PD0 beam quantisation
@@ -249,6 +270,31 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     total = summary(scores)["1s"]
     assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
     assert "| within 1.05 | 2 of 2" in markdown(scores)
+
+
+def test_validations_single_stages_have_the_head_as_their_measured_past() -> None:
+    """A single stage is scored on the tail's samples, as the chain is, and its requests carry
+    the mean heave over the whole recording before them, as a bridge running since the
+    recording began would: not a mean begun with the tail. A stage that reads no heave scores
+    as on the tail alone."""
+    tail = _tail(1, 200, 1.0)
+    geometry = paper_geometry()
+    asked: list[float | None] = []
+
+    class Recorder(LevelEstimator):
+        def estimate(self, request: RepairRequest) -> Array:
+            asked.append(request.heave_m_s)
+            return super().estimate(request)
+
+    constrained = ConstrainedEstimator(geometry, 0.01)
+    reports = stage_reports([Recorder(geometry, 0.01), constrained], [tail], geometry)[0]
+    alone = evaluate_stage(constrained, [tail.tail], geometry)
+    assert reports["constrained"].as_json() == alone.as_json()
+    means = heave_means(tail.recording, geometry, 1.0)
+    first = tail.cut + 3
+    paper_asked = asked[: 6 * (200 - first)]
+    assert paper_asked == [means[k] for _ in range(6) for k in range(first, 200)]
+    assert means[first] != heave_means(tail.tail, geometry, 1.0)[3]
 
 
 def test_a_held_out_trajectory_is_scored_with_the_other_trajectories_priors() -> None:
