@@ -231,20 +231,26 @@ def test_a_drifting_stage_has_a_larger_prior_in_longer_outages() -> None:
     assert all(np.isfinite(constrained)) and constrained[3] > 2 * constrained[0]
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class AskedHeave(LevelEstimator):
+    """``level``, keeping the mean heave each of its requests carries."""
+
+    asked: list[float | None] = dataclasses.field(default_factory=list)
+
+    def estimate(self, request: RepairRequest) -> Array:
+        self.asked.append(request.heave_m_s)
+        return super().estimate(request)
+
+
 def test_a_tails_prior_is_scored_with_the_mean_heave_of_the_whole_recording() -> None:
     """The shadow cells a prior stands in for are filled by a bridge that has measured the
     recording from its start: the tail's shadow requests carry the mean heave before them
     over the whole recording, not a mean begun with the tail."""
     tail = _tail(1, 200, 1.0)
     geometry = paper_geometry()
-    asked: list[float | None] = []
-
-    class Recorder(LevelEstimator):
-        def estimate(self, request: RepairRequest) -> Array:
-            asked.append(request.heave_m_s)
-            return super().estimate(request)
-
-    tail_rmse([Recorder(geometry, 0.01)], tail, geometry)
+    stage = AskedHeave(geometry, 0.01)
+    tail_rmse([stage], tail, geometry)
+    asked = stage.asked
     means = heave_means(tail.recording, geometry, 1.0)
     first_round = tail.cut + 3  # the first sample with a measured history before it
     assert asked[0] == means[first_round] != heave_means(tail.tail, geometry, 1.0)[3]
@@ -279,20 +285,14 @@ def test_validations_single_stages_have_the_head_as_their_measured_past() -> Non
     as on the tail alone."""
     tail = _tail(1, 200, 1.0)
     geometry = paper_geometry()
-    asked: list[float | None] = []
-
-    class Recorder(LevelEstimator):
-        def estimate(self, request: RepairRequest) -> Array:
-            asked.append(request.heave_m_s)
-            return super().estimate(request)
-
+    level = AskedHeave(geometry, 0.01)
     constrained = ConstrainedEstimator(geometry, 0.01)
-    reports = stage_reports([Recorder(geometry, 0.01), constrained], [tail], geometry)[0]
+    reports = stage_reports([level, constrained], [tail], geometry)[0]
     alone = evaluate_stage(constrained, [tail.tail], geometry)
     assert reports["constrained"].as_json() == alone.as_json()
     means = heave_means(tail.recording, geometry, 1.0)
     first = tail.cut + 3
-    paper_asked = asked[: 6 * (200 - first)]
+    paper_asked = level.asked[: 6 * (200 - first)]
     assert paper_asked == [means[k] for _ in range(6) for k in range(first, 200)]
     assert means[first] != heave_means(tail.tail, geometry, 1.0)[3]
 
