@@ -29,7 +29,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry
-from dvlbridge.repair.base import HISTORY, Estimator
+from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
@@ -95,7 +95,7 @@ def chain_reports(
             [t.recording],
             geometry,
             intervals=[t.interval_s],
-            first=t.cut + HISTORY,  # the samples the single stages are scored on
+            first=t.first_scored,
         )
         for t, p in zip(tails, priors, strict=True)
     ]
@@ -109,7 +109,7 @@ def stage_reports(
     return [
         {
             s.name: evaluate_stage(
-                s, [t.recording], geometry, intervals=[t.interval_s], first=t.cut + HISTORY
+                s, [t.recording], geometry, intervals=[t.interval_s], first=t.first_scored
             )
             for s in stages
         }

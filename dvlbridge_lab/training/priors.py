@@ -28,7 +28,7 @@ from typing import TextIO
 import numpy as np
 
 from dvlbridge.geometry import BeamGeometry, paper_geometry
-from dvlbridge.repair.base import Array, Estimator
+from dvlbridge.repair.base import HISTORY, Array, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
 from dvlbridge.repair.registry import REGISTRY
@@ -72,6 +72,12 @@ class Tail:
     def tail(self) -> Recording:
         rec = self.recording
         return Recording(rec.number, rec.velocity[self.cut :], rec.beams[self.cut :])
+
+    @property
+    def first_scored(self) -> int:
+        """The recording's first sample a validation scores: the tail's first with a measured
+        history of N samples of the tail before it (the chain and every single stage alike)."""
+        return self.cut + HISTORY
 
 
 def validation_tails(
