@@ -188,11 +188,12 @@ def rotate_covariance(rotation: Array, covariance: Array) -> Array:
 
 @dataclass(frozen=True, eq=False)
 class SolverState:
-    """What :meth:`VelocitySolver.save` keeps: the beam history, the last ensemble's time and
-    the mean heave."""
+    """What :meth:`VelocitySolver.save` keeps: the beam history, the last ensemble's time, the
+    last measured ensemble's and the mean heave."""
 
     history: tuple[Array, ...]
     last_time: datetime | None
+    last_measured: datetime | None
     heave: HeaveMean
     unfolded: tuple[float, float] | None
 
@@ -212,6 +213,8 @@ class VelocitySolver:
         self._dvl_z = tuple(self.mounting[:, 2].tolist())
         self._history: deque[Array] = deque(maxlen=HISTORY)
         self._last_time: datetime | None = None
+        #: The last four- or three-beam ensemble's time: a repair's outage age runs from it.
+        self._last_measured: datetime | None = None
         self._heave = HeaveMean()
         #: The last measured ensemble's heave and time (s), until the next ensemble begins.
         self._unfolded: tuple[float, float] | None = None
@@ -238,6 +241,7 @@ class VelocitySolver:
         return SolverState(
             tuple(h.copy() for h in self._history),
             self._last_time,
+            self._last_measured,
             replace(self._heave),
             self._unfolded,
         )
@@ -246,6 +250,7 @@ class VelocitySolver:
         """Go back to a :meth:`save`: later ensembles are forgotten."""
         self._history = deque((h.copy() for h in state.history), maxlen=HISTORY)
         self._last_time = state.last_time
+        self._last_measured = state.last_measured
         self._heave = replace(state.heave)
         self._unfolded = state.unfolded
 
@@ -293,8 +298,16 @@ class VelocitySolver:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
             a, b = (i for i, ok in enumerate(judged) if not ok)
+            measured = self._last_measured
+            age_s = None if measured is None else (now - measured).total_seconds()
             request = RepairRequest(
-                self.history, beams, (a, b), geometry, interval_s, self._heave.value
+                self.history,
+                beams,
+                (a, b),
+                geometry,
+                interval_s,
+                self._heave.value,
+                age_s if age_s is not None and age_s > 0 else None,
             )
             return PendingRepair(request, ensemble, geometry, judged)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
@@ -309,6 +322,7 @@ class VelocitySolver:
             beam_sigma=self.config.beam_sigma_m_s,
         )
         self._unfolded = (sum(map(mul, self._dvl_z, body.velocity.tolist())), now.timestamp())
+        self._last_measured = now
         return body
 
     def finish(

@@ -12,6 +12,7 @@ import pytest
 
 from dvlbridge import config
 from dvlbridge.errors import ConfigError
+from dvlbridge.repair.registry import DEFAULT_ORDER
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "systemd" / "dvlbridge.toml"
@@ -28,7 +29,7 @@ def test_defaults_need_only_a_port() -> None:
     assert c.serial.port == "/dev/ttyUSB0"
     assert c.serial.baud == 115_200
     assert c.mavlink.url == "udpout:127.0.0.1:14550"
-    assert c.repair.order == ("level", "constrained", "missbeamnet", "libeamsnet", "average")
+    assert c.repair.order == DEFAULT_ORDER
     assert c.budget_s == pytest.approx(0.010)
     assert c.dvl.beam_angle_deg is None and c.dvl.convex is None
     assert c.models_path is None

@@ -133,6 +133,31 @@ def test_a_repair_request_carries_the_time_since_the_previous_ensemble() -> None
     assert isinstance(first, PendingRepair) and first.request.interval_s is None
 
 
+def test_a_repair_request_carries_the_outages_age_since_the_last_measured_ensemble() -> None:
+    """Repairs keep the age running, a three-beam ensemble is measured, and a saved state
+    brings back the time it ran from."""
+    solver = VelocitySolver(DvlConfig())
+    assert isinstance(step := solver.begin(ensemble(1, beams_of(V, drop=(0, 1)))), PendingRepair)
+    assert step.request.age_s is None  # nothing measured yet
+    solver.begin(ensemble(2, beams_of(V), seconds=1.0))
+    ages = []
+    for n, seconds in ((3, 2.0), (4, 3.5), (5, 4.0)):
+        step = solver.begin(ensemble(n, beams_of(V, drop=(1, 2)), seconds=seconds))
+        assert isinstance(step, PendingRepair)
+        ages.append(step.request.age_s)
+        solver.finish(step, step.request.history[-1], "constrained", 0.01)
+    assert ages == [1.0, 2.5, 3.0]
+    saved = solver.save()
+    three = beams_of(V)
+    three[3] = np.nan
+    solver.begin(ensemble(6, three, seconds=5.0))
+    step = solver.begin(ensemble(7, beams_of(V, drop=(0, 1)), seconds=6.0))
+    assert isinstance(step, PendingRepair) and step.request.age_s == 1.0
+    solver.restore(saved)
+    step = solver.begin(ensemble(8, beams_of(V, drop=(0, 1)), seconds=6.0))
+    assert isinstance(step, PendingRepair) and step.request.age_s == 5.0
+
+
 def test_a_repair_request_carries_the_mean_heave_of_the_dvls_measured_velocities() -> None:
     """The heave is the DVL frame's z (the mounting taken back out); a measured ensemble's own
     heave joins the mean only when the next ensemble begins, so that until then the mean is

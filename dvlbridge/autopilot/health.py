@@ -51,6 +51,7 @@ STAGE_CODES: dict[str, int] = {
     "constrained": 20,
     "average": 21,
     "level": 22,
+    "level_damped": 23,
 }
 
 

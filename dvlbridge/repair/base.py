@@ -62,7 +62,11 @@ class RepairRequest:
     velocity's component along the DVL's z axis before this ensemble
     (:class:`HeaveMean`), when the caller tracks it: the heave a vehicle
     flying as it has been flying keeps (a climb, a dive, a trim or a mounting
-    tilt), which ``level`` pulls towards instead of none.
+    tilt), which ``level`` and ``level_damped`` pull towards instead of none. ``age_s`` is the
+    outage's age, the time since the last measured ensemble (``interval_s`` for
+    the first repair of a dropout), when the caller knows it: how long the
+    history's newest rows have been estimates, which sets how hard
+    ``level_damped`` pulls.
     """
 
     history: Array
@@ -71,6 +75,7 @@ class RepairRequest:
     geometry: BeamGeometry | None = None
     interval_s: float | None = None
     heave_m_s: float | None = None
+    age_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.history.ndim != 2 or self.history.shape[1] != 4:
@@ -87,6 +92,8 @@ class RepairRequest:
             raise ValueError(f"interval_s must be a positive number of s, got {self.interval_s}")
         if self.heave_m_s is not None and not math.isfinite(self.heave_m_s):
             raise ValueError(f"heave_m_s must be a finite number of m/s, got {self.heave_m_s}")
+        if self.age_s is not None and not 0 < self.age_s < math.inf:
+            raise ValueError(f"age_s must be a positive number of s, got {self.age_s}")
 
     @classmethod
     def masking(
@@ -98,10 +105,11 @@ class RepairRequest:
         *,
         interval_s: float | None = None,
         heave_m_s: float | None = None,
+        age_s: float | None = None,
     ) -> RepairRequest:
         """The request a stage gets for ``beams`` with ``pair`` missing: how a repair is
         asked where the pair's values are known (shadow scoring, evaluation)."""
-        return cls(history, masked_beams(beams, pair), pair, geometry, interval_s, heave_m_s)
+        return cls(history, masked_beams(beams, pair), pair, geometry, interval_s, heave_m_s, age_s)
 
     @property
     def measured(self) -> tuple[int, int]:

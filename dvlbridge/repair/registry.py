@@ -10,7 +10,8 @@ Kinds:
   LiBeamsNet, the constrained net, and each averaged over training seeds);
 * ``derived``: built from networks, projected onto the measured beams'
   constraint line (``missbeamnet_projected``, ``blend``);
-* ``model``: model-based, no file needed (``constrained``, ``level``, ``average``).
+* ``model``: model-based, no file needed (``constrained``, ``level``, ``level_damped``,
+  ``average``).
 """
 
 from __future__ import annotations
@@ -38,16 +39,18 @@ PROJECTED = {"missbeamnet_projected": "missbeamnet"}
 #: Projected networks blended with the constrained stage; training chooses the members
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
-#: ``level`` (``constrained`` with a heave prior per second) and ``constrained`` first, then the
-#: paper's chain (MissBeamNet, LiBeamsNet, the average of the last N beams) in the paper's
-#: order. Leave-one-recording-out on trajectories 1-11, every network retrained per fold, at the
-#: recorded and the resampled intervals: with ``level`` in OutageNet's place the chain is within
-#: 1.05 of the best single stage in 135 of 275 (recording, interval, protocol) cells against
-#: 121, with calibration even (docs/repair.md). OutageNet's selected weights are its untrained
-#: ones, which ``level`` computes exactly at 1 s sampling on a vehicle with no mean heave, with
-#: the pull per second instead of per sample and no network call; ``level`` pulls towards the
-#: mean measured heave (docs/networks.md).
-DEFAULT_ORDER = ("level", "constrained", "missbeamnet", "libeamsnet", "average")
+#: The two heave pulls, ``level_damped`` (critically damped in the outage's age) and ``level``
+#: (a fixed pull per second), then ``constrained`` (no pull), then the paper's chain
+#: (MissBeamNet, LiBeamsNet, the average of the last N beams) in the paper's order.
+#: Leave-one-recording-out on trajectories 1-11, every network retrained per fold, at the
+#: recorded and the resampled intervals, held to the best of the same six single stages: with
+#: ``level_damped`` first the chain is within 1.05 of it in 143 of 275 (recording, interval,
+#: protocol) cells against 115 with ``level`` first, 237 calibrations in range against 229, and
+#: its mean is lower in 20 of the 25 columns (docs/networks.md). ``level`` had taken OutageNet's
+#: place by the same evaluation (135 of 275 against 121, docs/repair.md): OutageNet's selected
+#: weights are its untrained ones, which ``level`` computes exactly at 1 s sampling on a vehicle
+#: with no mean heave, with the pull per second instead of per sample and no network call.
+DEFAULT_ORDER = ("level_damped", "level", "constrained", "missbeamnet", "libeamsnet", "average")
 #: beam_sigma of a model-based stage whose validation metrics are missing (m/s): deliberately
 #: larger than any stage's measured validation error.
 FALLBACK_BEAM_SIGMA = 0.2
@@ -136,10 +139,14 @@ def _constrained(name: str, ctx: LoadContext) -> Estimator:
     return ConstrainedEstimator(ctx.geometry, beam_sigma=ctx.model_based_sigma(name))
 
 
-def _level(name: str, ctx: LoadContext) -> Estimator:
-    from dvlbridge.repair.stages.constrained import LevelEstimator  # noqa: PLC0415
+def _heave_pull(name: str, ctx: LoadContext) -> Estimator:
+    from dvlbridge.repair.stages.constrained import (  # noqa: PLC0415
+        DampedLevelEstimator,
+        LevelEstimator,
+    )
 
-    return LevelEstimator(ctx.geometry, beam_sigma=ctx.model_based_sigma(name))
+    stage = DampedLevelEstimator if name == "level_damped" else LevelEstimator
+    return stage(ctx.geometry, beam_sigma=ctx.model_based_sigma(name))
 
 
 def _average(name: str, ctx: LoadContext) -> Estimator:
@@ -154,7 +161,8 @@ REGISTRY: dict[str, StageSpec] = {
         *(StageSpec(n, Kind.NETWORK, _network) for n in (*NETWORKS, *SEED_AVERAGED)),
         *(StageSpec(n, Kind.DERIVED, _projected) for n in (*PROJECTED, BLEND)),
         StageSpec("constrained", Kind.MODEL, _constrained),
-        StageSpec("level", Kind.MODEL, _level),
+        StageSpec("level", Kind.MODEL, _heave_pull),
+        StageSpec("level_damped", Kind.MODEL, _heave_pull),
         StageSpec("average", Kind.MODEL, _average),
     )
 }

@@ -326,6 +326,7 @@ class ShadowRound:
                 self.geometry,
                 interval_s=self.interval_s,
                 heave_m_s=target.heave_m_s,
+                age_s=target.age_s,
             )
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]

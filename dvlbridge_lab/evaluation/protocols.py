@@ -8,7 +8,8 @@
 
 Each request carries the slow mean of the measured heave before it
 (:func:`heave_means`), as the daemon's do: over every sample before it, and in
-an outage as it was when the outage began. Each outage is its own what-if, as
+an outage as it was when the outage began; and its outage age, the time since the
+last measured sample. Each outage is its own what-if, as
 the chain's evaluation walks the recording
 (:mod:`dvlbridge_lab.evaluation.chain`).
 
@@ -126,9 +127,10 @@ def _repair(
     *,
     interval_s: float,
     heave_m_s: float | None,
+    age_s: float,
 ) -> Array:
     request = RepairRequest.masking(
-        history, beams, pair, interval_s=interval_s, heave_m_s=heave_m_s
+        history, beams, pair, interval_s=interval_s, heave_m_s=heave_m_s, age_s=age_s
     )
     out = stage.estimate(request)
     measured = [i for i in range(4) if i not in pair]
@@ -159,6 +161,7 @@ def paper_protocol(
                 pair,
                 interval_s=interval_s,
                 heave_m_s=heave[k],
+                age_s=interval_s,
             )
             rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
     return collect(rows)
@@ -200,6 +203,7 @@ def outage_protocol(
                     pair,
                     interval_s=interval_s,
                     heave_m_s=heave[start],
+                    age_s=(k - start + 1) * interval_s,
                 )
                 history = np.vstack([history[1:], out])
                 rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))

@@ -1,6 +1,6 @@
 """The model-based stages' manifest entries: validated like a network, trained never.
 
-``average``, ``constrained`` and ``level`` need no model file, only their
+``average``, ``constrained``, ``level`` and ``level_damped`` need no model file, only their
 validated error (``beam_sigma`` and the ``validation`` metrics), measured on
 the training's validation recordings (the last 20 % of each training
 trajectory at 1 s) exactly as a network's is. ``dvlbridge train`` writes them
@@ -22,7 +22,11 @@ from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.repair.stages.constrained import ConstrainedEstimator, LevelEstimator
+from dvlbridge.repair.stages.constrained import (
+    ConstrainedEstimator,
+    DampedLevelEstimator,
+    LevelEstimator,
+)
 from dvlbridge_lab.evaluation.metrics import geometric_mean
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.training.dataset import Recording
@@ -34,6 +38,7 @@ def model_based_stages(geometry: BeamGeometry, history: int = HISTORY) -> list[E
         AverageEstimator(beam_sigma=1.0, history=history),
         ConstrainedEstimator(geometry, beam_sigma=1.0),
         LevelEstimator(geometry, beam_sigma=1.0),
+        DampedLevelEstimator(geometry, beam_sigma=1.0),
     ]
 
 

@@ -419,7 +419,8 @@ def test_every_model_based_stage_of_the_registry_is_validated_as_one() -> None:
 
 def test_each_evaluated_request_carries_the_mean_heave_before_it_frozen_in_an_outage() -> None:
     """As the daemon's requests do: the slow mean of the measured heave before the sample, and
-    in an outage the mean when it began (nothing measured reaches it during a dropout)."""
+    in an outage the mean when it began (nothing measured reaches it during a dropout); and
+    the outage's age."""
     geometry = paper_geometry()
     t = np.arange(40.0)
     velocity = np.column_stack([np.full(40, 1.5), np.zeros(40), 0.01 * t])  # climbing faster
@@ -429,9 +430,12 @@ def test_each_evaluated_request_carries_the_mean_heave_before_it_frozen_in_an_ou
     assert means[10] == pytest.approx(np.mean(velocity[:10, 2]), abs=2e-3)
     asked: list[float | None] = []
 
+    ages: list[float | None] = []
+
     class Recorder(ConstrainedEstimator):
         def estimate(self, request: RepairRequest) -> Array:
             asked.append(request.heave_m_s)
+            ages.append(request.age_s)
             return super().estimate(request)
 
     stage = Recorder(geometry, 0.01)
@@ -441,6 +445,12 @@ def test_each_evaluated_request_carries_the_mean_heave_before_it_frozen_in_an_ou
     asked.clear()
     paper_protocol(stage, [rec], geometry, (0, 1))
     assert asked == means[3:]
+    ages.clear()
+    outage_protocol(stage, [rec], geometry, (0, 1), 5, interval_s=0.5)
+    assert ages == [0.5 * (j + 1) for _ in starts for j in range(5)]  # the outage's age
+    ages.clear()
+    paper_protocol(stage, [rec], geometry, (0, 1), interval_s=0.5)
+    assert ages == [0.5] * len(means[3:])  # one interval after a measured sample
 
 
 def test_on_a_tilted_mounting_level_keeps_its_outages_where_a_pull_to_no_heave_loses_them(

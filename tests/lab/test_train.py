@@ -150,8 +150,9 @@ def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Pa
 def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
     tmp_path: Path,
 ) -> None:
-    """Each model-based stage (one added since, ``level``, included) gets the entry training
-    would write, from the training's validation data; the priors are measured too."""
+    """Each model-based stage (those added since, ``level`` and ``level_damped``, included) gets
+    the entry training would write, from the training's validation data; the priors are
+    measured too."""
     entries = {
         name: StageEntry(beam_sigma=0.1, validation={"beam_rmse": 0.1})
         for name in ("constrained", "average")
@@ -162,7 +163,7 @@ def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
     assert main(["train", "--priors-only", "--out", str(tmp_path / "absent")]) == 2
     assert main(["train", "--priors-only", "--trajectories", "1", "--out", str(tmp_path)]) == 0
     after = read_manifest(tmp_path)
-    assert set(after.stages) == {"constrained", "average", "level"}
+    assert set(after.stages) == {"constrained", "average", "level", "level_damped"}
     geometry = paper_geometry()
     _, validation = split(snapir_recordings([1], geometry, BeamModel(), 0)[0], VALIDATION_FRACTION)
     for stage in model_based_stages(geometry):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -578,16 +578,32 @@ def test_the_shadows_requests_carry_the_ensembles_geometry_and_interval_as_a_rep
 
 @dataclass(frozen=True)
 class Heaves:
-    """Holds the last value of each missing beam, and keeps the mean heave of every request."""
+    """Holds the last value of each missing beam, and keeps the mean heave and the outage age
+    of every request."""
 
     heaves: list[float | None]
+    ages: list[float | None] = field(default_factory=list)
     name: str = "heaves"
     beam_sigma: float = 0.05
     inline: bool = True
 
     def estimate(self, request: RepairRequest) -> Array:
         self.heaves.append(request.heave_m_s)
+        self.ages.append(request.age_s)
         return Offset(self.name, 0.0).estimate(request)
+
+
+def test_a_shadow_request_carries_its_outage_age_as_a_real_one_does() -> None:
+    """The one-step request is a first repair, one interval old; a shadow outage's requests
+    are as old as the outage, counted from the last ensemble it saw measured."""
+    stage = Heaves([])
+    scorer = ShadowScorer([stage])
+    for k in range(HISTORY + 3):
+        stage.ages.clear()
+        scorer.observe(0.5 * k, BEAMS.copy()).run()
+    one_step, *outages = stage.ages
+    assert one_step == 0.5
+    assert outages == pytest.approx([0.5 * 3] * len(PAIRS))  # begun three rounds ago
 
 
 def test_a_shadow_outage_keeps_the_mean_heave_it_began_with_as_a_real_one_does() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import MutableMapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,10 +28,14 @@ from dvlbridge.repair.registry import network_names
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
     LEVEL_GAIN_PER_S,
+    LEVEL_TIME_CONSTANT_S,
     ConstrainedEstimator,
+    DampedLevelEstimator,
+    HeavePull,
     LevelEstimator,
     ProjectedEstimator,
     constraint_line,
+    reversion_step,
 )
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge.resources import models_dir
@@ -97,12 +102,18 @@ def test_constrained_keeps_measured_beams_and_uses_only_the_free_direction() -> 
     np.testing.assert_allclose(GEOMETRY.beams(v_hat), out, atol=1e-12)
 
 
-def _level_request(pair: tuple[int, int], interval_s: float | None) -> RepairRequest:
+def _level_request(
+    pair: tuple[int, int], interval_s: float | None, age_s: float | None = None
+) -> RepairRequest:
     """The vehicle was level (no heave) and now climbs: the constrained estimate keeps the
     old free component, the heave-free one is the level velocity on the line."""
     history = np.tile(GEOMETRY.beams(np.array([2.0, 0.3, 0.0])), (3, 1))
     return RepairRequest.masking(
-        history, GEOMETRY.beams(np.array([2.2, 0.1, 0.15])), pair, interval_s=interval_s
+        history,
+        GEOMETRY.beams(np.array([2.2, 0.1, 0.15])),
+        pair,
+        interval_s=interval_s,
+        age_s=age_s,
     )
 
 
@@ -135,29 +146,54 @@ def test_level_pulls_the_free_component_towards_no_heave_by_the_gain_per_second(
     assert t_z - t_half == pytest.approx((t0 - t_z) * -((1 - LEVEL_GAIN_PER_S) ** 0.5), abs=1e-12)
     # without an interval the request is taken as 1 s apart
     np.testing.assert_allclose(level.estimate(_level_request(pair, None)), out, atol=1e-12)
+    # the fixed pull does not read the outage's age
+    np.testing.assert_allclose(level.estimate(_level_request(pair, 1.0, 10.0)), out, atol=1e-12)
 
 
-@pytest.mark.parametrize(
-    "pair", [p for p in PAIRS if abs(constraint_line(GEOMETRY.matrix, p).direction[2]) > 0.05]
-)
-def test_in_an_outage_level_settles_on_the_velocity_with_the_requests_mean_heave(
+def _outage(
+    level: HeavePull,
     pair: tuple[int, int],
+    start: np.ndarray[Any, Any],
+    truth: np.ndarray[Any, Any],
+    *,
+    interval_s: float,
+    seconds: float,
+    heave: float | None = None,
+) -> np.ndarray[Any, Any]:
+    """The velocity a heave pull repairs after ``seconds`` of an outage of ``pair`` whose measured
+    beams are ``truth``'s, the history ``start``'s when it began."""
+    history = np.tile(GEOMETRY.beams(start), (3, 1))
+    for k in range(round(seconds / interval_s)):
+        request = RepairRequest.masking(
+            history,
+            GEOMETRY.beams(truth),
+            pair,
+            interval_s=interval_s,
+            heave_m_s=heave,
+            age_s=(k + 1) * interval_s,
+        )
+        history = np.vstack([history[1:], level.estimate(request)])
+    return GEOMETRY.least_squares(history[-1])
+
+
+SLOPED = [p for p in PAIRS if abs(constraint_line(GEOMETRY.matrix, p).direction[2]) > 0.05]
+
+
+@pytest.mark.parametrize("stage", [LevelEstimator, DampedLevelEstimator])
+@pytest.mark.parametrize("pair", SLOPED)
+def test_in_an_outage_a_heave_pull_settles_on_the_velocity_with_the_requests_mean_heave(
+    pair: tuple[int, int], stage: type[HeavePull]
 ) -> None:
     """A vehicle that has been climbing at 0.2 m/s (or a DVL tilted on its mounting) keeps
     that heave: with the request's mean heave the outage settles on the true velocity, on
     the zero heave prior it settles 0.2 m/s off along z."""
     truth = np.array([1.8, -0.4, 0.2])
-    level = LevelEstimator(GEOMETRY, beam_sigma=0.01)
-    line = constraint_line(GEOMETRY.matrix, pair)
-    settled = {}
-    for heave in (0.2, None):
-        history = np.tile(GEOMETRY.beams(truth + 0.05 * line.direction), (3, 1))
-        for _ in range(200):
-            request = RepairRequest.masking(
-                history, GEOMETRY.beams(truth), pair, interval_s=1.0, heave_m_s=heave
-            )
-            history = np.vstack([history[1:], level.estimate(request)])
-        settled[heave] = GEOMETRY.least_squares(history[-1])
+    level = stage(GEOMETRY, beam_sigma=0.01)
+    start = truth + 0.05 * constraint_line(GEOMETRY.matrix, pair).direction
+    settled = {
+        h: _outage(level, pair, start, truth, interval_s=1.0, seconds=200.0, heave=h)
+        for h in (0.2, None)
+    }
     np.testing.assert_allclose(settled[0.2], truth, atol=1e-6)
     assert settled[None][2] == pytest.approx(0.0, abs=1e-6)
 
@@ -187,11 +223,87 @@ def test_level_answers_as_the_shipped_outagenet_at_one_second() -> None:
             )
 
 
-def test_a_request_refuses_an_interval_that_is_not_a_positive_time() -> None:
+def reversion(age_s: float, tau: float = LEVEL_TIME_CONSTANT_S) -> float:
+    """The critically damped return's share of a deviation left after ``age_s``."""
+    x = max(0.0, age_s) / tau
+    return (1.0 + x) * math.exp(-x)
+
+
+def test_the_reversion_starts_flat_and_stays_finite_in_an_outage_of_any_length() -> None:
+    tau = LEVEL_TIME_CONSTANT_S
+    assert reversion(0.0) == 1.0 and reversion(tau) == pytest.approx(2.0 / np.e)
+    for age, step in ((1.0, 1.0), (0.5, 1.0), (10.0, 1.0), (6.0, 0.5), (30.0, 2.0)):
+        expected = reversion(age) / reversion(age - step)
+        assert reversion_step(age, step, tau) == pytest.approx(expected, rel=1e-12)
+    # flat at first: the first second moves far less than a pull of 1 / tau per second would
+    assert 1.0 - reversion_step(1.0, 1.0, tau) < 0.5 * (1.0 - math.exp(-1.0 / tau))
+    # each step of an outage moves more of the way than the one before, towards 1 - e^(-dt/tau)
+    steps = [1.0 - reversion_step(a, 1.0, tau) for a in np.arange(1.0, 61.0)]
+    assert np.all(np.diff(steps) > 0) and steps[-1] < 1.0 - math.exp(-1.0 / tau)
+    # an hour into an outage r itself underflows; the step does not
+    assert reversion(3600.0) == 0.0
+    assert reversion_step(3600.0, 1.0, tau) == pytest.approx(math.exp(-1.0 / tau), rel=1e-3)
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_level_damped_pulls_the_free_component_towards_no_heave_by_the_outages_age(
+    pair: tuple[int, int],
+) -> None:
+    line = constraint_line(GEOMETRY.matrix, pair)
+    level = DampedLevelEstimator(GEOMETRY, beam_sigma=0.01)
+    request = _level_request(pair, 1.0)
+    t0 = _free(request, ConstrainedEstimator(GEOMETRY, 0.01).estimate(request))
+    v_p = line.solve @ request.beams[list(request.measured)]
+    out = level.estimate(request)
+    measured = list(request.measured)
+    np.testing.assert_array_equal(out[measured], request.beams[measured])
+    if abs(line.direction[2]) <= 0.05:  # a horizontal line: no heave-free velocity on it
+        assert _free(request, out) == pytest.approx(t0, abs=1e-12)
+        return
+    t_z = -v_p[2] / line.direction[2]
+    # a request without an age is a first repair, one interval after a measured ensemble
+    first = 1.0 - reversion(1.0)
+    assert _free(request, out) == pytest.approx(t0 + first * (t_z - t0), abs=1e-12)
+    np.testing.assert_allclose(level.estimate(_level_request(pair, 1.0, 1.0)), out, atol=1e-12)
+    # ten seconds into an outage a one-second step moves by 1 - r(10) / r(9) of the way
+    late = _free(request, level.estimate(_level_request(pair, 1.0, 10.0)))
+    gain = 1.0 - reversion(10.0) / reversion(9.0)
+    assert late == pytest.approx(t0 + gain * (t_z - t0), abs=1e-12)
+    assert gain > first
+    # without an interval the request is taken as 1 s apart
+    np.testing.assert_allclose(level.estimate(_level_request(pair, None)), out, atol=1e-12)
+
+
+@pytest.mark.parametrize("pair", SLOPED)
+def test_over_an_outage_the_deviation_left_is_the_reversion_of_its_age_at_any_interval(
+    pair: tuple[int, int],
+) -> None:
+    """The steps of an outage multiply to r(age): 6 s into it the free component is as far
+    from the level velocity at 0.5, 1 and 2 s sampling."""
+    level = DampedLevelEstimator(GEOMETRY, beam_sigma=0.01)
+    n = constraint_line(GEOMETRY.matrix, pair).direction
+    truth = np.array([1.8, -0.4, 0.0])  # level: the heave-free velocity on the line
+    start = truth + 0.05 * n
+    for interval in (0.5, 1.0, 2.0):
+        v = _outage(level, pair, start, truth, interval_s=interval, seconds=6.0)
+        assert float(n @ (v - truth)) == pytest.approx(0.05 * reversion(6.0), abs=1e-12)
+
+
+def test_a_time_constant_that_is_not_a_positive_time_is_refused() -> None:
+    for tau in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="time_constant_s"):
+            DampedLevelEstimator(GEOMETRY, 0.01, time_constant_s=tau)
+
+
+def test_a_request_refuses_an_interval_or_an_age_that_is_not_a_positive_time() -> None:
     history = np.zeros((1, 4))
     for interval in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="interval_s"):
             RepairRequest.masking(history, np.zeros(4), (0, 1), interval_s=interval)
+        with pytest.raises(ValueError, match="age_s"):
+            RepairRequest.masking(history, np.zeros(4), (0, 1), age_s=interval)
+    with pytest.raises(ValueError, match="age_s"):
+        RepairRequest.masking(history, np.zeros(4), (0, 1), age_s=float("inf"))
 
 
 @dataclass(frozen=True)

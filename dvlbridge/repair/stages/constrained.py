@@ -16,6 +16,8 @@ exactly with it.
 
 from __future__ import annotations
 
+import math
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -143,17 +145,30 @@ class ConstrainedEstimator:
         return lines.last_component(request)
 
 
-#: The heave prior's pull: the fraction of the way to the velocity with the prior's heave the
-#: estimate moves in one second. OutageNet's gain before training, per sample, chosen by
+#: ``level``'s pull: the fraction of the way to the velocity with the prior's heave the estimate
+#: moves in one second. OutageNet's gain before training, per sample, chosen by
 #: leave-one-recording-out on the 1 s recordings 1-11 (docs/networks.md).
 LEVEL_GAIN_PER_S = 0.1
+#: ``level_damped``'s time constant (s): the deviation of the free component from the velocity
+#: with the mean heave decays as ``(1 + a / T) exp(-a / T)`` with the outage's age ``a``. Chosen
+#: on trajectories 1-11, as recorded and resampled at 0.5 s and 2 s (docs/networks.md).
+LEVEL_TIME_CONSTANT_S = 3.0
 #: Below this ``|n_z|`` a constraint line is (nearly) horizontal: the heave does not fix a
 #: velocity on it to pull towards (OutageNet's threshold).
 MIN_HEAVE_DIRECTION = 0.05
 
 
+def reversion_step(age_s: float, step_s: float, time_constant_s: float) -> float:
+    """``r(a) / r(a - dt)`` of a critically damped return ``r(a) = (1 + a / T) e^(-a / T)`` (the
+    share of a deviation left after ``a``; 1 at no age): the share of what was left ``step_s``
+    before ``age_s`` that is left at it. In closed form, so that it stays finite in an outage
+    of any length, where ``r`` itself underflows."""
+    a, b = max(0.0, age_s), max(0.0, age_s - step_s)
+    return (time_constant_s + a) / (time_constant_s + b) * math.exp((b - a) / time_constant_s)
+
+
 @dataclass(frozen=True, eq=False)
-class LevelEstimator(ConstrainedEstimator):
+class HeavePull(ConstrainedEstimator, ABC):
     """``constrained`` with a heave prior that runs in time.
 
     A vehicle that flies level hardly moves along the DVL's vertical axis, or
@@ -162,17 +177,34 @@ class LevelEstimator(ConstrainedEstimator):
     what a climb, a dive, a trim or a tilted mounting leaves there. Where the
     pair's constraint line is not horizontal it holds one velocity with that
     heave, at ``t_z = (h - v_p,z) / n_z``. The answer's free component is
-    the last velocity's, ``t0``, pulled towards it: ``t0 + g (t_z - t0)``, with
-    ``g = 1 - (1 - gain_per_s) ** dt`` for the request's ``interval_s`` ``dt``
-    (1 s when the request does not know it). Within an outage the history holds
+    the last velocity's, ``t0``, pulled towards it: ``t0 + g (t_z - t0)``, the
+    gain ``g`` the subclass's :meth:`gain`. Within an outage the history holds
     the repairs, so the pull repeats every sample and the estimate settles on
-    that velocity at the same rate per second whatever the DVL's sampling
-    interval, instead of drifting with the last measured one. It is
+    that velocity instead of drifting with the last measured one. It is
     OutageNet's structure (:class:`dvlbridge_lab.training.networks.OutageNet`)
     without its learned correction, which did not earn its place on
-    validation, with the pull per second instead of per sample, and towards the
+    validation, with the pull in time instead of per sample, and towards the
     measured mean heave instead of none.
     """
+
+    def free_component(self, lines: ConstraintLines, request: RepairRequest) -> float:
+        t0 = lines.last_component(request)
+        n_z = float(lines.line(request.missing).direction[2])
+        if abs(n_z) <= MIN_HEAVE_DIRECTION:
+            return t0
+        t_z = ((request.heave_m_s or 0.0) - float(lines.point(request)[2])) / n_z
+        return float(t0 + self.gain(request) * (t_z - t0))
+
+    @abstractmethod
+    def gain(self, request: RepairRequest) -> float:
+        """The share of the way to the velocity with the mean heave this repair moves."""
+
+
+@dataclass(frozen=True, eq=False)
+class LevelEstimator(HeavePull):
+    """The heave pull at a fixed rate per second: ``g = 1 - (1 - gain_per_s) ** dt`` for the
+    request's ``interval_s`` ``dt`` (1 s when the request does not know it), the same rate
+    per second whatever the DVL's sampling interval."""
 
     name: str = "level"
     gain_per_s: float = LEVEL_GAIN_PER_S
@@ -182,14 +214,36 @@ class LevelEstimator(ConstrainedEstimator):
         if not 0.0 <= self.gain_per_s < 1.0:
             raise ValueError(f"gain_per_s must be in [0, 1), got {self.gain_per_s}")
 
-    def free_component(self, lines: ConstraintLines, request: RepairRequest) -> float:
-        t0 = lines.last_component(request)
-        n_z = float(lines.line(request.missing).direction[2])
-        if abs(n_z) <= MIN_HEAVE_DIRECTION:
-            return t0
-        t_z = ((request.heave_m_s or 0.0) - float(lines.point(request)[2])) / n_z
-        gain = 1.0 - (1.0 - self.gain_per_s) ** (request.interval_s or 1.0)
-        return float(t0 + gain * (t_z - t0))
+    def gain(self, request: RepairRequest) -> float:
+        return float(1.0 - (1.0 - self.gain_per_s) ** (request.interval_s or 1.0))
+
+
+@dataclass(frozen=True, eq=False)
+class DampedLevelEstimator(HeavePull):
+    """The heave pull as a critically damped return: over an outage the deviation ``t - t_z``
+    decays as ``r(a) = (1 + a / T) e^(-a / T)`` of the outage's age ``a``.
+
+    Each repair moves ``g = 1 - r(a) / r(a - dt)`` of the way (:func:`reversion_step`), ``a`` the
+    request's ``age_s`` and ``dt`` its ``interval_s`` (1 s when the request
+    does not know it; ``a = dt``, a first repair, when it does not know its
+    age), so the steps multiply to ``r(a)`` whatever the sampling interval. It
+    starts flat (a first repair one second after a measured ensemble moves
+    4.4 % of the way at 3 s), as the last velocity is the best guess at first,
+    and returns faster than ``level``'s fixed pull later in an outage.
+    """
+
+    name: str = "level_damped"
+    time_constant_s: float = LEVEL_TIME_CONSTANT_S
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.time_constant_s < math.inf:
+            raise ValueError(f"time_constant_s must be a positive time, got {self.time_constant_s}")
+
+    def gain(self, request: RepairRequest) -> float:
+        dt = request.interval_s or 1.0
+        age = dt if request.age_s is None else request.age_s
+        return 1.0 - reversion_step(age, dt, self.time_constant_s)
 
 
 @dataclass(frozen=True, eq=False)
