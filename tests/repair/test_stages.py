@@ -122,22 +122,33 @@ def _free(request: RepairRequest, beams: np.ndarray[Any, Any]) -> float:
     return float(n @ GEOMETRY.least_squares(beams))
 
 
-@pytest.mark.parametrize("pair", PAIRS)
-def test_level_pulls_the_free_component_towards_no_heave_by_the_gain_per_second(
-    pair: tuple[int, int],
-) -> None:
+def _first_pull(
+    level: HeavePull, pair: tuple[int, int]
+) -> tuple[RepairRequest, np.ndarray[Any, Any], float, float | None]:
+    """``level``'s answer to a 1 s request of ``pair`` without an age: (request, answer, the
+    constrained free component t0, the heave-free one t_z, None on a horizontal line, where
+    the answer is checked to be t0). The measured beams are checked to be kept."""
     line = constraint_line(GEOMETRY.matrix, pair)
-    level = LevelEstimator(GEOMETRY, beam_sigma=0.01)
     request = _level_request(pair, 1.0)
     t0 = _free(request, ConstrainedEstimator(GEOMETRY, 0.01).estimate(request))
-    v_p = line.solve @ request.beams[list(request.measured)]
     out = level.estimate(request)
     measured = list(request.measured)
     np.testing.assert_array_equal(out[measured], request.beams[measured])
     if abs(line.direction[2]) <= 0.05:  # a horizontal line: no heave-free velocity on it
         assert _free(request, out) == pytest.approx(t0, abs=1e-12)
+        return request, out, t0, None
+    v_p = line.solve @ request.beams[measured]
+    return request, out, t0, float(-v_p[2] / line.direction[2])
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_level_pulls_the_free_component_towards_no_heave_by_the_gain_per_second(
+    pair: tuple[int, int],
+) -> None:
+    level = LevelEstimator(GEOMETRY, beam_sigma=0.01)
+    request, out, t0, t_z = _first_pull(level, pair)
+    if t_z is None:
         return
-    t_z = -v_p[2] / line.direction[2]
     assert _free(request, out) == pytest.approx(t0 + LEVEL_GAIN_PER_S * (t_z - t0), abs=1e-12)
     # the pull is per second: a 0.5 s step leaves sqrt(1 - gain) of the way, two of them as
     # much as one 1 s step
@@ -249,18 +260,10 @@ def test_the_reversion_starts_flat_and_stays_finite_in_an_outage_of_any_length()
 def test_level_damped_pulls_the_free_component_towards_no_heave_by_the_outages_age(
     pair: tuple[int, int],
 ) -> None:
-    line = constraint_line(GEOMETRY.matrix, pair)
     level = DampedLevelEstimator(GEOMETRY, beam_sigma=0.01)
-    request = _level_request(pair, 1.0)
-    t0 = _free(request, ConstrainedEstimator(GEOMETRY, 0.01).estimate(request))
-    v_p = line.solve @ request.beams[list(request.measured)]
-    out = level.estimate(request)
-    measured = list(request.measured)
-    np.testing.assert_array_equal(out[measured], request.beams[measured])
-    if abs(line.direction[2]) <= 0.05:  # a horizontal line: no heave-free velocity on it
-        assert _free(request, out) == pytest.approx(t0, abs=1e-12)
+    request, out, t0, t_z = _first_pull(level, pair)
+    if t_z is None:
         return
-    t_z = -v_p[2] / line.direction[2]
     # a request without an age is a first repair, one interval after a measured ensemble
     first = 1.0 - reversion(1.0)
     assert _free(request, out) == pytest.approx(t0 + first * (t_z - t0), abs=1e-12)
