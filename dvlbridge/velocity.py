@@ -298,16 +298,10 @@ class VelocitySolver:
             return self._fail(NoVelocity.TOO_FEW_BEAMS)
         if n_valid == 2:
             a, b = (i for i, ok in enumerate(judged) if not ok)
-            measured = self._last_measured
-            age_s = None if measured is None else (now - measured).total_seconds()
+            last = self._last_measured  # the outage's age runs from it; none if not later
+            age_s = None if last is None or now <= last else (now - last).total_seconds()
             request = RepairRequest(
-                self.history,
-                beams,
-                (a, b),
-                geometry,
-                interval_s,
-                self._heave.value,
-                age_s if age_s is not None and age_s > 0 else None,
+                self.history, beams, (a, b), geometry, interval_s, self._heave.value, age_s
             )
             return PendingRepair(request, ensemble, geometry, judged)
         complete = beams if n_valid == 4 else geometry.complete_three_beam(beams)
