@@ -52,6 +52,7 @@ STAGE_CODES: dict[str, int] = {
     "average": 21,
     "level": 22,
     "level_damped": 23,
+    "missbeamnet_damped": 24,
 }
 
 

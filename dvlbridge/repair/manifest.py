@@ -17,6 +17,7 @@ and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train`
                                           "rest": {"file": "missbeamnet_rest.onnx",
                                                    "sha256": "..."}}},
                 "missbeamnet_projected": {"base": "missbeamnet", ...},
+                "missbeamnet_damped": {"base": "missbeamnet", ...},
                 "blend": {"members": ["missbeamnet", ...], "weights": [...], ...},
                 "average": {"beam_sigma": ..., "validation": {...}, "age_beam_rmse": {...}},
                 ...}}
@@ -153,7 +154,7 @@ class StageEntry:
     inputs: tuple[TensorSpec, ...] = ()
     outputs: tuple[TensorSpec, ...] = ()
     normalisation: Normalisation | None = None
-    base: str | None = None  # a projected stage's network
+    base: str | None = None  # the network a projected or damped stage is built from
     members: tuple[str, ...] = ()  # a blend's networks ...
     weights: tuple[float, ...] = ()  # ... and their weights (each >= 0, at most 1 in total)
     details: Mapping[str, Any] = field(default_factory=dict)

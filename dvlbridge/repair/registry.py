@@ -9,7 +9,8 @@ Kinds:
 * ``network``: one exported ONNX network (the paper's MissBeamNet and
   LiBeamsNet, the constrained net, and each averaged over training seeds);
 * ``derived``: built from networks, projected onto the measured beams'
-  constraint line (``missbeamnet_projected``, ``blend``);
+  constraint line (``missbeamnet_projected``, ``blend``, and ``missbeamnet_damped``,
+  MissBeamNet's step fading onto ``level_damped``);
 * ``model``: model-based, no file needed (``constrained``, ``level``, ``level_damped``,
   ``average``).
 """
@@ -36,6 +37,14 @@ NETWORKS = ("missbeamnet", "libeamsnet", "constrainednet", "outagenet")
 SEED_AVERAGED = {f"{name}_seeds": name for name in NETWORKS}
 #: A network's estimate projected onto the measured beams' constraint line.
 PROJECTED = {"missbeamnet_projected": "missbeamnet"}
+#: A network's step over the last velocity, on its constraint line, added to ``level_damped``'s
+#: answer with a weight that fades as the outage ages: the network's skill in a short outage,
+#: the heave pull's in a long one. Leave-one-recording-out on trajectories 1-11 (whole held-out
+#: recordings, 1 s), 0.852 of ``constrained``'s error in 5-sample outages and 0.701 in 30-sample
+#: ones (docs/networks.md). Not in the default order.
+DAMPED = {"missbeamnet_damped": "missbeamnet"}
+#: Every derived stage built from one network, and that network.
+ONE_NETWORK = PROJECTED | DAMPED
 #: Projected networks blended with the constrained stage; training chooses the members
 #: and the weights (the manifest's ``members`` and ``weights``).
 BLEND = "blend"
@@ -94,7 +103,7 @@ class LoadContext:
     def model_path(self, name: str) -> Path:
         """The file stage ``name`` is loaded from (the manifest's, when it names none)."""
         if self.manifest is not None:
-            entry = self.manifest.stages.get(PROJECTED.get(name, name))
+            entry = self.manifest.stages.get(ONE_NETWORK.get(name, name))
             file = getattr(entry, "file", None)
             if isinstance(file, str):
                 return self.directory / file
@@ -133,6 +142,16 @@ def _projected(name: str, ctx: LoadContext) -> Estimator:
     return ProjectedEstimator(networks, weights, ctx.geometry, entry.beam_sigma, name)
 
 
+def _damped(name: str, ctx: LoadContext) -> Estimator:
+    from dvlbridge.repair.stages.constrained import DampedNetworkEstimator  # noqa: PLC0415
+    from dvlbridge.repair.stages.onnx import OnnxEstimator  # noqa: PLC0415
+
+    manifest = ctx.require_manifest()
+    entry = manifest.stage(name)
+    network = OnnxEstimator.load(DAMPED[name], ctx.directory, manifest)
+    return DampedNetworkEstimator(ctx.geometry, entry.beam_sigma, name=name, member=network)
+
+
 def _constrained(name: str, ctx: LoadContext) -> Estimator:
     from dvlbridge.repair.stages.constrained import ConstrainedEstimator  # noqa: PLC0415
 
@@ -160,6 +179,7 @@ REGISTRY: dict[str, StageSpec] = {
     for spec in (
         *(StageSpec(n, Kind.NETWORK, _network) for n in (*NETWORKS, *SEED_AVERAGED)),
         *(StageSpec(n, Kind.DERIVED, _projected) for n in (*PROJECTED, BLEND)),
+        *(StageSpec(n, Kind.DERIVED, _damped) for n in DAMPED),
         StageSpec("constrained", Kind.MODEL, _constrained),
         StageSpec("level", Kind.MODEL, _heave_pull),
         StageSpec("level_damped", Kind.MODEL, _heave_pull),

@@ -4,7 +4,9 @@ For each training recording in turn, the networks are trained as for
 shipping on the other recordings (their first 80 %, the epoch chosen on
 their last 20 %) and scored on the whole held-out recording: as recorded
 (1 s) and resampled every 0.5 s and 2 s, with beams synthesised anew. The
-model-based stages are scored on the same recordings. Scores are the
+model-based stages are scored on the same recordings, and so is each stage
+derived from a trained network's step (``missbeamnet_damped``), with that
+fold's network. Scores are the
 vector RMSE (mean over the six pairs) in the paper protocol and in each
 outage length; means are over the held-out recordings, each weighing the
 same.
@@ -27,7 +29,9 @@ from dvlbridge import logs
 from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.manifest import Normalisation
+from dvlbridge.repair.registry import DAMPED
 from dvlbridge.repair.shadow import ShadowSettings
+from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge_lab.evaluation.folds import Fold, fold_folder, score_fold
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, evaluate_stage
 from dvlbridge_lab.evaluation.validation import TailScores, summary
@@ -39,7 +43,7 @@ from dvlbridge_lab.training.dataset import (
     variants,
     windows,
 )
-from dvlbridge_lab.training.model_based import model_based_stages
+from dvlbridge_lab.training.model_based import model_based_stages, one_network_stages
 from dvlbridge_lab.training.rollout import protocol_rmse
 from dvlbridge_lab.training.trainer import TrainConfig, export, fit_network_on
 
@@ -103,10 +107,19 @@ def _fold(
             out[name] = {v: protocol_rmse(result.net, [rec], geometry) for v, rec in scored.items()}
             progress.write(f"{label}: {out[name]['1s']}\n")
             progress.flush()
-            if chain:
-                exported.mkdir(parents=True, exist_ok=True)
-                export(result.net, exported / f"{name}.onnx", config.history)
-                sigma[name] = result.best_val_rmse
+            exported.mkdir(parents=True, exist_ok=True)
+            export(result.net, exported / f"{name}.onnx", config.history)
+            sigma[name] = result.best_val_rmse
+            network = OnnxEstimator(
+                name, sigma[name], config.history, open_session(exported / f"{name}.onnx")
+            )
+            for stage in one_network_stages(name, network, geometry):
+                if stage.name in DAMPED:
+                    out[stage.name] = {
+                        v: stage_scores(stage, rec, geometry, interval)
+                        for interval, (v, rec) in zip(INTERVALS, scored.items(), strict=True)
+                    }
+                    progress.write(f"{stage.name} without {held.number}: {out[stage.name]['1s']}\n")
         if chain:
             fold = Fold(number, tuple(config.trajectories), config.seed, sigma)
             fold.write(exported)

@@ -3,9 +3,11 @@
 ``average``, ``constrained``, ``level`` and ``level_damped`` need no model file, only their
 validated error (``beam_sigma`` and the ``validation`` metrics), measured on
 the training's validation recordings (the last 20 % of each training
-trajectory at 1 s) exactly as a network's is. ``dvlbridge train`` writes them
-with the networks; ``dvlbridge train --priors-only`` writes them again, with
-no PyTorch, for a stage added since the models were trained.
+trajectory at 1 s) exactly as a network's is. The stages derived from one
+network (``missbeamnet_projected``, ``missbeamnet_damped``) need nothing but
+that network's file. ``dvlbridge train`` writes both kinds with the networks;
+``dvlbridge train --priors-only`` writes them again, with no PyTorch, for a
+stage added since the models were trained.
 """
 
 from __future__ import annotations
@@ -18,15 +20,20 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
+from dvlbridge.repair.registry import DAMPED, PROJECTED
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
     ConstrainedEstimator,
     DampedLevelEstimator,
+    DampedNetworkEstimator,
     LevelEstimator,
+    ProjectedEstimator,
 )
+from dvlbridge.repair.stages.onnx import OnnxEstimator
 from dvlbridge_lab.evaluation.metrics import geometric_mean
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
 from dvlbridge_lab.training.dataset import Recording
@@ -39,6 +46,23 @@ def model_based_stages(geometry: BeamGeometry, history: int = HISTORY) -> list[E
         ConstrainedEstimator(geometry, beam_sigma=1.0),
         LevelEstimator(geometry, beam_sigma=1.0),
         DampedLevelEstimator(geometry, beam_sigma=1.0),
+    ]
+
+
+def one_network_stages(name: str, network: Estimator, geometry: BeamGeometry) -> list[Estimator]:
+    """The stages derived from network ``name`` alone (``network``): its projection and its
+    damped step, with a unit ``beam_sigma``."""
+    return [
+        *(
+            ProjectedEstimator((network,), (1.0,), geometry, 1.0, derived)
+            for derived, base in PROJECTED.items()
+            if base == name
+        ),
+        *(
+            DampedNetworkEstimator(geometry, 1.0, name=derived, member=network)
+            for derived, base in DAMPED.items()
+            if base == name
+        ),
     ]
 
 
@@ -82,11 +106,22 @@ def write_model_based(
     geometry: BeamGeometry,
     progress: TextIO = sys.stderr,
 ) -> Manifest:
-    """Validate every model-based stage on ``val_recs`` and store its entry in
-    ``directory``'s manifest (an entry's shadow priors are kept); returns the manifest."""
+    """Validate every model-based stage, and every stage derived from one network of the
+    manifest that loads, on ``val_recs`` and store its entry in ``directory``'s manifest (an
+    entry's shadow priors are kept); returns the manifest."""
     manifest = read_manifest(directory)
     stages = dict(manifest.stages)
-    for name, entry in model_based_entries(val_recs, geometry, progress).items():
+    entries = model_based_entries(val_recs, geometry, progress)
+    for name in dict.fromkeys((*PROJECTED.values(), *DAMPED.values())):
+        try:
+            network = OnnxEstimator.load(name, directory, manifest)
+        except ModelError as err:
+            progress.write(f"stages derived from {name} not validated: {err}\n")
+            continue
+        for stage in one_network_stages(name, network, geometry):
+            sigma, metrics = validate(stage, val_recs, geometry, progress)
+            entries[stage.name] = StageEntry(base=name, beam_sigma=sigma, validation=metrics)
+    for name, entry in entries.items():
         old = stages.get(name)
         stages[name] = (
             replace(

@@ -29,7 +29,6 @@ from dvlbridge.repair.manifest import (
     write_manifest,
 )
 from dvlbridge.repair.registry import BLEND as BLEND_STAGE
-from dvlbridge.repair.registry import PROJECTED as PROJECTED_STAGES
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
 from dvlbridge.repair.stages.constrained import ConstrainedEstimator, ProjectedEstimator
 from dvlbridge.repair.stages.onnx import (
@@ -54,7 +53,7 @@ from dvlbridge_lab.training.dataset import (
     split,
     windows,
 )
-from dvlbridge_lab.training.model_based import model_based_stages
+from dvlbridge_lab.training.model_based import model_based_stages, one_network_stages
 from dvlbridge_lab.training.model_based import validate as validate_stage
 from dvlbridge_lab.training.networks import (
     ConstrainedNet,
@@ -507,10 +506,9 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
         result = fit_network(name, name, rng)
         networks[name], stages[name] = export_stage(name, result.net, [result])
         trained[name] = [result]
-        for projected in (p for p, base in PROJECTED_STAGES.items() if base == name):
-            stage = ProjectedEstimator((networks[name],), (1.0,), geometry, 1.0, projected)
+        for stage in one_network_stages(name, networks[name], geometry):
             sigma, metrics = validate(stage)
-            stages[projected] = StageEntry(base=name, beam_sigma=sigma, validation=metrics)
+            stages[stage.name] = StageEntry(base=name, beam_sigma=sigma, validation=metrics)
     # The further seeds come after every network's first, which is then the same as
     # without them.
     for member in range(1, config.seeds):

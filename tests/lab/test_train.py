@@ -62,6 +62,9 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     assert set(manifest.stage("blend").members) <= set(SEED_AVERAGED_STAGES)
     for name in ("average", "constrained"):
         assert manifest.stage(name).beam_sigma > 0
+    for name in ("missbeamnet_projected", "missbeamnet_damped"):  # derived from MissBeamNet
+        entry = manifest.stage(name)
+        assert entry.base == "missbeamnet" and entry.file is None and entry.beam_sigma > 0
     # every stage has its shadow priors, one validation beam RMSE per outage-age bucket
     assert manifest.shadow_priors().pooled.keys() == manifest.stages.keys()
     assert read_manifest(out) == manifest  # the writer and the parser agree
@@ -72,7 +75,7 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
         assert part.sha256 == sha256_file(out / part.file)
 
     chain = build_chain(
-        [*NETWORKS, *SEED_AVERAGED_STAGES],
+        [*NETWORKS, *SEED_AVERAGED_STAGES, "missbeamnet_damped"],
         1.0,  # loading is under test, not speed: a generous budget on a busy machine
         InlineStageRunner(),
         out,
@@ -225,6 +228,22 @@ def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(
     odd = [t for t in again["tails"] if t["variant"] == "1.5s"]
     assert [t["trajectory"] for t in odd] == [1, 2, 3]
     assert all(r is not None and r > 0 for t in odd for r in t["ratio"].values())
+
+
+def test_leave_one_out_scores_the_damped_network_with_each_folds_network(tmp_path: Path) -> None:
+    """``missbeamnet_damped`` is MissBeamNet's step on ``level_damped``: each fold scores it
+    with its own MissBeamNet, on the whole held-out recording at every interval, and it is
+    among the stages relative to ``constrained``."""
+    out = tmp_path / "loro.json"
+    argv = ["train", "--loro", str(out), "--jobs", "2", "--networks", "missbeamnet"]
+    assert main([*argv, "--epochs", "1", "--max-steps", "2", "--trajectories", "1,2,3"]) == 0
+    result = json.loads(out.read_text())
+    for fold in result["folds"].values():
+        scores = fold["missbeamnet_damped"]
+        assert set(scores) == {"1s", "0.5s", "2s"}
+        assert all(v > 0 for by in scores.values() for v in by.values())
+        assert scores != fold["missbeamnet"] and scores != fold["level_damped"]
+    assert "missbeamnet_damped" in result["relative_to_constrained"]
 
 
 def test_leave_one_out_refuses_no_jobs(tmp_path: Path) -> None:

@@ -31,10 +31,12 @@ from dvlbridge.repair.stages.constrained import (
     LEVEL_TIME_CONSTANT_S,
     ConstrainedEstimator,
     DampedLevelEstimator,
+    DampedNetworkEstimator,
     HeavePull,
     LevelEstimator,
     ProjectedEstimator,
     constraint_line,
+    reversion,
     reversion_step,
 )
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
@@ -234,17 +236,15 @@ def test_level_answers_as_the_shipped_outagenet_at_one_second() -> None:
             )
 
 
-def reversion(age_s: float, tau: float = LEVEL_TIME_CONSTANT_S) -> float:
-    """The critically damped return's share of a deviation left after ``age_s``."""
-    x = max(0.0, age_s) / tau
-    return (1.0 + x) * math.exp(-x)
+TAU = LEVEL_TIME_CONSTANT_S
 
 
 def test_the_reversion_starts_flat_and_stays_finite_in_an_outage_of_any_length() -> None:
-    tau = LEVEL_TIME_CONSTANT_S
-    assert reversion(0.0) == 1.0 and reversion(tau) == pytest.approx(2.0 / np.e)
+    tau = TAU
+    assert reversion(0.0, tau) == 1.0 and reversion(tau, tau) == pytest.approx(2.0 / np.e)
+    assert reversion(2 * tau, tau) == pytest.approx(3.0 / np.e**2)
     for age, step in ((1.0, 1.0), (0.5, 1.0), (10.0, 1.0), (6.0, 0.5), (30.0, 2.0)):
-        expected = reversion(age) / reversion(age - step)
+        expected = reversion(age, tau) / reversion(age - step, tau)
         assert reversion_step(age, step, tau) == pytest.approx(expected, rel=1e-12)
     # flat at first: the first second moves far less than a pull of 1 / tau per second would
     assert 1.0 - reversion_step(1.0, 1.0, tau) < 0.5 * (1.0 - math.exp(-1.0 / tau))
@@ -252,7 +252,7 @@ def test_the_reversion_starts_flat_and_stays_finite_in_an_outage_of_any_length()
     steps = [1.0 - reversion_step(a, 1.0, tau) for a in np.arange(1.0, 61.0)]
     assert np.all(np.diff(steps) > 0) and steps[-1] < 1.0 - math.exp(-1.0 / tau)
     # an hour into an outage r itself underflows; the step does not
-    assert reversion(3600.0) == 0.0
+    assert reversion(3600.0, tau) == 0.0
     assert reversion_step(3600.0, 1.0, tau) == pytest.approx(math.exp(-1.0 / tau), rel=1e-3)
 
 
@@ -265,12 +265,12 @@ def test_level_damped_pulls_the_free_component_towards_no_heave_by_the_outages_a
     if t_z is None:
         return
     # a request without an age is a first repair, one interval after a measured ensemble
-    first = 1.0 - reversion(1.0)
+    first = 1.0 - reversion(1.0, TAU)
     assert _free(request, out) == pytest.approx(t0 + first * (t_z - t0), abs=1e-12)
     np.testing.assert_allclose(level.estimate(_level_request(pair, 1.0, 1.0)), out, atol=1e-12)
     # ten seconds into an outage a one-second step moves by 1 - r(10) / r(9) of the way
     late = _free(request, level.estimate(_level_request(pair, 1.0, 10.0)))
-    gain = 1.0 - reversion(10.0) / reversion(9.0)
+    gain = 1.0 - reversion(10.0, TAU) / reversion(9.0, TAU)
     assert late == pytest.approx(t0 + gain * (t_z - t0), abs=1e-12)
     assert gain > first
     # without an interval the request is taken as 1 s apart
@@ -289,7 +289,7 @@ def test_over_an_outage_the_deviation_left_is_the_reversion_of_its_age_at_any_in
     start = truth + 0.05 * n
     for interval in (0.5, 1.0, 2.0):
         v = _outage(level, pair, start, truth, interval_s=interval, seconds=6.0)
-        assert float(n @ (v - truth)) == pytest.approx(0.05 * reversion(6.0), abs=1e-12)
+        assert float(n @ (v - truth)) == pytest.approx(0.05 * reversion(6.0, TAU), abs=1e-12)
 
 
 def test_a_time_constant_that_is_not_a_positive_time_is_refused() -> None:
@@ -320,6 +320,52 @@ class Fixed:
 
     def estimate(self, request: RepairRequest) -> np.ndarray[Any, Any]:
         return self.beams.copy()
+
+
+def _damped(proposal: np.ndarray[Any, Any]) -> DampedNetworkEstimator:
+    """``missbeamnet_damped``'s structure over a network that always proposes the beams of
+    ``proposal``."""
+    return DampedNetworkEstimator(GEOMETRY, 0.01, member=Fixed(GEOMETRY.beams(proposal)))
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_the_damped_network_adds_its_step_to_level_damped_fading_with_the_outages_age(
+    pair: tuple[int, int],
+) -> None:
+    """t = t_pull + r(a) (t_net - t0): the network's step over the last velocity, on the
+    constraint line, on top of ``level_damped``'s answer, weighted by what the same return
+    leaves at the outage's age; the measured beams hold."""
+    level = DampedLevelEstimator(GEOMETRY, beam_sigma=0.01)
+    proposal = np.array([2.3, 0.0, 0.05])  # a network's guess, off the constraint line
+    stage = _damped(proposal)
+    assert not stage.inline and stage.name == "missbeamnet_damped"
+    for interval, age in ((1.0, None), (1.0, 1.0), (0.5, 2.0), (1.0, 10.0), (2.0, 30.0)):
+        request = _level_request(pair, interval, age)
+        t0 = _free(request, ConstrainedEstimator(GEOMETRY, 0.01).estimate(request))
+        projected = ProjectedEstimator((stage.member,), (1.0,), GEOMETRY, 0.01, "p")
+        t_net = _free(request, projected.estimate(request))
+        t_pull = _free(request, level.estimate(request))
+        out = stage.estimate(request)
+        measured = list(request.measured)
+        np.testing.assert_allclose(out[measured], request.beams[measured], atol=1e-12)
+        share = reversion(interval if age is None else age, TAU)
+        assert _free(request, out) == pytest.approx(t_pull + share * (t_net - t0), abs=1e-12)
+    # an hour into an outage the network's step is gone: the answer is level_damped's
+    late = _level_request(pair, 1.0, 3600.0)
+    np.testing.assert_allclose(stage.estimate(late), level.estimate(late), atol=1e-12)
+
+
+def test_the_damped_network_answers_a_batch_as_one_by_one_and_keeps_a_non_finite_answer() -> None:
+    requests = [_level_request(p, 1.0, age) for p in PAIRS for age in (1.0, 5.0, 20.0)]
+    stage = _damped(np.array([2.3, 0.0, 0.05]))
+    np.testing.assert_allclose(
+        stage.estimate_many(requests), [stage.estimate(r) for r in requests], atol=1e-12
+    )
+    # a network's NaN stays a NaN, even where its step no longer counts, for the chain to refuse
+    broken = DampedNetworkEstimator(GEOMETRY, 0.01, member=Fixed(np.full(4, np.nan)))
+    for age in (1.0, 3600.0):
+        request = _level_request((0, 2), 1.0, age)
+        assert not np.all(np.isfinite(broken.estimate(request)))
 
 
 @pytest.mark.parametrize("pair", PAIRS)
@@ -685,7 +731,9 @@ def test_a_missing_or_altered_split_part_disables_the_stage(tmp_path: Path, whic
     )
 
 
-@pytest.mark.parametrize("name", ["missbeamnet", "libeamsnet", "missbeamnet_projected"])
+@pytest.mark.parametrize(
+    "name", ["missbeamnet", "libeamsnet", "missbeamnet_projected", "missbeamnet_damped"]
+)
 def test_a_batch_answers_as_its_requests_one_by_one(name: str) -> None:
     (stage,) = load_stages([name])
     assert isinstance(stage, Batching)

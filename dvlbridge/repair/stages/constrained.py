@@ -158,6 +158,13 @@ LEVEL_TIME_CONSTANT_S = 3.0
 MIN_HEAVE_DIRECTION = 0.05
 
 
+def reversion(age_s: float, time_constant_s: float) -> float:
+    """``r(a) = (1 + a / T) e^(-a / T)``: the share of a deviation a critically damped return
+    leaves after ``age_s`` (1 at no age, 0 once it underflows in a long outage)."""
+    x = max(0.0, age_s) / time_constant_s
+    return (1.0 + x) * math.exp(-x)
+
+
 def reversion_step(age_s: float, step_s: float, time_constant_s: float) -> float:
     """``r(a) / r(a - dt)`` of a critically damped return ``r(a) = (1 + a / T) e^(-a / T)`` (the
     share of a deviation left after ``a``; 1 at no age): the share of what was left ``step_s``
@@ -165,6 +172,11 @@ def reversion_step(age_s: float, step_s: float, time_constant_s: float) -> float
     of any length, where ``r`` itself underflows."""
     a, b = max(0.0, age_s), max(0.0, age_s - step_s)
     return (time_constant_s + a) / (time_constant_s + b) * math.exp((b - a) / time_constant_s)
+
+
+def _interval(request: RepairRequest) -> float:
+    """The request's ``interval_s``; 1 s when it does not know it."""
+    return request.interval_s or 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,7 +227,7 @@ class LevelEstimator(HeavePull):
             raise ValueError(f"gain_per_s must be in [0, 1), got {self.gain_per_s}")
 
     def gain(self, request: RepairRequest) -> float:
-        return float(1.0 - (1.0 - self.gain_per_s) ** (request.interval_s or 1.0))
+        return float(1.0 - (1.0 - self.gain_per_s) ** _interval(request))
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,9 +253,53 @@ class DampedLevelEstimator(HeavePull):
             raise ValueError(f"time_constant_s must be a positive time, got {self.time_constant_s}")
 
     def gain(self, request: RepairRequest) -> float:
-        dt = request.interval_s or 1.0
-        age = dt if request.age_s is None else request.age_s
-        return 1.0 - reversion_step(age, dt, self.time_constant_s)
+        return 1.0 - reversion_step(self.age(request), _interval(request), self.time_constant_s)
+
+    @staticmethod
+    def age(request: RepairRequest) -> float:
+        """The request's outage age; a first repair's (its interval) when it does not know it."""
+        return _interval(request) if request.age_s is None else request.age_s
+
+
+@dataclass(frozen=True, eq=False)
+class DampedNetworkEstimator(DampedLevelEstimator):
+    """``level_damped`` plus a network's step, which fades as the outage ages.
+
+    The network (``member``) proposes the missing beams; only the free
+    component ``t_net`` they imply on the measured beams' constraint line is
+    kept, so the measured beams hold by construction. Its step over the last
+    velocity, ``t_net - t0``, is added to ``level_damped``'s answer, weighted
+    by the share of a deviation the same critically damped return leaves:
+    ``t = t_pull + r(a) (t_net - t0)``. A first repair (``r`` near 1) is the
+    network's step plus a slight pull; ten seconds into an outage the step
+    counts 15 % at ``T`` = 3 s, and the answer becomes ``level_damped``'s, so
+    a network fed its own repairs cannot drift away with the outage. On the
+    two pairs whose line is horizontal (no pull) it is the network's step
+    fading onto ``constrained``. A non-finite answer of the network stays
+    non-finite, for the chain to refuse.
+    """
+
+    member: Estimator = field(kw_only=True)
+    name: str = "missbeamnet_damped"
+
+    @property
+    def inline(self) -> bool:
+        """Its member is a network: it runs through the chain's runner."""
+        return False
+
+    def estimate(self, request: RepairRequest) -> Array:
+        return self._with_step(request, self.member.estimate(request))
+
+    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+        """The network's answers in one call, then each request's combination."""
+        answers = estimate_many(self.member, requests)
+        return np.array([self._with_step(r, a) for r, a in zip(requests, answers, strict=True)])
+
+    def _with_step(self, request: RepairRequest, estimate: Array) -> Array:
+        lines = self.lines(request)
+        step = lines.free_component(request, estimate) - lines.last_component(request)
+        share = reversion(self.age(request), self.time_constant_s)
+        return lines.complete(request, self.free_component(lines, request) + share * step)
 
 
 @dataclass(frozen=True, eq=False)
