@@ -107,6 +107,8 @@ def _fold(
             out[name] = {v: protocol_rmse(result.net, [rec], geometry) for v, rec in scored.items()}
             progress.write(f"{label}: {out[name]['1s']}\n")
             progress.flush()
+            if not chain and name not in DAMPED.values():
+                continue  # neither the chain nor a damped stage needs its ONNX file
             exported.mkdir(parents=True, exist_ok=True)
             export(result.net, exported / f"{name}.onnx", config.history)
             sigma[name] = result.best_val_rmse

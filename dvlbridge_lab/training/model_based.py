@@ -24,7 +24,7 @@ from dvlbridge.errors import ModelError
 from dvlbridge.geometry import BeamGeometry
 from dvlbridge.repair.base import HISTORY, PAIRS, Estimator
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
-from dvlbridge.repair.registry import DAMPED, PROJECTED
+from dvlbridge.repair.registry import DAMPED, ONE_NETWORK, PROJECTED
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
     ConstrainedEstimator,
@@ -112,7 +112,7 @@ def write_model_based(
     manifest = read_manifest(directory)
     stages = dict(manifest.stages)
     entries = model_based_entries(val_recs, geometry, progress)
-    for name in dict.fromkeys((*PROJECTED.values(), *DAMPED.values())):
+    for name in dict.fromkeys(ONE_NETWORK.values()):
         try:
             network = OnnxEstimator.load(name, directory, manifest)
         except ModelError as err:
