@@ -236,8 +236,12 @@ class Stoppable(Estimator, Protocol):
     deadline, with no hand-over to another thread.
 
     Each call is given the :class:`Stop` that ``stop_token`` made for it, or none.
-    What runs within one step cannot be stopped.
+    What runs within one step cannot be stopped. ``stops`` says whether it is so: a stage
+    built on other stages stops only when every one of them does.
     """
+
+    @property
+    def stops(self) -> bool: ...
 
     def stop_token(self) -> Stop: ...
 
@@ -252,7 +256,7 @@ class Stoppable(Estimator, Protocol):
 
 def stoppable(stage: Estimator) -> Stoppable | None:
     """``stage`` if it is :class:`Stoppable` (checked without the cost of a protocol check)."""
-    return cast("Stoppable", stage) if hasattr(stage, "stop_token") else None
+    return cast("Stoppable", stage) if getattr(stage, "stops", False) else None
 
 
 def estimate_many(stage: Estimator, requests: Sequence[RepairRequest]) -> Array:

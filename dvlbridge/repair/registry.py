@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import structlog
@@ -74,12 +74,14 @@ class Kind(enum.Enum):
 @dataclass(frozen=True)
 class LoadContext:
     """What a factory builds from: the models folder, its manifest (or why it has none),
-    and the DVL's beam geometry."""
+    and the DVL's beam geometry; and the networks loaded so far, so that stages built on
+    the same network share one session and its prepared history."""
 
     directory: Path
     manifest: Manifest | None
     manifest_error: str
     geometry: BeamGeometry
+    networks: dict[str, Estimator] = field(default_factory=dict, repr=False)
 
     def require_manifest(self) -> Manifest:
         if self.manifest is None:
@@ -99,6 +101,15 @@ class LoadContext:
                 beam_sigma=FALLBACK_BEAM_SIGMA,
             )
             return FALLBACK_BEAM_SIGMA
+
+    def network(self, name: str) -> Estimator:
+        """Network ``name``, loaded the first time it is asked for (a failure is not kept:
+        each stage that needs it is told why)."""
+        if name not in self.networks:
+            from dvlbridge.repair.stages.onnx import OnnxEstimator  # noqa: PLC0415 (module doc)
+
+            self.networks[name] = OnnxEstimator.load(name, self.directory, self.require_manifest())
+        return self.networks[name]
 
     def model_path(self, name: str) -> Path:
         """The file stage ``name`` is loaded from (the manifest's, when it names none)."""
@@ -121,14 +132,11 @@ class StageSpec:
 
 
 def _network(name: str, ctx: LoadContext) -> Estimator:
-    from dvlbridge.repair.stages.onnx import OnnxEstimator  # noqa: PLC0415 (see module doc)
-
-    return OnnxEstimator.load(name, ctx.directory, ctx.require_manifest())
+    return ctx.network(name)
 
 
 def _projected(name: str, ctx: LoadContext) -> Estimator:
     from dvlbridge.repair.stages.constrained import ProjectedEstimator  # noqa: PLC0415
-    from dvlbridge.repair.stages.onnx import OnnxEstimator  # noqa: PLC0415
 
     manifest = ctx.require_manifest()
     entry = manifest.stage(name)
@@ -138,17 +146,15 @@ def _projected(name: str, ctx: LoadContext) -> Estimator:
             raise ModelError(f"invalid blend members {list(members)} (networks: {network_names()})")
     else:
         members, weights = (PROJECTED[name],), (1.0,)
-    networks = tuple(OnnxEstimator.load(m, ctx.directory, manifest) for m in members)
+    networks = tuple(ctx.network(m) for m in members)
     return ProjectedEstimator(networks, weights, ctx.geometry, entry.beam_sigma, name)
 
 
 def _damped(name: str, ctx: LoadContext) -> Estimator:
     from dvlbridge.repair.stages.constrained import DampedNetworkEstimator  # noqa: PLC0415
-    from dvlbridge.repair.stages.onnx import OnnxEstimator  # noqa: PLC0415
 
-    manifest = ctx.require_manifest()
-    entry = manifest.stage(name)
-    network = OnnxEstimator.load(DAMPED[name], ctx.directory, manifest)
+    entry = ctx.require_manifest().stage(name)
+    network = ctx.network(DAMPED[name])
     return DampedNetworkEstimator(ctx.geometry, entry.beam_sigma, name=name, member=network)
 
 

@@ -15,6 +15,7 @@ import structlog
 from support.stages import GENEROUS_S, HungStage, PreparingStage, StopFlag, StoppableStage
 
 from dvlbridge.errors import ConfigError, ModelError
+from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import (
     PAIRS,
     Array,
@@ -35,6 +36,7 @@ from dvlbridge.repair.manifest import Manifest, StageEntry, write_manifest
 from dvlbridge.repair.registry import STAGE_NAMES
 from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
+from dvlbridge.repair.stages.constrained import DampedNetworkEstimator
 from dvlbridge.runtime.threads import ThreadedStageRunner, Watchdog
 
 BUDGET = 0.010
@@ -179,6 +181,32 @@ def test_a_stoppable_stage_stopped_hands_over_to_the_next(threaded: ThreadedStag
         assert isinstance(result, RepairResult)
         assert outcomes(result) == [("stoppable", "timeout"), ("average", "ok")]
     assert chain.counts[("stoppable", Outcome.TIMEOUT)] == 2
+
+
+def test_a_stage_built_on_a_stoppable_network_is_stopped_as_it_is(
+    threaded: ThreadedStageRunner,
+) -> None:
+    """``missbeamnet_damped``'s structure over a network that hangs: its call runs on the
+    chain's thread, is told to stop at the deadline, and hands over; once the network
+    answers again, so does the stage, still with no hand-over to another thread."""
+    network = StoppableStage(hang=True)
+    damped = DampedNetworkEstimator(paper_geometry(), 0.01, member=network)
+    chain = RepairChain(
+        [damped, AverageEstimator(beam_sigma=0.07)],
+        GENEROUS_S + 0.05,
+        threaded,
+        reserve_s=GENEROUS_S,
+    )
+    result = chain.repair(make_request())
+    assert isinstance(result, RepairResult)
+    assert outcomes(result) == [("missbeamnet_damped", "timeout"), ("average", "ok")]
+    network.hang = False
+    result = chain.repair(make_request())
+    assert isinstance(result, RepairResult)
+    assert outcomes(result) == [("missbeamnet_damped", "ok")]
+    here = threading.current_thread().name
+    assert [thread for thread, _ in network.calls] == [here] * 2
+    assert network.calls[0][1] is not None and network.calls[0][1].terminate
 
 
 def test_the_watchdog_stops_only_the_calls_past_their_deadline() -> None:

@@ -21,6 +21,7 @@ from dvlbridge.repair.base import (
     NotEnoughHistoryError,
     RepairRequest,
     estimate_many,
+    stoppable,
 )
 from dvlbridge.repair.chain import InlineStageRunner, UnavailableStage, build_chain, load_stages
 from dvlbridge.repair.manifest import MANIFEST, read_manifest, sha256_file
@@ -710,6 +711,49 @@ def test_a_network_told_to_stop_raises_instead_of_answering(name: str) -> None:
             stage.prepare(request.history, told)
         stage.estimate(request)  # nothing was kept of the stopped run
         assert stage.prepare_counts["ready"] == 0
+
+
+def test_stages_built_on_one_network_share_it_and_stop_and_prepare_as_it_does() -> None:
+    """The chain loads MissBeamNet once for every stage built on it: one session, one
+    prepared history. Each of them runs as the network does: stopped when told, its history
+    part worked out ahead (the counts are the network's, every stage's calls)."""
+    members = read_manifest(models_dir()).stage("blend").members
+    names = ["missbeamnet", "missbeamnet_projected", "missbeamnet_damped", *members, "blend"]
+    network, projected, damped, *networks, blend = load_stages(names)
+    assert isinstance(network, OnnxEstimator) and network.part is not None
+    assert isinstance(projected, ProjectedEstimator) and projected.members == (network,)
+    assert isinstance(damped, DampedNetworkEstimator) and damped.member is network
+    assert isinstance(blend, ProjectedEstimator) and blend.members == tuple(networks)
+    assert stoppable(blend) is blend
+    request, other = _recorded_requests(2)
+    for stage in (projected, damped):
+        assert stoppable(stage) is stage and stage.prepares
+        answer = stage.estimate(request)
+        np.testing.assert_array_equal(stage.estimate_many([request], stage.stop_token())[0], answer)
+        told = stage.stop_token()
+        told.terminate = True
+        with pytest.raises(Exception, match="terminate"):
+            stage.estimate_many([request], told)
+        with pytest.raises(Exception, match="terminate"):
+            stage.prepare(other.history, told)
+        ready = network.part.ready_used
+        stage.prepare(request.history)
+        np.testing.assert_array_equal(stage.estimate(request), answer)
+        assert network.part.ready_used == ready + 1
+        assert stage.prepare_counts == network.prepare_counts
+
+
+def test_a_stage_built_on_a_stage_that_cannot_stop_is_not_stoppable() -> None:
+    """The runner must not run it on the calling thread, where no deadline could stop it."""
+    fixed = Fixed(GEOMETRY.beams(np.array([1.0, 0.0, 0.1])))
+    assert stoppable(fixed) is None
+    for stage in (
+        DampedNetworkEstimator(GEOMETRY, 0.01, member=fixed),
+        ProjectedEstimator((fixed,), (1.0,), GEOMETRY, 0.01, "p"),
+    ):
+        assert stoppable(stage) is None and not stage.prepares
+        with pytest.raises(TypeError, match="stops"):
+            stage.stop_token()
 
 
 @pytest.mark.parametrize("which", ["history_part", "rest"])

@@ -90,6 +90,7 @@ class StoppableStage:
     beam_sigma = 0.01
     inline = False
     prepares = True
+    stops = True
 
     def __init__(self, *, hang: bool = False, late: bool = False) -> None:
         self.hang = hang

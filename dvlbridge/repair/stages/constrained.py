@@ -28,8 +28,11 @@ from dvlbridge.repair.base import (
     Array,
     Estimator,
     NotEnoughHistoryError,
+    Preparing,
     RepairRequest,
+    Stop,
     estimate_many,
+    stoppable,
 )
 
 #: Rounding slack on a blend's total weight: weights written by hand or read back from a
@@ -261,8 +264,62 @@ class DampedLevelEstimator(HeavePull):
         return _interval(request) if request.age_s is None else request.age_s
 
 
+class OnNetworks:
+    """A stage built on networks (:meth:`networks`) that passes the chain's calls on to them,
+    so that it runs as they do: on the calling thread, stopped at its deadline, when every
+    one of them stops when told; and with their history parts worked out ahead. A network it
+    shares with another stage of the chain (the chain loads each once) is prepared once for
+    both, and its counts are both stages' calls."""
+
+    def networks(self) -> tuple[Estimator, ...]:
+        raise NotImplementedError
+
+    @property
+    def stops(self) -> bool:
+        return all(stoppable(n) is not None for n in self.networks())
+
+    def stop_token(self) -> Stop:
+        """One :class:`~dvlbridge.repair.base.Stop` for every network's run in the call."""
+        first = stoppable(self.networks()[0])
+        if first is None or not self.stops:
+            raise TypeError(f"{type(self).__name__}: not every network it is built on stops")
+        return first.stop_token()
+
+    def answers(self, requests: Sequence[RepairRequest], stop: Stop | None) -> list[Array]:
+        """Each network's answers to ``requests``, one call each, stopped by ``stop``."""
+        out = []
+        for network in self.networks():
+            net = stoppable(network)
+            out.append(
+                estimate_many(network, requests)
+                if stop is None or net is None
+                else net.estimate_many(requests, stop)
+            )
+        return out
+
+    def _preparing(self) -> list[Preparing]:
+        return [n for n in self.networks() if isinstance(n, Preparing) and n.prepares]
+
+    @property
+    def prepares(self) -> bool:
+        return bool(self._preparing())
+
+    @property
+    def prepare_counts(self) -> dict[str, int]:
+        counts = [n.prepare_counts for n in self._preparing()]
+        return {key: sum(c[key] for c in counts) for key in ("ready", "computed")}
+
+    def prepare(self, history: Array, stop: Stop | None = None) -> None:
+        for network in self._preparing():
+            net = stoppable(network)
+            if stop is None or net is None:
+                network.prepare(history)
+            else:
+                net.prepare(history, stop)
+
+
 @dataclass(frozen=True, eq=False)
-class DampedNetworkEstimator(DampedLevelEstimator):
+class DampedNetworkEstimator(DampedLevelEstimator, OnNetworks):
     """``level_damped`` plus a network's step, which fades as the outage ages.
 
     The network (``member``) proposes the missing beams; only the free
@@ -290,9 +347,12 @@ class DampedNetworkEstimator(DampedLevelEstimator):
     def estimate(self, request: RepairRequest) -> Array:
         return self._with_step(request, self.member.estimate(request))
 
-    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+    def networks(self) -> tuple[Estimator, ...]:
+        return (self.member,)
+
+    def estimate_many(self, requests: Sequence[RepairRequest], stop: Stop | None = None) -> Array:
         """The network's answers in one call, then each request's combination."""
-        answers = estimate_many(self.member, requests)
+        (answers,) = self.answers(requests, stop)
         return np.array([self._with_step(r, a) for r, a in zip(requests, answers, strict=True)])
 
     def _with_step(self, request: RepairRequest, estimate: Array) -> Array:
@@ -303,7 +363,7 @@ class DampedNetworkEstimator(DampedLevelEstimator):
 
 
 @dataclass(frozen=True, eq=False)
-class ProjectedEstimator:
+class ProjectedEstimator(OnNetworks):
     """Other stages' estimates, projected so the two measured beams hold exactly, and blended.
 
     A network's missing beams need not agree with the measured ones on one
@@ -343,9 +403,12 @@ class ProjectedEstimator:
     def estimate(self, request: RepairRequest) -> Array:
         return self._project(request, [m.estimate(request) for m in self.members])
 
-    def estimate_many(self, requests: Sequence[RepairRequest]) -> Array:
+    def networks(self) -> tuple[Estimator, ...]:
+        return self.members
+
+    def estimate_many(self, requests: Sequence[RepairRequest], stop: Stop | None = None) -> Array:
         """Each member's answers in one call, then each request's projection."""
-        answers = [estimate_many(m, requests) for m in self.members]
+        answers = self.answers(requests, stop)
         return np.array([self._project(r, [a[i] for a in answers]) for i, r in enumerate(requests)])
 
     def _project(self, request: RepairRequest, estimates: Sequence[Array]) -> Array:

@@ -203,6 +203,11 @@ class OnnxEstimator:
         """A network: it runs through the chain's runner, under its deadline."""
         return False
 
+    @property
+    def stops(self) -> bool:
+        """onnxruntime stops a run between two nodes when told (:meth:`stop_token`)."""
+        return True
+
     def stop_token(self) -> ort.RunOptions:
         """A fresh :class:`~dvlbridge.repair.base.Stop` for one call: onnxruntime checks its
         ``terminate`` before each node of the graph."""
