@@ -76,17 +76,25 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from dvlbridge.config import Config
+from dvlbridge.config import Config, RepairConfig
 from dvlbridge.frames import BottomTrack, Ensemble
 from dvlbridge.mavlink_out import MavlinkEncoder
 from dvlbridge.pd0 import Pd0Decoder, decode_all, encode
 from dvlbridge.pipeline import Pipeline, configured_chain, ensemble_time_s
-from dvlbridge.repair.base import HISTORY, PAIRS, Array, Estimator, Outcome, RepairRequest
+from dvlbridge.repair.base import (
+    HISTORY,
+    PAIRS,
+    Array,
+    Estimator,
+    Outcome,
+    Preparing,
+    RepairRequest,
+)
 from dvlbridge.repair.chain import RepairResult, UnavailableStage
 from dvlbridge.repair.chain import load_stages as load_chain_stages
 from dvlbridge.repair.manifest import Manifest, read_manifest
 from dvlbridge.repair.registry import DEFAULT_ORDER, STAGE_NAMES
-from dvlbridge.repair.stages.onnx import OnnxEstimator, network_inputs, with_missing
+from dvlbridge.repair.stages.onnx import network_inputs, with_missing
 from dvlbridge.resources import data_dir
 from dvlbridge.resources import models_dir as shipped_models_dir
 from dvlbridge.runtime.threads import ThreadedStageRunner
@@ -98,13 +106,11 @@ from firmware_sim.synth import Generators, stream
 
 #: Networks compared with PyTorch eager mode.
 TORCH_NETWORKS = ("missbeamnet", "libeamsnet")
-#: The chain's first stage: the end-to-end runs must see it answer.
-FIRST_STAGE = DEFAULT_ORDER[0]
 #: In the chain run, at least this share of the repairs must come from the first stage the
 #: trust rule left (a fall-back past a stage that failed, under load, is an outcome to report
 #: up to the rest, not an error) ...
 MIN_TRUSTED_SHARE = 0.9
-#: ... and the first stage of the default order must answer at least this share, so that the
+#: ... and the first stage of the order must answer at least this share, so that the
 #: figure times that stage and not only the stages the trust rule prefers on this data (``level``
 #: answered about half of the benchmark's stream, 1,503 of 3,000, as OutageNet did before it).
 MIN_FIRST_STAGE_SHARE = 0.15
@@ -342,9 +348,10 @@ def time_interleaved(
     return out
 
 
-def time_prepared(stage: OnnxEstimator, requests: Sequence[RepairRequest]) -> list[float]:
-    """A split network's ``estimate`` once its history part was prepared (untimed) for the
-    request, as the bridge has it after the previous ensemble; each output checked."""
+def time_prepared(stage: Preparing, requests: Sequence[RepairRequest]) -> list[float]:
+    """``estimate`` of a split network, or of a stage built on one, once its history part
+    was prepared (untimed) for the request, as the bridge has it after the previous ensemble;
+    each output checked."""
     out: list[float] = []
     clock = time.perf_counter
     for request in requests:
@@ -654,7 +661,7 @@ class StartupRun:
     stages: dict[str, int]
 
 
-def startup_run(messages: int, workdir: Path, config_file: Path) -> StartupRun:
+def startup_run(messages: int, workdir: Path, config_file: Path, first_stage: str) -> StartupRun:
     """Start the daemon on a running simulator that drops two beams; time its first message.
 
     Peak RSS is read once ``messages`` velocities arrived, after the daemon
@@ -686,17 +693,22 @@ def startup_run(messages: int, workdir: Path, config_file: Path) -> StartupRun:
             bridge.terminate()
         listener.close()
     stages = {str(k): int(v) for k, v in bridge.digest().final.get("stages", {}).items()}
-    if not stages.get(FIRST_STAGE):
-        raise BenchError(f"the daemon never answered with {FIRST_STAGE}: stages {stages}")
+    if not stages.get(first_stage):
+        raise BenchError(f"the daemon never answered with {first_stage}: stages {stages}")
     return StartupRun(round(first, 3), round(hwm / 1024.0, 1), stages)
 
 
 # -- the whole run -------------------------------------------------------------------------------
 
 
-def _models_config(models: Path, workdir: Path) -> Path:
+def _daemon_config(repair: RepairConfig, workdir: Path) -> Path:
+    """The daemon's configuration file: the benchmark's models folder and repair order."""
     path = workdir / "bench.toml"
-    path.write_text(f"[repair]\nmodels_dir = {json.dumps(str(models))}\n", encoding="utf-8")
+    path.write_text(
+        f"[repair]\nmodels_dir = {json.dumps(repair.models_dir)}\n"
+        f"order = {json.dumps(list(repair.order))}\n",
+        encoding="utf-8",
+    )
     return path
 
 
@@ -762,8 +774,9 @@ def _bench_pipeline(config: Config, sizes: Sizes, details: dict[str, Any]) -> Ch
     n = len(chain.latency_s)
     if chain.fallbacks > (1.0 - MIN_TRUSTED_SHARE) * n:
         raise BenchError(f"{chain.fallbacks} of {n} repairs fell back: {dict(chain.outcomes)}")
-    if chain.stages[FIRST_STAGE] < MIN_FIRST_STAGE_SHARE * n:
-        raise BenchError(f"the chain answered with {dict(chain.stages)}, too seldom {FIRST_STAGE}")
+    first = config.repair.order[0]
+    if chain.stages[first] < MIN_FIRST_STAGE_SHARE * n:
+        raise BenchError(f"the chain answered with {dict(chain.stages)}, too seldom {first}")
     return chain
 
 
@@ -816,7 +829,7 @@ def _bench_stages(
         "prepared_us": {
             n: _p50_p99(time_prepared(s, requests))
             for n, s in stages.items()
-            if isinstance(s, OnnxEstimator) and s.prepares
+            if isinstance(s, Preparing) and s.prepares
         },
         "torch": torch_note,
         "torch_vs_onnx_max_abs_diff_m_s": diff,
@@ -826,15 +839,15 @@ def _bench_stages(
 
 
 def _bench_processes(
-    models: Path, sizes: Sizes, details: dict[str, Any], progress: Callable[[str], None]
+    repair: RepairConfig, sizes: Sizes, details: dict[str, Any], progress: Callable[[str], None]
 ) -> tuple[E2eRun, StartupRun]:
     """The daemon as a process: the end-to-end sweep, then start-up and memory."""
     with contextlib.ExitStack() as stack:
         workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dvlbench-")))
-        config_file = _models_config(models, workdir)
+        config_file = _daemon_config(repair, workdir)
         saturated, steps = e2e_sweep(sizes, workdir, config_file)
         progress("start-up and memory")
-        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file)
+        startup = startup_run(sizes.rss_messages, workdir / "startup", config_file, repair.order[0])
     best = highest_lossless(steps)
     details["e2e"] = {
         "method": "paced runs doubling from 100/s until one loses an ensemble, then bisection; "
@@ -849,13 +862,13 @@ def _bench_processes(
     return (best if best is not None else steps[0]), startup
 
 
-def _bench_latency(models: Path, quick: bool) -> dict[str, Any]:
+def _bench_latency(repair: RepairConfig, quick: bool) -> dict[str, Any]:
     """End-to-end latency, quiet and loaded (:mod:`dvlbridge_lab.latency`)."""
     from dvlbridge_lab.latency import latency_runs  # noqa: PLC0415  (it imports this module)
 
     with tempfile.TemporaryDirectory(prefix="dvllatency-") as tmp:
         workdir = Path(tmp)
-        return latency_runs(quick, workdir, _models_config(models, workdir))
+        return latency_runs(quick, workdir, _daemon_config(repair, workdir))
 
 
 def run_bench(
@@ -864,12 +877,14 @@ def run_bench(
     progress: Callable[[str], None] = lambda line: None,
     *,
     budget_ms: float | None = None,
+    order: Sequence[str] = DEFAULT_ORDER,
 ) -> dict[str, Any]:
     """Every measurement, in one run; the JSON document of ``dvlbridge bench --json``.
-    ``budget_ms`` replaces the in-process chain's configured repair budget."""
+    ``budget_ms`` replaces the in-process chain's configured repair budget; ``order`` is the
+    repair order of the chain and of the daemon."""
     sizes = Sizes.for_run(quick)
     models = shipped_models_dir() if models is None else models
-    repair = dataclasses.replace(Config().repair, models_dir=str(models))
+    repair = dataclasses.replace(Config().repair, models_dir=str(models), order=tuple(order))
     if budget_ms is not None:
         repair = dataclasses.replace(repair, budget_ms=budget_ms)
     config = Config(repair=repair)
@@ -879,6 +894,7 @@ def run_bench(
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "models": str(models),
         "chain_budget_ms": config.repair.budget_ms,
+        "order": list(config.repair.order),
     }
     progress("decoder")
     decode = _bench_decoder(sizes, details)
@@ -887,9 +903,9 @@ def run_bench(
     progress("stages")
     stage_latency, torch_latency = _bench_stages(models, chain.requests, sizes, details)
     progress("end to end")
-    e2e, startup = _bench_processes(models, sizes, details, progress)
+    e2e, startup = _bench_processes(repair, sizes, details, progress)
     progress("end-to-end latency, quiet and loaded")
-    latency = _bench_latency(models, quick)
+    latency = _bench_latency(repair, quick)
     details["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     result: dict[str, Any] = {
         "chain_latency_us": percentiles(chain.latency_s),

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from dvlbridge import logs
+from dvlbridge.repair.registry import DEFAULT_ORDER, order_problems
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +30,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the in-process chain's per-ensemble repair budget (default: the configured "
         "default, [repair] budget_ms)",
     )
+    parser.add_argument(
+        "--order",
+        type=stage_order,
+        default=DEFAULT_ORDER,
+        help="the repair order of the in-process chain and of the daemon, comma-separated "
+        f"(default: {','.join(DEFAULT_ORDER)})",
+    )
+
+
+def stage_order(text: str) -> tuple[str, ...]:
+    """``--order``'s value: stage names, comma-separated, as ``[repair] order`` takes them."""
+    order = tuple(name.strip() for name in text.split(",") if name.strip())
+    if problems := order_problems(order):
+        raise argparse.ArgumentTypeError("; ".join(problems))
+    return order
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
             quick=args.quick,
             models=args.models,
             budget_ms=args.budget_ms,
+            order=args.order,
             progress=lambda step: print(f"bench: {step}", file=sys.stderr, flush=True),
         )
     except BenchError as err:

@@ -9,16 +9,20 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from dvlbridge import config as configuration
+from dvlbridge.cli import main
 from dvlbridge.config import Config, RepairConfig
 from dvlbridge.frames import Ensemble
 from dvlbridge.pd0 import decode_all, encode
 from dvlbridge.repair.base import HISTORY, PAIRS
 from dvlbridge.repair.manifest import read_manifest
+from dvlbridge.repair.registry import DEFAULT_ORDER
 from dvlbridge.resources import models_dir
 from dvlbridge_lab import bench
 
@@ -109,14 +113,15 @@ def test_quick_run_did_the_work_it_reports(quick_result: dict[str, Any]) -> None
     assert d["chain_budget_ms"] == float(QUICK_BUDGET_MS)
     # every timed repair was answered by the first stage the trust rule left, but a few, and
     # often enough by the first stage of the default chain
+    assert d["order"] == list(DEFAULT_ORDER)
     chain = d["chain"]
     answered, n = chain["answered_by"], chain["ensembles"]
-    assert answered[bench.FIRST_STAGE] >= bench.MIN_FIRST_STAGE_SHARE * n
+    assert answered[DEFAULT_ORDER[0]] >= bench.MIN_FIRST_STAGE_SHARE * n
     assert chain["fallbacks"] <= (1.0 - bench.MIN_TRUSTED_SHARE) * n
     assert sum(answered.values()) == n
     assert set(chain["latency_by_stage_us"]) == set(answered)
     assert d["decode"]["vmdas02_os"]["ensembles"] == 690
-    assert d["startup"]["stages"].get(bench.FIRST_STAGE, 0) > 0
+    assert d["startup"]["stages"].get(DEFAULT_ORDER[0], 0) > 0
     e2e = d["e2e"]
     runs = [e2e["max_speed"], *e2e["sweep"]]
     assert all(run["offered"] > 0 and run["messages"] > 0 for run in e2e["sweep"])
@@ -212,3 +217,21 @@ def test_torch_networks_reproduce_the_onnx_ones_and_a_wrong_weight_shows() -> No
             float(np.max(np.abs(eager.estimate(r) - stages[name].estimate(r)))) for r in requests
         )
         assert diff > bench.TORCH_TOLERANCE
+
+
+def test_the_order_is_the_daemons_and_a_wrong_one_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--order`` reaches the daemon's configuration file as ``[repair] order``; a stage
+    that does not exist stops the command before anything is measured."""
+    order = ("level_damped", "missbeamnet_damped", "average")
+    repair = RepairConfig(order=order, models_dir=str(MODELS))
+    config = configuration.load(
+        env={}, config_file=bench._daemon_config(repair, tmp_path), require_port=False
+    )
+    assert config.repair.order == order
+    assert config.repair.models_dir == str(MODELS)
+    with pytest.raises(SystemExit) as stopped:
+        main(["bench", "--order", "level,nonsense"])
+    assert stopped.value.code == 2
+    assert "unknown repair stage 'nonsense'" in capsys.readouterr().err
