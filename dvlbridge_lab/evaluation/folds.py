@@ -22,15 +22,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dvlbridge.errors import ModelError
-from dvlbridge.geometry import BeamGeometry
+from dvlbridge.geometry import BeamGeometry, paper_geometry
 from dvlbridge.repair.base import HISTORY, Array, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
-from dvlbridge.repair.registry import DEFAULT_ORDER, network_names
+from dvlbridge.repair.registry import DEFAULT_ORDER, REGISTRY, Kind, network_names
 from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.validation import TailScores, held_out
 from dvlbridge_lab.training.dataset import INTERVALS
+from dvlbridge_lab.training.model_based import one_network_stages
 from dvlbridge_lab.training.priors import validation_tails
 
 #: A kept fold's description, beside its ONNX files.
@@ -97,16 +98,33 @@ def fold_stages(
     trained: Mapping[str, Estimator],
     order: Sequence[str] = DEFAULT_ORDER,
     models: Path | None = None,
+    geometry: BeamGeometry | None = None,
 ) -> tuple[list[Estimator], list[str]]:
     """The chain's stages in ``order``, the ``trained`` networks where given and the stages of
     the ``models`` folder (by default the shipped one) otherwise (an unavailable one is left
-    out), and the names of those it holds."""
+    out), and the names of those it holds. A stage derived from one trained network
+    (``missbeamnet_damped``, ``missbeamnet_projected``) is built on it, in ``geometry`` (by
+    default the paper's), with its ``beam_sigma``: a fold writes none for it."""
+    derived = {
+        stage.name: stage
+        for base, network in trained.items()
+        for stage in one_network_stages(
+            base, network, geometry or paper_geometry(), network.beam_sigma
+        )
+    }
+    trained = {**derived, **trained}
     shipped = [n for n in order if n not in trained]
     loaded = {
         s.name: s for s in load_stages(shipped, models) if not isinstance(s, UnavailableStage)
     }
     stages = [trained.get(n) or loaded[n] for n in order if n in trained or n in loaded]
     return stages, [n for n in shipped if n in loaded]
+
+
+def learned(names: Sequence[str]) -> list[str]:
+    """The stages of ``names`` that learnt from data: the networks and the stages built on
+    them (a model-based stage has seen no recording)."""
+    return [n for n in names if REGISTRY[n].kind is not Kind.MODEL]
 
 
 def kept_folds(root: Path) -> list[Path]:
@@ -138,7 +156,7 @@ def score_fold(
     mounted turned by it would have measured it), the chain's priors measured on the other
     trajectories' tails at the shipped intervals, as recorded: the stages, the names of
     those not trained by the fold, the scores."""
-    stages, shipped = fold_stages(networks, order, models)
+    stages, shipped = fold_stages(networks, order, models, geometry)
     others = [n for n in fold.trajectories if n != fold.held_out]
     tails = validation_tails(others, geometry=geometry, model=model, seed=fold.seed)
     tails += validation_tails(
@@ -179,7 +197,7 @@ def score_kept_folds(
             models=models,
             turn=turn,
         )
-        if seen := [n for n in shipped if n in network_names()]:
+        if seen := learned(shipped):
             where, has = ("the shipped models", "has") if models is None else (models, "may have")
             warn(
                 f"{folder.name}: {', '.join(seen)} from {where}, not trained without "

@@ -49,17 +49,20 @@ def model_based_stages(geometry: BeamGeometry, history: int = HISTORY) -> list[E
     ]
 
 
-def one_network_stages(name: str, network: Estimator, geometry: BeamGeometry) -> list[Estimator]:
+def one_network_stages(
+    name: str, network: Estimator, geometry: BeamGeometry, beam_sigma: float = 1.0
+) -> list[Estimator]:
     """The stages derived from network ``name`` alone (``network``): its projection and its
-    damped step, with a unit ``beam_sigma``."""
+    damped step, with ``beam_sigma`` (by default a unit one: validation measures the real
+    one)."""
     return [
         *(
-            ProjectedEstimator((network,), (1.0,), geometry, 1.0, derived)
+            ProjectedEstimator((network,), (1.0,), geometry, beam_sigma, derived)
             for derived, base in PROJECTED.items()
             if base == name
         ),
         *(
-            DampedNetworkEstimator(geometry, 1.0, name=derived, member=network)
+            DampedNetworkEstimator(geometry, beam_sigma, name=derived, member=network)
             for derived, base in DAMPED.items()
             if base == name
         ),

@@ -17,12 +17,17 @@ from dvlbridge.repair.base import Array, Estimator, RepairRequest
 from dvlbridge.repair.registry import REGISTRY, STAGE_NAMES, Kind
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
-from dvlbridge.repair.stages.constrained import ConstrainedEstimator, LevelEstimator
+from dvlbridge.repair.stages.constrained import (
+    ConstrainedEstimator,
+    DampedNetworkEstimator,
+    LevelEstimator,
+    ProjectedEstimator,
+)
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import BeamModel, velocity_csv
 from dvlbridge_lab.commands.evaluate import time_warnings
 from dvlbridge_lab.evaluation.chain import CHAIN
-from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds
+from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds, learned
 from dvlbridge_lab.evaluation.protocols import (
     evaluate_stage,
     heave_means,
@@ -389,6 +394,20 @@ def test_a_folds_chain_takes_the_given_order_and_names_what_it_did_not_train() -
     stages, shipped = fold_stages(trained, ["average", "constrained"])
     assert [s.name for s in stages] == ["average", "constrained"]
     assert stages[1] is trained["constrained"] and shipped == ["average"]
+
+
+def test_a_folds_stages_built_on_its_network_are_built_on_the_folds_own() -> None:
+    """Not on the shipped network, which has seen the held-out recording; with the fold's
+    network's sigma, since a fold writes none for them."""
+    network = AverageEstimator(beam_sigma=0.02)  # stands in for the fold's MissBeamNet
+    order = ["missbeamnet_damped", "missbeamnet_projected", "average"]
+    (damped, projected, _), shipped = fold_stages({"missbeamnet": network}, order)
+    assert isinstance(damped, DampedNetworkEstimator) and damped.member is network
+    assert isinstance(projected, ProjectedEstimator) and projected.members == (network,)
+    assert damped.beam_sigma == projected.beam_sigma == 0.02
+    assert shipped == ["average"]
+    # what a fold takes from the shipped models is named when it has learnt from data
+    assert learned(["blend", "average", "missbeamnet", "level_damped"]) == ["blend", "missbeamnet"]
 
 
 def test_a_folds_other_stages_come_from_the_given_models_folder(tmp_path: Path) -> None:
