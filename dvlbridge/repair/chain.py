@@ -146,8 +146,8 @@ class RepairChain:
         )
         #: (stage, outcome) -> how often, over the chain's life.
         self.counts: Counter[tuple[str, Outcome]] = Counter()
-        #: The stages with work to do ahead of a repair (:meth:`prepare`), in order.
-        self._preparing = tuple(s for s in self._stages if isinstance(s, Preparing) and s.prepares)
+        #: What has work to do ahead of a repair (:meth:`prepare`), in order.
+        self._preparing = _preparers(self._stages)
         #: stage -> how often its :meth:`prepare` call failed or overran.
         self.prepare_failures: Counter[str] = Counter()
         #: The available stages' shadow scores (``None``: no shadow scoring; every stage is
@@ -201,7 +201,7 @@ class RepairChain:
 
     @property
     def prepared(self) -> dict[str, dict[str, int]]:
-        """Per stage :meth:`prepare` works for: how many of its calls found their history
+        """Per stage or network :meth:`prepare` works for: how many of its calls found their history
         prepared (``ready``), ran the history part themselves (``computed``), and how many of
         its prepare calls failed (``failed``)."""
         return {
@@ -337,6 +337,21 @@ def _warn_geometry(ctx: LoadContext, order: Sequence[str]) -> None:
             reason="the networks were trained on another beam layout; their estimates are "
             "less accurate than their validation metrics say",
         )
+
+
+def _preparers(stages: Sequence[Estimator | UnavailableStage]) -> tuple[Preparing, ...]:
+    """Each stage with work to do ahead of a repair, in order; for a stage built on networks
+    (it has ``networks()``), each of its networks that has, once however many stages of the
+    chain are built on it."""
+    found: dict[int, Preparing] = {}
+    for stage in stages:
+        if not (isinstance(stage, Preparing) and stage.prepares):
+            continue
+        networks: Callable[[], Sequence[Estimator]] | None = getattr(stage, "networks", None)
+        for target in (stage,) if networks is None else networks():
+            if isinstance(target, Preparing) and target.prepares:
+                found.setdefault(id(target), target)
+    return tuple(found.values())
 
 
 def load_stages(

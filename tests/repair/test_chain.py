@@ -418,6 +418,23 @@ def test_prepare_runs_each_preparing_stage_on_its_own_thread_in_order(
     assert chain.prepared == {"first": counts, "second": counts}
 
 
+def test_a_network_shared_by_two_stages_is_prepared_once(
+    threaded: ThreadedStageRunner,
+) -> None:
+    """A stage built on a network prepares that network: once, under its own name, whether or
+    not the network is a stage of the chain too."""
+    network = PreparingStage("missbeamnet")
+    damped = DampedNetworkEstimator(paper_geometry(), 0.01, member=network)
+    history = make_request().history
+    counts = {"ready": 0, "computed": 0, "failed": 0}
+    for stages in ([damped, network], [damped]):
+        network.prepared.clear()
+        chain = RepairChain([*stages, AverageEstimator(0.07)], GENEROUS_S, threaded)
+        chain.prepare(history)
+        assert len(network.prepared) == 1
+        assert chain.prepared == {"missbeamnet": counts}
+
+
 def test_a_hung_prepare_leaves_the_next_repair_to_the_next_stage(
     threaded: ThreadedStageRunner,
 ) -> None:
