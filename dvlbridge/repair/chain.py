@@ -345,8 +345,6 @@ def _preparers(stages: Sequence[Estimator | UnavailableStage]) -> tuple[Preparin
     chain are built on it."""
     found: dict[int, Preparing] = {}
     for stage in stages:
-        if not (isinstance(stage, Preparing) and stage.prepares):
-            continue
         networks: Callable[[], Sequence[Estimator]] | None = getattr(stage, "networks", None)
         for target in (stage,) if networks is None else networks():
             if isinstance(target, Preparing) and target.prepares:
