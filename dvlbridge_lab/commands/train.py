@@ -54,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rollout-networks",
         default=None,
         help="comma-separated networks to train on rollouts, their own repairs feeding the "
-        "history, instead of one step at a time (default: outagenet; '' for none)",
+        "history, instead of one step at a time; MissBeamNet and LiBeamsNet are trained one "
+        "step at a time first and fine-tuned on the rollouts (default: outagenet; '' for none)",
     )
     parser.add_argument(
         "--rollout-epochs",

@@ -43,6 +43,8 @@ class RolloutConfig:
 
     epochs: int = 6
     lr: float = 3e-4
+    #: The learning rate of rollouts that continue a network's one-step training.
+    finetune_lr: float = 1e-4
     batch: int = 32
     steps: int = max(OUTAGE_DURATIONS)
     #: Fresh augmented copies of every training recording, each epoch.

@@ -76,6 +76,12 @@ NETWORKS: dict[str, Callable[[Normalisation, BeamGeometry, int], RepairNet]] = {
 #: Networks trained on rollouts (:mod:`dvlbridge_lab.training.rollout`); the others as in
 #: the paper, one step at a time.
 ROLLOUT_NETWORKS = ("outagenet",)
+#: Networks whose untrained weights are no estimator (the constrained net's and OutageNet's
+#: are the model-based stage they correct). Trained on rollouts, they first learn one step at
+#: a time, by the paper's recipe, and the rollouts then fine-tune them: from scratch, 30
+#: rollout epochs left LiBeamsNet 26 % worse than ``constrained`` one step ahead by
+#: leave-one-recording-out (docs/networks.md).
+ONE_STEP_FIRST = ("missbeamnet", "libeamsnet")
 OPSET = 17
 BLEND_SELECTION = (
     "weights: least-squares combination of the projected networks' velocities with the "
@@ -318,24 +324,46 @@ def fit_network_on(
     progress: TextIO,
 ) -> FitResult:
     """Network ``name`` trained on ``data``'s (training, validation) recordings: on
-    rollouts if it is one of ``config.rollout_networks``, else one step at a time."""
+    rollouts if it is one of ``config.rollout_networks`` (after one-step training if it is
+    one of :data:`ONE_STEP_FIRST`), else one step at a time."""
     train_recs, val_recs = data
     net = NETWORKS[name](norm, geometry, config.history)
-    if name in config.rollout_networks:
-        done = fit_rollout(
-            label,
-            net,
-            train=train_recs,
-            val=val_recs,
-            config=config.rollout,
-            geometry=geometry,
-            model=config.beam_model,
-            rng=rng,
-            progress=progress,
-            baseline=ConstrainedNet(norm, geometry.matrix),
-            max_steps=config.max_steps,
-        )
-        return FitResult(done.net, done.best_epoch, done.best_score, done.steps, done.time_s)
+    if name not in config.rollout_networks:
+        return _fit_one_step(label, net, data=data, config=config, rng=rng, progress=progress)
+    roll, before = config.rollout, None
+    if name in ONE_STEP_FIRST:
+        before = _fit_one_step(label, net, data=data, config=config, rng=rng, progress=progress)
+        roll = replace(roll, lr=roll.finetune_lr)
+    done = fit_rollout(
+        label,
+        before.net if before else net,
+        train=train_recs,
+        val=val_recs,
+        config=roll,
+        geometry=geometry,
+        model=config.beam_model,
+        rng=rng,
+        progress=progress,
+        baseline=ConstrainedNet(norm, geometry.matrix),
+        max_steps=config.max_steps,
+    )
+    steps, time_s = (before.steps, before.time_s) if before else (0, 0.0)
+    return FitResult(
+        done.net, done.best_epoch, done.best_score, steps + done.steps, time_s + done.time_s
+    )
+
+
+def _fit_one_step(
+    label: str,
+    net: RepairNet,
+    *,
+    data: tuple[Sequence[Recording], Sequence[Recording]],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    progress: TextIO,
+) -> FitResult:
+    """``net`` trained one step at a time, as in the paper."""
+    train_recs, val_recs = data
     return fit(
         label,
         net,
@@ -373,8 +401,10 @@ def rollout_description(config: TrainConfig) -> dict[str, Any]:
     roll = config.rollout
     return {
         "networks": list(config.rollout_networks),
+        "one_step_first": [n for n in config.rollout_networks if n in ONE_STEP_FIRST],
         "epochs": roll.epochs,
         "lr": roll.lr,
+        "finetune_lr": roll.finetune_lr,
         "lr_decay": "cosine",
         "batch": roll.batch,
         "steps": roll.steps,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -133,6 +134,45 @@ def test_seed_average_is_the_mean_of_its_members() -> None:
         mean = SeedAverage(members).eval()(history, current, pair)
     assert not torch.allclose(outputs[0], outputs[1])
     assert torch.allclose(mean, sum(outputs) / 3, atol=1e-6)
+
+
+def test_a_paper_network_on_rollouts_is_trained_one_step_first_then_fine_tuned(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A paper network in --rollout-networks learns one step at a time first; the rollouts
+    then continue those very weights, at the fine-tuning rate. OutageNet, whose untrained
+    weights are an estimator already, starts its rollouts untrained, at its own rate."""
+    from dvlbridge_lab.training import rollout, trainer  # noqa: PLC0415 (needs torch)
+
+    one_step, rollouts = [], []
+    fit, fit_rollout = trainer.fit, rollout.fit_rollout
+
+    def spy_fit(*args: Any, **kwargs: Any) -> Any:
+        done = fit(*args, **kwargs)
+        one_step.append(done.net)
+        return done
+
+    def spy_rollout(label: str, net: Any, **kwargs: Any) -> Any:
+        rollouts.append((label, net, kwargs["config"].lr))
+        return fit_rollout(label, net, **kwargs)
+
+    monkeypatch.setattr(trainer, "fit", spy_fit)
+    monkeypatch.setattr(trainer, "fit_rollout", spy_rollout)
+    networks = "libeamsnet,outagenet"
+    extra = ("--seeds", "1", "--networks", networks, "--rollout-networks", networks)
+    assert _smoke(tmp_path / "models", *extra, "--rollout-epochs", "1") == 0
+    manifest = read_manifest(tmp_path / "models")
+    assert manifest.stage("libeamsnet").details["steps"] == 3 + 3
+    assert manifest.stage("outagenet").details["steps"] == 3
+    (libeamsnet, outagenet) = rollouts
+    roll = rollout.RolloutConfig()
+    assert libeamsnet[0].startswith("libeamsnet") and libeamsnet[1] is one_step[0]
+    assert libeamsnet[2] == roll.finetune_lr != roll.lr
+    assert outagenet[0].startswith("outagenet") and outagenet[2] == roll.lr
+    assert len(one_step) == 1  # OutageNet had no one-step training
+    record = manifest.training["rollout"]
+    assert record["one_step_first"] == ["libeamsnet"]
+    assert record["finetune_lr"] == roll.finetune_lr
 
 
 def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Path) -> None:
