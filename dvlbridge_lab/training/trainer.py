@@ -330,13 +330,14 @@ def fit_network_on(
     net = NETWORKS[name](norm, geometry, config.history)
     if name not in config.rollout_networks:
         return _fit_one_step(label, net, data=data, config=config, rng=rng, progress=progress)
-    roll, before = config.rollout, None
+    roll, steps, time_s = config.rollout, 0, 0.0
     if name in ONE_STEP_FIRST:
-        before = _fit_one_step(label, net, data=data, config=config, rng=rng, progress=progress)
+        first = _fit_one_step(label, net, data=data, config=config, rng=rng, progress=progress)
+        net, steps, time_s = first.net, first.steps, first.time_s
         roll = replace(roll, lr=roll.finetune_lr)
     done = fit_rollout(
         label,
-        before.net if before else net,
+        net,
         train=train_recs,
         val=val_recs,
         config=roll,
@@ -347,7 +348,6 @@ def fit_network_on(
         baseline=ConstrainedNet(norm, geometry.matrix),
         max_steps=config.max_steps,
     )
-    steps, time_s = (before.steps, before.time_s) if before else (0, 0.0)
     return FitResult(
         done.net, done.best_epoch, done.best_score, steps + done.steps, time_s + done.time_s
     )
