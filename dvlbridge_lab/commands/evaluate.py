@@ -44,6 +44,7 @@ from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.folds import score_kept_folds
 from dvlbridge_lab.evaluation.metrics import Metrics
 from dvlbridge_lab.evaluation.protocols import StageReport, evaluate_stage, paper_protocol
+from dvlbridge_lab.evaluation.uncertainty import LEVEL
 from dvlbridge_lab.evaluation.validation import TailScores, markdown, summary, validate
 from dvlbridge_lab.training.dataset import (
     INTERVALS,
@@ -342,6 +343,22 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
             + "".join("        -" if c is None else f"{c:>9.2f}" for c in cal)
         )
     lines.append("")
+    lines.append(
+        f"calibration, {LEVEL:.0%} interval over the what-ifs (paper samples, outages) drawn again"
+    )
+    lines.append(
+        f"{'estimator':<23}{'paper':>11}" + "".join(f"{'out' + d + 's':>11}" for d in durations)
+    )
+    for name, r in reports.items():
+        value = r.calibration_interval()
+        lines.append(
+            f"{name:<23}"
+            + "".join(
+                f"{'-':>11}" if (c := value[p]) is None else f"{c[0]:>6.2f}-{c[1]:<4.2f}"
+                for p in ("paper", *durations)
+            )
+        )
+    lines.append("")
     lines.append("RMSE per missing pair (beams numbered from 1)")
     labels = [pair_label(p) for p in PAIRS]
     lines.append(f"{'estimator':<23}" + "".join(f"{label:>9}" for label in labels))
@@ -441,7 +458,12 @@ def run(args: argparse.Namespace) -> int:
     if make_chain is not None:
         reports[CHAIN] = evaluate_chain(make_chain, recordings, geometry, intervals=intervals)
     if args.json:
-        out = {"estimators": {name: r.as_json() for name, r in reports.items()}}
+        out = {
+            "estimators": {
+                name: r.as_json() | {"calibration_interval": r.interval_json()}
+                for name, r in reports.items()
+            }
+        }
         sys.stdout.write(json.dumps(out, indent=2) + "\n")
     else:
         durations = list(next(iter(reports.values())).outage)

@@ -158,21 +158,28 @@ def chain_recording(
     outage: dict[str, dict[tuple[int, int], list[Row]]] = {
         d: {p: [] for p in PAIRS} for d in samples
     }
+    paper_at: list[int] = []
+    outage_at: dict[str, list[int]] = {d: [] for d in samples}
     for k in range(len(rec.beams)):
         saved = pipeline.save()
         if k >= max(HISTORY, first):
+            paper_at.append(k)
             for p in PAIRS:
                 paper[p].append(walk.repaired(k, p))
                 pipeline.restore(saved)
         for d, m in samples.items():
             if k in starts[d]:
+                outage_at[d] += [k] * m
                 for p in PAIRS:
                     outage[d][p] += [walk.repaired(j, p) for j in range(k, k + m)]
                     pipeline.restore(saved)
         walk.measured(k)
     return (
-        {p: collect(r) for p, r in paper.items()},
-        {d: {p: collect(r) for p, r in by_pair.items()} for d, by_pair in outage.items()},
+        {p: collect(r, paper_at) for p, r in paper.items()},
+        {
+            d: {p: collect(r, outage_at[d]) for p, r in by_pair.items()}
+            for d, by_pair in outage.items()
+        },
     )
 
 
@@ -191,9 +198,9 @@ def evaluate_chain(
         chain_recording(make_chain(), geometry, rec, dt, durations, first=first)
         for rec, dt in zip(recordings, steps, strict=True)
     ]
-    paper = {p: Repairs.concatenate([pp[p] for pp, _ in parts]) for p in PAIRS}
+    paper = {p: Repairs.across([pp[p] for pp, _ in parts]) for p in PAIRS}
     outage = {
-        str(d): {p: Repairs.concatenate([oo[str(d)][p] for _, oo in parts]) for p in PAIRS}
+        str(d): {p: Repairs.across([oo[str(d)][p] for _, oo in parts]) for p in PAIRS}
         for d in durations
     }
     return stage_report(paper, outage)

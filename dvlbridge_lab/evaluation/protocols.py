@@ -20,7 +20,7 @@ eq. 5) and compared with the recording's true velocity.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from dvlbridge.repair.base import (
     pair_label,
 )
 from dvlbridge_lab.evaluation.metrics import Metrics, mean_metrics, velocity_metrics
+from dvlbridge_lab.evaluation.uncertainty import Blocks, Indices, Interval, calibration_interval
 from dvlbridge_lab.training.dataset import Recording
 
 #: Outage lengths, in seconds (the recording's sampling interval turns them into samples).
@@ -48,14 +49,18 @@ MEASURED_SIGMA = DvlConfig().beam_sigma_m_s
 
 @dataclass(frozen=True, eq=False)
 class Repairs:
-    """Repaired and true velocities (K, 3), the errors of the estimated beams (K, 2) and the
+    """Repaired and true velocities (K, 3), the errors of the estimated beams (K, 2), the
     squared normalised velocity errors ``e^T Sigma^-1 e`` (K,), Sigma the velocity
-    covariance the bridge would send with the repair."""
+    covariance the bridge would send with the repair, and the what-if each repair belongs
+    to (K,): the sample a paper repair is made at, the first sample of an outage. The
+    repairs of one what-if share their error's cause, so they are resampled together
+    (:mod:`dvlbridge_lab.evaluation.uncertainty`)."""
 
     velocity: Array
     truth: Array
     beam_error: Array
     nees: Array
+    block: Indices
 
     def metrics(self) -> Metrics:
         return velocity_metrics(self.velocity, self.truth)
@@ -66,12 +71,27 @@ class Repairs:
 
     @classmethod
     def concatenate(cls, parts: Sequence[Repairs]) -> Repairs:
+        """Repairs of the same what-ifs (the other missing pairs): their blocks are kept."""
         return cls(
             np.concatenate([p.velocity for p in parts]),
             np.concatenate([p.truth for p in parts]),
             np.concatenate([p.beam_error for p in parts]),
             np.concatenate([p.nees for p in parts]),
+            np.concatenate([p.block for p in parts]),
         )
+
+    @classmethod
+    def across(cls, parts: Sequence[Repairs]) -> Repairs:
+        """Repairs of other recordings, each part's what-ifs numbered apart from the others'
+        (0, 1, ... in order). The parts of one pair and of another, of the same recordings,
+        get the same numbers."""
+        numbered = []
+        offset = 0
+        for part in parts:
+            ids, dense = np.unique(part.block, return_inverse=True)
+            numbered.append(replace(part, block=dense + offset))
+            offset += len(ids)
+        return cls.concatenate(numbered)
 
 
 #: One evaluated repair: velocity, truth, estimated-beam errors, e^T Sigma^-1 e.
@@ -99,11 +119,15 @@ def repair_row(
     return velocity, truth, out[missing] - clean, float(error @ np.linalg.solve(covariance, error))
 
 
-def collect(rows: Sequence[Row]) -> Repairs:
+def collect(rows: Sequence[Row], blocks: Sequence[int] | None = None) -> Repairs:
+    """The repairs of ``rows``, the what-if of each in ``blocks`` (default: each its own)."""
+    block = np.asarray(range(len(rows)) if blocks is None else blocks, dtype=np.int64)
+    if len(block) != len(rows):
+        raise ValueError(f"{len(rows)} repairs, but {len(block)} what-ifs")
     if not rows:
-        return Repairs(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0))
+        return Repairs(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), block)
     v, t, e, q = zip(*rows, strict=True)
-    return Repairs(np.array(v), np.array(t), np.array(e), np.array(q))
+    return Repairs(np.array(v), np.array(t), np.array(e), np.array(q), block)
 
 
 def heave_means(rec: Recording, geometry: BeamGeometry, interval_s: float) -> list[float | None]:
@@ -150,21 +174,30 @@ def paper_protocol(
 ) -> Repairs:
     """One step ahead, the history measured, at every sample of ``recordings`` (sampled every
     ``interval_s``) from ``first`` on; the samples before it are measured history only."""
-    rows = []
+    parts = []
     for rec in recordings:
         heave = heave_means(rec, geometry, interval_s)
-        for k in range(max(n, first), len(rec.beams)):
-            out = _repair(
-                stage,
-                rec.beams[k - n : k],
-                rec.beams[k],
+        samples = range(max(n, first), len(rec.beams))
+        rows = [
+            repair_row(
+                geometry,
+                _repair(
+                    stage,
+                    rec.beams[k - n : k],
+                    rec.beams[k],
+                    pair,
+                    interval_s=interval_s,
+                    heave_m_s=heave[k],
+                    age_s=interval_s,
+                ),
+                rec.velocity[k],
                 pair,
-                interval_s=interval_s,
-                heave_m_s=heave[k],
-                age_s=interval_s,
+                stage.beam_sigma,
             )
-            rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
-    return collect(rows)
+            for k in samples
+        ]
+        parts.append(collect(rows, samples))
+    return Repairs.across(parts)
 
 
 def outage_samples(duration_s: float, interval_s: float) -> int:
@@ -190,9 +223,10 @@ def outage_protocol(
 ) -> Repairs:
     """Outages of ``duration`` samples (sampled every ``interval_s``), the first starting at
     ``first`` at the earliest."""
-    rows = []
+    parts = []
     for rec in recordings:
         heave = heave_means(rec, geometry, interval_s)
+        rows, blocks = [], []
         for start in outage_starts(len(rec.beams), duration, n, first):
             history = rec.beams[start - n : start].copy()
             for k in range(start, start + duration):
@@ -207,13 +241,17 @@ def outage_protocol(
                 )
                 history = np.vstack([history[1:], out])
                 rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
-    return collect(rows)
+                blocks.append(start)
+        parts.append(collect(rows, blocks))
+    return Repairs.across(parts)
 
 
 @dataclass(frozen=True)
 class StageReport:
     """One stage's metrics: mean and per pair (paper protocol), mean per outage duration
-    (``None``: no outage that long fits in the recordings), and calibration."""
+    (``None``: no outage that long fits in the recordings), and calibration; and per
+    protocol that was scored, its repairs summed per what-if, for intervals
+    (:mod:`~dvlbridge_lab.evaluation.uncertainty`)."""
 
     mean: Metrics
     pairs: dict[str, Metrics]
@@ -221,6 +259,19 @@ class StageReport:
     outage: dict[str, Metrics | None]
     calibration: float  # paper protocol, all pairs
     outage_calibration: dict[str, float | None]
+    blocks: dict[str, Blocks]
+
+    def calibration_interval(self) -> dict[str, Interval | None]:
+        """Per protocol, the interval of the calibration over the what-ifs."""
+        return {
+            p: None if (b := self.blocks.get(p)) is None else calibration_interval(b)
+            for p in PROTOCOLS
+        }
+
+    def interval_json(self) -> dict[str, object]:
+        """:meth:`calibration_interval` in the shape of ``as_json()["calibration"]``."""
+        value = self.calibration_interval()
+        return {"paper": value["paper"], "outage": {d: value[d] for d in self.outage}}
 
     def as_json(self) -> dict[str, object]:
         return {
@@ -256,6 +307,8 @@ def stage_report(
             d: Repairs.concatenate(list(by_pair.values())).calibration() if d in fitted else None
             for d, by_pair in outage.items()
         },
+        blocks={"paper": Blocks.of(list(paper.values()))}
+        | {d: Blocks.of(list(by_pair.values())) for d, by_pair in fitted.items()},
     )
 
 
@@ -276,7 +329,7 @@ def evaluate_stage(
     is taken over too."""
     steps = list(zip(recordings, intervals or [1.0] * len(recordings), strict=True))
     paper = {
-        pair: Repairs.concatenate(
+        pair: Repairs.across(
             [
                 paper_protocol(stage, [rec], geometry, pair, interval_s=dt, first=first)
                 for rec, dt in steps
@@ -286,7 +339,7 @@ def evaluate_stage(
     }
     outage = {
         str(d): {
-            p: Repairs.concatenate(
+            p: Repairs.across(
                 [
                     outage_protocol(
                         stage,

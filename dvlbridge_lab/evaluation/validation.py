@@ -17,7 +17,11 @@ is scored on its own:
   prior is its age-blind ``beam_sigma``, used for sigma only).
 
 Reported per tail: each estimator's vector RMSE (mean of the six pairs) and
-calibration per protocol, and the chain's ratio to the best single stage.
+calibration per protocol, and the chain's ratio to the best single stage; for the
+calibrations and the ratio, also their interval over the tail's what-ifs drawn again
+(:mod:`~dvlbridge_lab.evaluation.uncertainty`), and the summary counts the cells
+whose interval lies wholly outside the target: those that miss it whatever
+what-ifs of the recording had been drawn.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from dvlbridge.repair.base import Estimator
 from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
+from dvlbridge_lab.evaluation.uncertainty import LEVEL, Interval, outside, ratio_interval
 from dvlbridge_lab.training.priors import Tail, shadow_priors, tail_rmse
 
 Priors = Literal["loro", "none"]
@@ -127,6 +132,8 @@ class TailScores:
     calibration: dict[str, dict[str, float | None]]
     best: dict[str, str]  # protocol -> the best single stage
     ratio: dict[str, float | None]  # protocol -> chain / best single stage
+    calibration_interval: dict[str, dict[str, Interval | None]]
+    ratio_interval: dict[str, Interval | None]  # the best stage found again in each draw
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -136,6 +143,8 @@ class TailScores:
             "calibration": self.calibration,
             "best": self.best,
             "ratio": self.ratio,
+            "calibration_interval": self.calibration_interval,
+            "ratio_interval": self.ratio_interval,
         }
 
 
@@ -143,18 +152,22 @@ def tail_scores(tail: Tail, chain: StageReport, stages: Mapping[str, StageReport
     rmse = {CHAIN: vector_rmse(chain)} | {n: vector_rmse(r) for n, r in stages.items()}
     best: dict[str, str] = {}
     ratio: dict[str, float | None] = {}
+    spread: dict[str, Interval | None] = {}
     for p in PROTOCOLS:
         fitted: dict[str, float] = {
             n: v for n, by in rmse.items() if n != CHAIN and (v := by[p]) is not None
         }
         chain_value = rmse[CHAIN][p]
         if not fitted or chain_value is None:
-            ratio[p] = None
+            ratio[p] = spread[p] = None
             continue
         best[p] = min(fitted, key=fitted.__getitem__)
         ratio[p] = chain_value / fitted[best[p]]
-    cal = {CHAIN: calibration(chain)} | {n: calibration(r) for n, r in stages.items()}
-    return TailScores(tail.number, tail.variant, rmse, cal, best, ratio)
+        spread[p] = ratio_interval(chain.blocks[p], {n: stages[n].blocks[p] for n in fitted})
+    reports = {CHAIN: chain} | dict(stages)
+    cal = {n: calibration(r) for n, r in reports.items()}
+    cal_spread = {n: r.calibration_interval() for n, r in reports.items()}
+    return TailScores(tail.number, tail.variant, rmse, cal, best, ratio, cal_spread, spread)
 
 
 def summary(scores: Sequence[TailScores]) -> dict[str, Any]:
@@ -170,9 +183,17 @@ def summary(scores: Sequence[TailScores]) -> dict[str, Any]:
             "within": {p: sum(r <= RATIO_TARGET for r in v) for p, v in ratios.items()},
             "recordings": {p: len(v) for p, v in ratios.items()},
             "worst": {p: max(v, default=None) for p, v in ratios.items()},
+            "clearly_above": {
+                p: sum(
+                    i is not None and i[0] > RATIO_TARGET
+                    for i in (s.ratio_interval[p] for s in rows)
+                )
+                for p in PROTOCOLS
+            },
             "mean_vector_rmse": {e: _means(rows, e, "rmse") for e in estimators},
             "mean_calibration": {e: _means(rows, e, "calibration") for e in estimators},
             "calibration_in_range": {e: _in_range(rows, e) for e in estimators},
+            "calibration_clearly_out": {e: _clearly_out(rows, e) for e in estimators},
         }
     return out
 
@@ -190,6 +211,16 @@ def _in_range(rows: Sequence[TailScores], estimator: str) -> list[int]:
     low, high = CALIBRATION_RANGE
     values = [v for s in rows for v in s.calibration[estimator].values() if v is not None]
     return [sum(low <= v <= high for v in values), len(values)]
+
+
+def _clearly_out(rows: Sequence[TailScores], estimator: str) -> int:
+    """Calibrations whose interval lies wholly outside the range, over the rows' protocols."""
+    return sum(
+        outside(i, *CALIBRATION_RANGE)
+        for s in rows
+        for i in s.calibration_interval[estimator].values()
+        if i is not None
+    )
 
 
 def validate(
@@ -251,7 +282,12 @@ def markdown(scores: Sequence[TailScores]) -> str:
             f"{_number(total['worst'][p], 2)}"
             for p in PROTOCOLS
         ]
-        lines += [f"| within {RATIO_TARGET} | " + " | ".join(within) + " | |", ""]
+        above = [f"{total['clearly_above'][p]}" for p in PROTOCOLS]
+        lines += [
+            f"| within {RATIO_TARGET} | " + " | ".join(within) + " | |",
+            f"| above {RATIO_TARGET}, {LEVEL:.0%} interval wholly | " + " | ".join(above) + " | |",
+            "",
+        ]
         lines += [
             f"**Validation, {variant}: mean over recordings, vector RMSE and calibration**",
             "",
@@ -259,8 +295,9 @@ def markdown(scores: Sequence[TailScores]) -> str:
             + " | ".join(PROTOCOLS)
             + " | calibration "
             + " / ".join(PROTOCOLS)
-            + f" | calibration in {CALIBRATION_RANGE[0]}-{CALIBRATION_RANGE[1]} |",
-            "|---" * (len(PROTOCOLS) + 3) + "|",
+            + f" | calibration in {CALIBRATION_RANGE[0]}-{CALIBRATION_RANGE[1]}"
+            + f" | out, {LEVEL:.0%} interval wholly |",
+            "|---" * (len(PROTOCOLS) + 4) + "|",
         ]
         for name, means in total["mean_vector_rmse"].items():
             cal = total["mean_calibration"][name]
@@ -270,7 +307,7 @@ def markdown(scores: Sequence[TailScores]) -> str:
                 + " | ".join(_number(means[p]) for p in PROTOCOLS)
                 + " | "
                 + " / ".join(_number(cal[p], 2) for p in PROTOCOLS)
-                + f" | {inside} of {count} |"
+                + f" | {inside} of {count} | {total['calibration_clearly_out'][name]} |"
             )
         lines.append("")
     return "\n".join(lines)

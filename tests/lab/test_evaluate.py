@@ -74,13 +74,22 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
     names = set(out["estimators"])
     assert names == {*STAGE_NAMES, "chain"}  # every stage and the chain by default
     for report in out["estimators"].values():
-        assert set(report) == {"mean", "pairs", "outage", "calibration"}
+        assert set(report) == {"mean", "pairs", "outage", "calibration", "calibration_interval"}
         assert set(report["calibration"]) == {"paper", "outage"}
         assert set(report["calibration"]["outage"]) == {"1", "5", "10", "30"}
         assert all(
             c > 0
             for c in (report["calibration"]["paper"], *report["calibration"]["outage"].values())
         )
+        spread = report["calibration_interval"]
+        assert set(spread) == {"paper", "outage"}
+        assert set(spread["outage"]) == {"1", "5", "10", "30"}
+        for value, (low, high) in zip(
+            (report["calibration"]["paper"], *report["calibration"]["outage"].values()),
+            (spread["paper"], *spread["outage"].values()),
+            strict=True,
+        ):
+            assert 0 < low <= value <= high  # the calibration lies inside its own interval
         assert set(report["mean"]) == METRICS
         assert set(report["pairs"]) == PAIRS
         assert all(set(m) == METRICS for m in report["pairs"].values())
@@ -278,8 +287,11 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
         assert s.rmse[CHAIN] == pytest.approx(s.rmse["constrained"], rel=0.03)
         assert s.ratio["paper"] == pytest.approx(1.0, rel=0.03)  # constrained beats the average
         assert s.best["paper"] == "constrained"
+        low, high = s.ratio_interval["paper"] or (0.0, 0.0)
+        assert 0.9 < low <= high < 1.1  # the same what-ifs drawn for the chain and each stage
     total = summary(scores)["1s"]
     assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
+    assert total["clearly_above"]["paper"] == 0
     assert "| within 1.05 | 2 of 2" in markdown(scores)
 
 
