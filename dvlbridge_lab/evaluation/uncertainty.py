@@ -1,7 +1,7 @@
 """How far a score would move with other what-ifs of the same kind: a block bootstrap.
 
 A cell of the evaluation (one recording, one protocol) is scored on a handful of
-what-ifs: a validation tail of 80 samples at 1 s holds two 30 s outages. The
+what-ifs: a validation tail of 77 scored samples at 1 s holds two 30 s outages. The
 repairs of one what-if share their error's cause (the same drift, the same
 motion, for all six missing pairs), so the unit that is resampled is the
 what-if, with all its repairs and pairs (:attr:`~dvlbridge_lab.evaluation.protocols.Repairs.block`):
