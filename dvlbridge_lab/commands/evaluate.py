@@ -358,6 +358,14 @@ def _table(reports: dict[str, StageReport], durations: Sequence[str]) -> str:
                 for p in ("paper", *durations)
             )
         )
+    if CHAIN in reports:
+        lines.append("")
+        lines.append("the stages that answered the chain's repairs, share of them")
+        answered = reports[CHAIN].answered_by
+        for p in ("paper", *durations):
+            shares = answered.get(p, {})
+            parts = ", ".join(f"{name} {share:.0%}" for name, share in shares.items())
+            lines.append(f"{'paper' if p == 'paper' else 'out' + p + 's':<9}{parts or '-'}")
     lines.append("")
     lines.append("RMSE per missing pair (beams numbered from 1)")
     labels = [pair_label(p) for p in PAIRS]
@@ -460,7 +468,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         out = {
             "estimators": {
-                name: r.as_json() | {"calibration_interval": r.interval_json()}
+                name: r.as_json()
+                | {"calibration_interval": r.interval_json(), "answered_by": r.answers_json()}
                 for name, r in reports.items()
             }
         }

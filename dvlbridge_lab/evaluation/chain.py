@@ -121,8 +121,9 @@ class _Walk:
         if (work := self.pipeline.shadow_round()) is not None:
             work.run()
 
-    def repaired(self, k: int, pair: tuple[int, int]) -> Row:
-        """Sample k with ``pair`` missing, scored against the truth."""
+    def repaired(self, k: int, pair: tuple[int, int]) -> tuple[Row, str]:
+        """Sample k with ``pair`` missing, scored against the truth, and the stage that
+        answered."""
         outputs = self._handle(k, masked_beams(self.rec.beams[k], pair))
         estimate, result = outputs.estimate, outputs.repair
         if estimate is None or not isinstance(result, RepairResult):
@@ -135,7 +136,7 @@ class _Walk:
         missing = list(pair)
         beam_error = result.beams[missing] - self.geometry.matrix[missing] @ truth
         nees = float(error @ np.linalg.solve(estimate.body.covariance, error))
-        return estimate.body.velocity, truth, beam_error, nees
+        return (estimate.body.velocity, truth, beam_error, nees), result.stage
 
 
 def chain_recording(
@@ -154,8 +155,8 @@ def chain_recording(
     walk = _Walk(pipeline, geometry, rec, interval_s)
     samples = {str(d): outage_samples(d, interval_s) for d in durations}
     starts = {d: set(outage_starts(len(rec.beams), m, first=first)) for d, m in samples.items()}
-    paper: dict[tuple[int, int], list[Row]] = {p: [] for p in PAIRS}
-    outage: dict[str, dict[tuple[int, int], list[Row]]] = {
+    paper: dict[tuple[int, int], list[tuple[Row, str]]] = {p: [] for p in PAIRS}
+    outage: dict[str, dict[tuple[int, int], list[tuple[Row, str]]]] = {
         d: {p: [] for p in PAIRS} for d in samples
     }
     paper_at: list[int] = []
@@ -175,12 +176,17 @@ def chain_recording(
                     pipeline.restore(saved)
         walk.measured(k)
     return (
-        {p: collect(r, paper_at) for p, r in paper.items()},
+        {p: _collect(r, paper_at) for p, r in paper.items()},
         {
-            d: {p: collect(r, outage_at[d]) for p, r in by_pair.items()}
+            d: {p: _collect(r, outage_at[d]) for p, r in by_pair.items()}
             for d, by_pair in outage.items()
         },
     )
+
+
+def _collect(answered: Sequence[tuple[Row, str]], blocks: Sequence[int]) -> Repairs:
+    rows = [row for row, _ in answered]
+    return collect(rows, blocks, answered_by=[stage for _, stage in answered])
 
 
 def evaluate_chain(

@@ -19,10 +19,12 @@ eq. 5) and compared with the recording's true velocity.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+import numpy.typing as npt
 
 from dvlbridge.config import DvlConfig
 from dvlbridge.geometry import BeamGeometry
@@ -45,14 +47,17 @@ OUTAGE_DURATIONS = (1, 5, 10, 30)
 PROTOCOLS = ("paper", *(str(d) for d in OUTAGE_DURATIONS))
 #: 1-sigma noise of a measured beam in the covariance (the daemon's default).
 MEASURED_SIGMA = DvlConfig().beam_sigma_m_s
+#: Stage names, one per repair.
+Names = npt.NDArray[np.str_]
 
 
 @dataclass(frozen=True, eq=False)
 class Repairs:
     """Repaired and true velocities (K, 3), the errors of the estimated beams (K, 2), the
     squared normalised velocity errors ``e^T Sigma^-1 e`` (K,), Sigma the velocity
-    covariance the bridge would send with the repair, and the what-if each repair belongs
-    to (K,): the sample a paper repair is made at, the first sample of an outage. The
+    covariance the bridge would send with the repair, the what-if each repair belongs
+    to (K,): the sample a paper repair is made at, the first sample of an outage, and the
+    stage that answered it (K,: the chain's answering stage, a single stage's own name). The
     repairs of one what-if share their error's cause, so they are resampled together
     (:mod:`dvlbridge_lab.evaluation.uncertainty`)."""
 
@@ -61,6 +66,7 @@ class Repairs:
     beam_error: Array
     nees: Array
     block: Indices
+    stage: Names
 
     def metrics(self) -> Metrics:
         return velocity_metrics(self.velocity, self.truth)
@@ -78,7 +84,13 @@ class Repairs:
             np.concatenate([p.beam_error for p in parts]),
             np.concatenate([p.nees for p in parts]),
             np.concatenate([p.block for p in parts]),
+            np.concatenate([p.stage for p in parts]),
         )
+
+    def answered_by(self) -> dict[str, float]:
+        """Each stage that answered: its share of the repairs, the largest first."""
+        counts = Counter(self.stage.tolist())
+        return {name: n / len(self.stage) for name, n in counts.most_common()}
 
     @classmethod
     def across(cls, parts: Sequence[Repairs]) -> Repairs:
@@ -119,15 +131,24 @@ def repair_row(
     return velocity, truth, out[missing] - clean, float(error @ np.linalg.solve(covariance, error))
 
 
-def collect(rows: Sequence[Row], blocks: Sequence[int] | None = None) -> Repairs:
-    """The repairs of ``rows``, the what-if of each in ``blocks`` (default: each its own)."""
+def collect(
+    rows: Sequence[Row],
+    blocks: Sequence[int] | None = None,
+    *,
+    answered_by: str | Sequence[str],
+) -> Repairs:
+    """The repairs of ``rows``, the what-if of each in ``blocks`` (default: each its own), the
+    stage that answered each in ``answered_by`` (one name: every repair)."""
     block = np.asarray(range(len(rows)) if blocks is None else blocks, dtype=np.int64)
-    if len(block) != len(rows):
-        raise ValueError(f"{len(rows)} repairs, but {len(block)} what-ifs")
+    names = [answered_by] * len(rows) if isinstance(answered_by, str) else list(answered_by)
+    if len(block) != len(rows) or len(names) != len(rows):
+        raise ValueError(f"{len(rows)} repairs, but {len(block)} what-ifs and {len(names)} stages")
+    stage = np.array(names, dtype=np.str_)
     if not rows:
-        return Repairs(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), block)
+        empty = np.zeros
+        return Repairs(empty((0, 3)), empty((0, 3)), empty((0, 2)), empty(0), block, stage)
     v, t, e, q = zip(*rows, strict=True)
-    return Repairs(np.array(v), np.array(t), np.array(e), np.array(q), block)
+    return Repairs(np.array(v), np.array(t), np.array(e), np.array(q), block, stage)
 
 
 def heave_means(rec: Recording, geometry: BeamGeometry, interval_s: float) -> list[float | None]:
@@ -196,7 +217,7 @@ def paper_protocol(
             )
             for k in samples
         ]
-        parts.append(collect(rows, samples))
+        parts.append(collect(rows, samples, answered_by=stage.name))
     return Repairs.across(parts)
 
 
@@ -242,7 +263,7 @@ def outage_protocol(
                 history = np.vstack([history[1:], out])
                 rows.append(repair_row(geometry, out, rec.velocity[k], pair, stage.beam_sigma))
                 blocks.append(start)
-        parts.append(collect(rows, blocks))
+        parts.append(collect(rows, blocks, answered_by=stage.name))
     return Repairs.across(parts)
 
 
@@ -251,7 +272,7 @@ class StageReport:
     """One stage's metrics: mean and per pair (paper protocol), mean per outage duration
     (``None``: no outage that long fits in the recordings), and calibration; and per
     protocol that was scored, its repairs summed per what-if, for intervals
-    (:mod:`~dvlbridge_lab.evaluation.uncertainty`)."""
+    (:mod:`~dvlbridge_lab.evaluation.uncertainty`), and the stages that answered them."""
 
     mean: Metrics
     pairs: dict[str, Metrics]
@@ -260,6 +281,8 @@ class StageReport:
     calibration: float  # paper protocol, all pairs
     outage_calibration: dict[str, float | None]
     blocks: dict[str, Blocks]
+    #: Per protocol scored, each answering stage's share of the repairs.
+    answered_by: dict[str, dict[str, float]]
 
     def calibration_interval(self) -> dict[str, Interval | None]:
         """Per protocol, the interval of the calibration over the what-ifs."""
@@ -272,6 +295,11 @@ class StageReport:
         """:meth:`calibration_interval` in the shape of ``as_json()["calibration"]``."""
         value = self.calibration_interval()
         return {"paper": value["paper"], "outage": {d: value[d] for d in self.outage}}
+
+    def answers_json(self) -> dict[str, object]:
+        """:attr:`answered_by` in the shape of ``as_json()["calibration"]``."""
+        value = self.answered_by
+        return {"paper": value["paper"], "outage": {d: value.get(d) for d in self.outage}}
 
     def as_json(self) -> dict[str, object]:
         return {
@@ -294,6 +322,8 @@ def stage_report(
     fitted = {
         d: by_pair for d, by_pair in outage.items() if all(len(r.nees) for r in by_pair.values())
     }
+    scored = {"paper": paper} | fitted
+    joined = {p: Repairs.concatenate(list(by_pair.values())) for p, by_pair in scored.items()}
     return StageReport(
         mean=mean_metrics(pairs.values()),
         pairs=pairs,
@@ -302,13 +332,10 @@ def stage_report(
             d: mean_metrics(r.metrics() for r in by_pair.values()) if d in fitted else None
             for d, by_pair in outage.items()
         },
-        calibration=Repairs.concatenate(list(paper.values())).calibration(),
-        outage_calibration={
-            d: Repairs.concatenate(list(by_pair.values())).calibration() if d in fitted else None
-            for d, by_pair in outage.items()
-        },
-        blocks={"paper": Blocks.of(list(paper.values()))}
-        | {d: Blocks.of(list(by_pair.values())) for d, by_pair in fitted.items()},
+        calibration=joined["paper"].calibration(),
+        outage_calibration={d: joined[d].calibration() if d in fitted else None for d in outage},
+        blocks={p: Blocks.of(list(by_pair.values())) for p, by_pair in scored.items()},
+        answered_by={p: r.answered_by() for p, r in joined.items()},
     )
 
 

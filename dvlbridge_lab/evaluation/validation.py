@@ -134,6 +134,8 @@ class TailScores:
     ratio: dict[str, float | None]  # protocol -> chain / best single stage
     calibration_interval: dict[str, dict[str, Interval | None]]
     ratio_interval: dict[str, Interval | None]  # the best stage found again in each draw
+    #: protocol -> each stage that answered the chain's repairs: its share of them
+    answered_by: dict[str, dict[str, float]]
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -145,6 +147,7 @@ class TailScores:
             "ratio": self.ratio,
             "calibration_interval": self.calibration_interval,
             "ratio_interval": self.ratio_interval,
+            "chain_answered_by": self.answered_by,
         }
 
 
@@ -167,7 +170,9 @@ def tail_scores(tail: Tail, chain: StageReport, stages: Mapping[str, StageReport
     reports = {CHAIN: chain} | dict(stages)
     cal = {n: calibration(r) for n, r in reports.items()}
     cal_spread = {n: r.calibration_interval() for n, r in reports.items()}
-    return TailScores(tail.number, tail.variant, rmse, cal, best, ratio, cal_spread, spread)
+    return TailScores(
+        tail.number, tail.variant, rmse, cal, best, ratio, cal_spread, spread, chain.answered_by
+    )
 
 
 def summary(scores: Sequence[TailScores]) -> dict[str, Any]:
@@ -194,8 +199,18 @@ def summary(scores: Sequence[TailScores]) -> dict[str, Any]:
             "mean_calibration": {e: _means(rows, e, "calibration") for e in estimators},
             "calibration_in_range": {e: _in_range(rows, e) for e in estimators},
             "calibration_clearly_out": {e: _clearly_out(rows, e) for e in estimators},
+            "chain_answered_by": {p: _mean_shares(rows, p) for p in PROTOCOLS},
         }
     return out
+
+
+def _mean_shares(rows: Sequence[TailScores], protocol: str) -> dict[str, float]:
+    """Each stage's share of the chain's repairs in ``protocol``, the mean over the rows that
+    scored it (a stage that did not answer in a row counts 0 there), the largest first."""
+    scored = [s.answered_by[protocol] for s in rows if protocol in s.answered_by]
+    names = {name for shares in scored for name in shares}
+    means = {n: sum(shares.get(n, 0.0) for shares in scored) / len(scored) for n in names}
+    return dict(sorted(means.items(), key=lambda item: -item[1]))
 
 
 def _means(rows: Sequence[TailScores], estimator: str, field: str) -> dict[str, float | None]:
@@ -256,6 +271,14 @@ def _scored(
     return [tail_scores(*row) for row in zip(tails, chains, singles, strict=True)]
 
 
+def _most(shares: Mapping[str, float] | None) -> str:
+    """The stage with the largest share, and the share (``-``: the protocol was not scored)."""
+    if not shares:
+        return "-"
+    name = max(shares, key=shares.__getitem__)
+    return f"{name} {shares[name]:.0%}"
+
+
 def _number(value: float | None, digits: int = 4) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
@@ -270,13 +293,16 @@ def markdown(scores: Sequence[TailScores]) -> str:
             f"**Validation, {variant}: vector RMSE (m/s), mean of the six pairs; chain "
             "(ratio to the best single stage)**",
             "",
-            "| recording | " + " | ".join(PROTOCOLS) + " | best stage (paper / 30) |",
-            "|---" * (len(PROTOCOLS) + 2) + "|",
+            "| recording | "
+            + " | ".join(PROTOCOLS)
+            + " | best stage (paper / 30) | chain answered most by (paper / 30) |",
+            "|---" * (len(PROTOCOLS) + 3) + "|",
         ]
         for s in rows:
             cells = [f"{_number(s.rmse[CHAIN][p])} ({_number(s.ratio[p], 2)})" for p in PROTOCOLS]
             best = f"{s.best.get('paper', '-')} / {s.best.get(PROTOCOLS[-1], '-')}"
-            lines.append(f"| {s.number} | " + " | ".join(cells) + f" | {best} |")
+            most = " / ".join(_most(s.answered_by.get(p)) for p in ("paper", PROTOCOLS[-1]))
+            lines.append(f"| {s.number} | " + " | ".join(cells) + f" | {best} | {most} |")
         within = [
             f"{total['within'][p]} of {total['recordings'][p]}, worst "
             f"{_number(total['worst'][p], 2)}"
@@ -284,8 +310,10 @@ def markdown(scores: Sequence[TailScores]) -> str:
         ]
         above = [f"{total['clearly_above'][p]}" for p in PROTOCOLS]
         lines += [
-            f"| within {RATIO_TARGET} | " + " | ".join(within) + " | |",
-            f"| above {RATIO_TARGET}, {LEVEL:.0%} interval wholly | " + " | ".join(above) + " | |",
+            f"| within {RATIO_TARGET} | " + " | ".join(within) + " | | |",
+            f"| above {RATIO_TARGET}, {LEVEL:.0%} interval wholly | "
+            + " | ".join(above)
+            + " | | |",
             "",
         ]
         lines += [

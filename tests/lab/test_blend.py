@@ -14,9 +14,9 @@ Arr = np.ndarray[Any, Any]
 
 
 def _repairs(velocity: Arr, truth: Arr) -> Repairs:
-    return Repairs(
-        velocity, truth, np.zeros((len(truth), 2)), np.zeros(len(truth)), np.arange(len(truth))
-    )
+    n = len(truth)
+    stage = np.full(n, "blend")
+    return Repairs(velocity, truth, np.zeros((n, 2)), np.zeros(n), np.arange(n), stage)
 
 
 def _noisy(truth: Arr, sigma: float, rng: np.random.Generator) -> Arr:

@@ -25,7 +25,7 @@ def test_calibration_of_independent_beam_errors(
         repair_row(geometry, geometry.matrix @ truth + rng.normal(0.0, sigma), truth, pair, claimed)
         for _ in range(4000)
     ]
-    repairs = collect(rows)
+    repairs = collect(rows, answered_by="stage")
     # E[e^T C^-1 e] = tr(C^-1 C_true), C the claimed velocity covariance
     claimed_sigma = sigma.copy()
     claimed_sigma[list(pair)] = claimed

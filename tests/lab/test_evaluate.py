@@ -26,7 +26,7 @@ from dvlbridge.repair.stages.constrained import (
 from dvlbridge.resources import models_dir
 from dvlbridge.snapir import BeamModel, velocity_csv
 from dvlbridge_lab.commands.evaluate import time_warnings
-from dvlbridge_lab.evaluation.chain import CHAIN
+from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds, learned
 from dvlbridge_lab.evaluation.protocols import (
     evaluate_stage,
@@ -74,7 +74,19 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
     names = set(out["estimators"])
     assert names == {*STAGE_NAMES, "chain"}  # every stage and the chain by default
     for report in out["estimators"].values():
-        assert set(report) == {"mean", "pairs", "outage", "calibration", "calibration_interval"}
+        assert set(report) == {
+            "mean",
+            "pairs",
+            "outage",
+            "calibration",
+            "calibration_interval",
+            "answered_by",
+        }
+        answered = report["answered_by"]
+        assert set(answered) == {"paper", "outage"}
+        assert set(answered["outage"]) == {"1", "5", "10", "30"}
+        for shares in (answered["paper"], *answered["outage"].values()):
+            assert sum(shares.values()) == pytest.approx(1.0)
         assert set(report["calibration"]) == {"paper", "outage"}
         assert set(report["calibration"]["outage"]) == {"1", "5", "10", "30"}
         assert all(
@@ -98,8 +110,11 @@ def test_json_shape(recording_csv: Path, capsys: pytest.CaptureFixture[str]) -> 
         mean_rmse = np.mean([m["rmse"] for m in report["pairs"].values()])
         assert report["mean"]["rmse"] == pytest.approx(mean_rmse)
         assert 0.0 < report["mean"]["rmse"] <= report["mean"]["vector_rmse"] + 1e-12
-    # on a smooth recording the constrained estimator beats the plain average
     est = out["estimators"]
+    for name in STAGE_NAMES:  # a single stage answers every repair itself
+        assert est[name]["answered_by"]["paper"] == {name: 1.0}
+    assert set(est["chain"]["answered_by"]["outage"]["30"]) <= set(STAGE_NAMES)
+    # on a smooth recording the constrained estimator beats the plain average
     assert est["constrained"]["mean"]["vector_rmse"] < est["average"]["mean"]["vector_rmse"]
 
 
@@ -293,6 +308,47 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     assert total["within"]["paper"] == 2 and total["recordings"]["30"] == 2
     assert total["clearly_above"]["paper"] == 0
     assert "| within 1.05 | 2 of 2" in markdown(scores)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FailsOnPair(ConstrainedEstimator):
+    """``constrained``, failing every request with beams 1 and 2 missing."""
+
+    def estimate(self, request: RepairRequest) -> Array:
+        if request.missing == (0, 1):
+            raise RuntimeError("no answer for this pair")
+        return super().estimate(request)
+
+
+def test_the_chains_report_names_the_stage_that_answered_its_repairs() -> None:
+    """The chain's report counts who answered: here the first stage for five pairs of six,
+    the next one where the first fails, in every protocol; a single stage answers itself."""
+    rec = _tail(1, 120, 1.0).recording
+    stages: list[Estimator] = [FailsOnPair(paper_geometry(), 1.0), AverageEstimator(1.0)]
+    settings = ShadowSettings(min_samples=math.inf)  # no shadow verdict, no priors: all trusted
+    chain = chain_factory(stages, ShadowPriors(), settings)
+    report = evaluate_chain(chain, [rec], paper_geometry())
+    assert set(report.answered_by) == {"paper", "1", "5", "10", "30"}
+    for shares in report.answered_by.values():
+        assert shares == pytest.approx({"constrained": 5 / 6, "average": 1 / 6})
+    assert evaluate_stage(stages[1], [rec], paper_geometry()).answered_by["30"] == {"average": 1.0}
+
+
+def test_validation_reports_which_stage_answered_the_chain() -> None:
+    """Each tail names the chain's answering stages per protocol; the summary averages them
+    over the tails and the markdown shows each tail's most frequent one."""
+    tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
+    chain: list[Estimator] = [FailsOnPair(paper_geometry(), 1.0), AverageEstimator(1.0)]
+    stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
+    settings = ShadowSettings(min_samples=math.inf)
+    scores = validate(chain, stages, tails, paper_geometry(), settings=settings, priors="none")
+    for s in scores:
+        assert s.answered_by["paper"] == pytest.approx({"constrained": 5 / 6, "average": 1 / 6})
+        assert s.as_json()["chain_answered_by"] == s.answered_by
+    mean = summary(scores)["1s"]["chain_answered_by"]["30"]
+    assert list(mean) == ["constrained", "average"]  # the largest share first
+    assert mean == pytest.approx({"constrained": 5 / 6, "average": 1 / 6})
+    assert "| constrained 83% / constrained 83% |" in markdown(scores)
 
 
 def test_validations_single_stages_have_the_head_as_their_measured_past() -> None:

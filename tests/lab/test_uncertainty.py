@@ -35,7 +35,7 @@ def _outages(count: int, length: int, seed: int, scale: float = 1.0) -> list[Rep
             beams = GEOMETRY.matrix @ TRUTH + rng.normal(0.0, sigma)
             rows += [repair_row(GEOMETRY, beams, TRUTH, pair, SIGMA)] * length
             blocks += [start * 100] * length
-        by_pair.append(collect(rows, blocks))
+        by_pair.append(collect(rows, blocks, answered_by="stage"))
     return by_pair
 
 
