@@ -135,6 +135,20 @@ def test_text_table_and_selected_estimators(
     # the change of RMSE against the average: none for the average, negative when better
     assert rows["average"][6] == "-"
     assert float(rows["constrained"][6].rstrip("%")) < 0
+    assert "answered the chain's repairs" not in text  # no chain, no such section
+
+
+def test_text_output_lists_the_chains_answering_stages(
+    recording_csv: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["eval", "--estimators", "constrained,chain", "--chain-order", "constrained,average"]
+    assert main([*argv, "--velocity-csv", str(recording_csv)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    start = lines.index("the stages that answered the chain's repairs, share of them")
+    section = {line.split()[0]: line.split()[1:] for line in lines[start + 1 : start + 6]}
+    assert set(section) == {"paper", "out1s", "out5s", "out10s", "out30s"}
+    # on a smooth recording constrained stays trusted, so it answers the chain's repairs
+    assert section["paper"] == ["constrained", "100%"]
 
 
 def test_unknown_estimator_and_missing_file(tmp_path: Path) -> None:
