@@ -20,7 +20,7 @@ eq. 5) and compared with the recording's true velocity.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -293,12 +293,15 @@ class StageReport:
 
     def interval_json(self) -> dict[str, object]:
         """:meth:`calibration_interval` in the shape of ``as_json()["calibration"]``."""
-        value = self.calibration_interval()
-        return {"paper": value["paper"], "outage": {d: value[d] for d in self.outage}}
+        return self._shaped(self.calibration_interval())
 
     def answers_json(self) -> dict[str, object]:
         """:attr:`answered_by` in the shape of ``as_json()["calibration"]``."""
-        value = self.answered_by
+        return self._shaped(self.answered_by)
+
+    def _shaped(self, value: Mapping[str, object]) -> dict[str, object]:
+        """A value per protocol in the shape of ``as_json()["calibration"]`` (``None`` for
+        an outage length that was not scored)."""
         return {"paper": value["paper"], "outage": {d: value.get(d) for d in self.outage}}
 
     def as_json(self) -> dict[str, object]:
