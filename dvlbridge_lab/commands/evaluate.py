@@ -48,6 +48,7 @@ from dvlbridge_lab.evaluation.uncertainty import LEVEL
 from dvlbridge_lab.evaluation.validation import TailScores, markdown, summary, validate
 from dvlbridge_lab.training.dataset import (
     INTERVALS,
+    VALIDATION_FRACTION,
     Recording,
     recording,
     rotation,
@@ -99,6 +100,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=_intervals,
         help="with --loro-models: the sampling intervals (s) the held-out trajectories are "
         f"scored at, comma-separated (default: {','.join(f'{i:g}' for i in INTERVALS)})",
+    )
+    parser.add_argument(
+        "--whole",
+        action="store_true",
+        help="with --loro-models: score each held-out trajectory whole, the chain starting "
+        "cold at its first sample as on a recording given with --velocity-csv, instead of its "
+        "last 20 %% after the first 80 %%",
     )
     parser.add_argument(
         "--shadow",
@@ -270,15 +278,17 @@ def _validation(args: argparse.Namespace, names: Sequence[str]) -> int:
                 order=_order(args),
                 models=args.models,
                 turn=args.tilt,
+                fraction=1.0 if args.whole else VALIDATION_FRACTION,
                 warn=lambda text: sys.stderr.write(f"warning: {text}\n"),
             )
         except (ConfigError, ModelError) as err:
             sys.stderr.write(f"{err}\n")
             return 2
         return _write_validation(args, scores)
-    if args.intervals is not None:
-        sys.stderr.write("--intervals needs --loro-models\n")
-        return 2
+    for given, flag in ((args.intervals is not None, "--intervals"), (args.whole, "--whole")):
+        if given:
+            sys.stderr.write(f"{flag} needs --loro-models\n")
+            return 2
     singles = [n for n in names if n != CHAIN]
     if not singles:
         sys.stderr.write("--validation needs a single stage besides the chain to compare it with\n")

@@ -7,7 +7,9 @@ network's validation RMSE (its ``beam_sigma``). ``dvlbridge eval --validation
 --loro-models DIR`` scores each fold's default chain again on its held-out
 trajectory, with the shipped shadow settings, as recorded and resampled at
 any sampling intervals: the validation that decides, for code or intervals
-the training run did not score. As in the run, the chain's priors are measured
+the training run did not score; with ``--whole``, each held-out recording from its
+first sample, the chain starting cold as on a new recording (the tails are scored
+after the recording's first 80 %). As in the run, the chain's priors are measured
 on the other trajectories' validation tails at the shipped intervals
 (0.5, 1 and 2 s), and the single stages are the chain's own.
 """
@@ -30,7 +32,7 @@ from dvlbridge.repair.shadow import ShadowSettings
 from dvlbridge.repair.stages.onnx import OnnxEstimator, open_session
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.validation import TailScores, held_out
-from dvlbridge_lab.training.dataset import INTERVALS
+from dvlbridge_lab.training.dataset import INTERVALS, VALIDATION_FRACTION
 from dvlbridge_lab.training.model_based import one_network_stages
 from dvlbridge_lab.training.priors import validation_tails
 
@@ -149,13 +151,16 @@ def score_fold(
     model: BeamModel | None = None,
     models: Path | None = None,
     turn: Array | None = None,
+    fraction: float = VALIDATION_FRACTION,
 ) -> tuple[list[Estimator], list[str], list[TailScores]]:
     """The chain of ``order`` (the fold's ``networks`` where it has them, the stages of
     ``models``, by default the shipped ones, otherwise) and each of its stages on the fold's
     held-out trajectory, as recorded and resampled at ``intervals`` (with ``turn``, as a DVL
     mounted turned by it would have measured it), the chain's priors measured on the other
     trajectories' tails at the shipped intervals, as recorded: the stages, the names of
-    those not trained by the fold, the scores."""
+    those not trained by the fold, the scores. What is scored is the held-out recording's
+    last ``fraction``, its start the measured past; with 1, the whole recording, the chain
+    starting cold at its first sample as on a recording given with ``--velocity-csv``."""
     stages, shipped = fold_stages(networks, order, models, geometry)
     others = [n for n in fold.trajectories if n != fold.held_out]
     tails = validation_tails(others, geometry=geometry, model=model, seed=fold.seed)
@@ -166,6 +171,7 @@ def score_fold(
         seed=fold.seed,
         intervals=intervals,
         turn=turn,
+        fraction=fraction,
     )
     return stages, shipped, held_out(stages, tails, fold.held_out, geometry, settings)
 
@@ -179,6 +185,7 @@ def score_kept_folds(
     order: Sequence[str] = DEFAULT_ORDER,
     models: Path | None = None,
     turn: Array | None = None,
+    fraction: float = VALIDATION_FRACTION,
     warn: Callable[[str], object] = lambda _: None,
 ) -> list[TailScores]:
     """:func:`score_fold` of every kept fold. A network of ``order`` the fold did not train
@@ -196,6 +203,7 @@ def score_kept_folds(
             intervals=intervals,
             models=models,
             turn=turn,
+            fraction=fraction,
         )
         if seen := learned(shipped):
             where, has = ("the shipped models", "has") if models is None else (models, "may have")

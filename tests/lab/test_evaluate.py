@@ -27,7 +27,14 @@ from dvlbridge.resources import models_dir
 from dvlbridge.snapir import BeamModel, velocity_csv
 from dvlbridge_lab.commands.evaluate import time_warnings
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
-from dvlbridge_lab.evaluation.folds import FOLD_FILE, Fold, fold_stages, kept_folds, learned
+from dvlbridge_lab.evaluation.folds import (
+    FOLD_FILE,
+    Fold,
+    fold_stages,
+    kept_folds,
+    learned,
+    score_fold,
+)
 from dvlbridge_lab.evaluation.protocols import (
     evaluate_stage,
     heave_means,
@@ -35,16 +42,24 @@ from dvlbridge_lab.evaluation.protocols import (
     paper_protocol,
 )
 from dvlbridge_lab.evaluation.validation import (
+    calibration,
     held_out,
     loro_priors,
     markdown,
     stage_reports,
     summary,
     validate,
+    vector_rmse,
 )
 from dvlbridge_lab.training.dataset import recording, rotation
 from dvlbridge_lab.training.model_based import model_based_stages
-from dvlbridge_lab.training.priors import Tail, age_priors, tail_rmse, validation_tails
+from dvlbridge_lab.training.priors import (
+    Tail,
+    age_priors,
+    shadow_priors,
+    tail_rmse,
+    validation_tails,
+)
 
 PAIRS = {"1,2", "1,3", "1,4", "2,3", "2,4", "3,4"}
 METRICS = {"rmse", "mae", "r2", "vaf", "vector_rmse"}
@@ -435,6 +450,8 @@ def test_rescoring_kept_folds_refuses_what_it_cannot_do(
 ) -> None:
     assert main(["eval", "--validation", "--intervals", "0.75"]) == 2
     assert "--intervals needs --loro-models" in capsys.readouterr().err
+    assert main(["eval", "--validation", "--whole"]) == 2
+    assert "--whole needs --loro-models" in capsys.readouterr().err
     assert main(["eval", "--validation", "--loro-models", str(tmp_path)]) == 2
     assert "no kept folds" in capsys.readouterr().err
     for bad in ("0", "-1,1", "x", "nan"):
@@ -509,6 +526,31 @@ def test_rescoring_kept_folds_refuses_an_unknown_stage(
     argv = ["eval", "--validation", "--loro-models", str(tmp_path), "--chain-order", "bignet"]
     assert main(argv) == 2
     assert "bignet" in capsys.readouterr().err
+
+
+def test_a_fold_scored_whole_is_its_recording_from_the_first_sample_with_the_same_priors() -> None:
+    """``--whole``: the held-out recording is scored from its first sample, the chain starting
+    cold, as ``dvlbridge eval --velocity-csv`` scores a recording; its priors are still those of
+    the other trajectories' tails."""
+    geometry, settings = paper_geometry(), ShadowSettings()
+    fold, order = Fold(2, (1, 2, 3), 0, {}), ["constrained", "average"]
+    stages, _, (whole,) = score_fold(
+        fold, {}, geometry, settings=settings, order=order, intervals=[2.0], fraction=1.0
+    )
+    *_, (tail,) = score_fold(fold, {}, geometry, settings=settings, order=order, intervals=[2.0])
+    others = validation_tails([1, 3], geometry=geometry)
+    priors = shadow_priors(others, [tail_rmse(stages, t, geometry) for t in others])
+    (held,) = validation_tails([2], geometry=geometry, intervals=[2.0], fraction=1.0)
+    assert held.cut == 0
+    chain = evaluate_chain(
+        chain_factory(stages, priors, settings), [held.recording], geometry, intervals=[2.0]
+    )
+    assert whole.rmse[CHAIN] == vector_rmse(chain)
+    assert whole.calibration[CHAIN] == calibration(chain)
+    for stage in stages:
+        alone = evaluate_stage(stage, [held.recording], geometry, intervals=[2.0])
+        assert whole.rmse[stage.name] == vector_rmse(alone)
+    assert tail.rmse[CHAIN]["paper"] != whole.rmse[CHAIN]["paper"]
 
 
 def test_every_model_based_stage_of_the_registry_is_validated_as_one() -> None:
