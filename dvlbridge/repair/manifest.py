@@ -26,9 +26,12 @@ and one writer (:meth:`Manifest.to_json`). Layout (written by ``dvlbridge train`
 outage-age bucket of shadow scoring (:data:`~dvlbridge.repair.shadow.BUCKET_LABELS`):
 the shadow scorer's priors. ``age_beam_rmse_by_interval`` (optional) holds the same
 per sampling interval of the validation recordings, keyed by the interval in seconds
-(``{"0.5": {"1": ..., ...}, "1": {...}, "2": {...}}``). Both were added within format
-2: a reader that does not know them ignores them, and a manifest without them still
-parses.
+(``{"0.5": {"1": ..., ...}, "1": {...}, "2": {...}}``). ``age_scaled_rmse`` and
+``age_scaled_rmse_by_interval`` (optional) hold the same per unit of agitation, the
+priors of the shadow sigma (:class:`~dvlbridge.repair.shadow.ShadowPriors`), measured
+with the agitation floor of the top-level ``agitation_floor_m_s``. All were added
+within format 2: a reader that does not know them ignores them, and a manifest without
+them still parses.
 
 ``split`` (optional, a network) names the same graph cut in two at the tensors that read
 only the history (:class:`SplitEntry`): the bridge runs the history part ahead of the
@@ -47,7 +50,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -160,16 +163,22 @@ class StageEntry:
     details: Mapping[str, Any] = field(default_factory=dict)
     age_beam_rmse: Mapping[str, float] = field(default_factory=dict)
     age_beam_rmse_by_interval: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    age_scaled_rmse: Mapping[str, float] = field(default_factory=dict)
+    age_scaled_rmse_by_interval: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     split: SplitEntry | None = None
+
+    #: The tables of age buckets, each with its per-interval twin.
+    AGE_TABLES: ClassVar[tuple[str, ...]] = ("age_beam_rmse", "age_scaled_rmse")
 
     def __post_init__(self) -> None:
         if not (isinstance(self.beam_sigma, int | float) and self.beam_sigma > 0):
             raise ModelError(f"invalid beam_sigma {self.beam_sigma!r}")
-        _check_ages("age_beam_rmse", self.age_beam_rmse)
-        for interval, ages in self.age_beam_rmse_by_interval.items():
-            if not _positive(_seconds(interval)) or not ages:
-                raise ModelError(f"invalid age_beam_rmse_by_interval key {interval!r}")
-            _check_ages(f"age_beam_rmse_by_interval[{interval}]", ages)
+        for name in self.AGE_TABLES:
+            _check_ages(name, getattr(self, name))
+            for interval, ages in getattr(self, f"{name}_by_interval").items():
+                if not _positive(_seconds(interval)) or not ages:
+                    raise ModelError(f"invalid {name}_by_interval key {interval!r}")
+                _check_ages(f"{name}_by_interval[{interval}]", ages)
         members, weights = list(self.members), list(self.weights)
         if (weights and not members) or len(set(members)) != len(members):
             raise ModelError(f"invalid blend members {members}")
@@ -194,15 +203,17 @@ class StageEntry:
         if self.members:
             out |= {"members": list(self.members), "weights": list(self.weights)}
         out |= {"beam_sigma": self.beam_sigma, "validation": dict(self.validation)}
-        if self.age_beam_rmse:
-            out["age_beam_rmse"] = {b: self.age_beam_rmse[b] for b in BUCKET_LABELS}
-        if self.age_beam_rmse_by_interval:
-            out["age_beam_rmse_by_interval"] = {
-                interval: {b: ages[b] for b in BUCKET_LABELS}
-                for interval, ages in sorted(
-                    self.age_beam_rmse_by_interval.items(), key=lambda kv: _seconds(kv[0])
-                )
-            }
+        for name in self.AGE_TABLES:
+            ages, by_interval = getattr(self, name), getattr(self, f"{name}_by_interval")
+            if ages:
+                out[name] = {b: ages[b] for b in BUCKET_LABELS}
+            if by_interval:
+                out[f"{name}_by_interval"] = {
+                    interval: {b: table[b] for b in BUCKET_LABELS}
+                    for interval, table in sorted(
+                        by_interval.items(), key=lambda kv: _seconds(kv[0])
+                    )
+                }
         if self.details:
             out["details"] = dict(self.details)
         if self.split is not None:
@@ -234,13 +245,7 @@ class StageEntry:
                 members=_strings(data.get("members", []), "blend members"),
                 weights=_numbers(data.get("weights", []), "blend weights"),
                 details=_mapping(data.get("details", {}), "details"),
-                age_beam_rmse=_mapping(data.get("age_beam_rmse", {}), "age_beam_rmse"),
-                age_beam_rmse_by_interval={
-                    interval: _mapping(ages, "age_beam_rmse_by_interval")
-                    for interval, ages in _mapping(
-                        data.get("age_beam_rmse_by_interval", {}), "age_beam_rmse_by_interval"
-                    ).items()
-                },
+                **_age_tables(data, cls.AGE_TABLES),
                 split=None if data.get("split") is None else SplitEntry.from_json(data["split"]),
             )
         except KeyError as err:
@@ -268,6 +273,7 @@ class Manifest:
     stages: Mapping[str, StageEntry | ModelError]
     training: Mapping[str, Any] = field(default_factory=dict)
     provenance: Mapping[str, Any] = field(default_factory=dict)
+    agitation_floor_m_s: float | None = None  # the floor of the age_scaled_rmse tables
 
     def stage(self, name: str) -> StageEntry:
         """Stage ``name``'s entry; :class:`ModelError` if it is absent or did not parse."""
@@ -279,20 +285,26 @@ class Manifest:
         return entry
 
     def shadow_priors(self) -> ShadowPriors:
-        """Every stage's ``age_beam_rmse`` and ``age_beam_rmse_by_interval``, in bucket order
-        (stages without them left out)."""
-        entries = {n: e for n, e in self.stages.items() if isinstance(e, StageEntry)}
-        intervals = {i for e in entries.values() for i in e.age_beam_rmse_by_interval}
+        """Every stage's ``age_beam_rmse`` and ``age_scaled_rmse`` tables, pooled and by
+        interval, in bucket order (stages without them left out)."""
+        entries = [(n, e) for n, e in self.stages.items() if isinstance(e, StageEntry)]
+
+        def pooled(name: str) -> dict[str, tuple[float, ...]]:
+            return {n: _by_bucket(getattr(e, name)) for n, e in entries if getattr(e, name)}
+
+        def by_interval(name: str) -> dict[float, dict[str, tuple[float, ...]]]:
+            tables = [(n, getattr(e, f"{name}_by_interval")) for n, e in entries]
+            intervals = sorted({i for _, t in tables for i in t}, key=_seconds)
+            return {
+                _seconds(i): {n: _by_bucket(t[i]) for n, t in tables if i in t} for i in intervals
+            }
+
         return ShadowPriors(
-            pooled={n: _by_bucket(e.age_beam_rmse) for n, e in entries.items() if e.age_beam_rmse},
-            by_interval={
-                _seconds(i): {
-                    n: _by_bucket(e.age_beam_rmse_by_interval[i])
-                    for n, e in entries.items()
-                    if i in e.age_beam_rmse_by_interval
-                }
-                for i in sorted(intervals, key=_seconds)
-            },
+            pooled=pooled("age_beam_rmse"),
+            by_interval=by_interval("age_beam_rmse"),
+            scaled=pooled("age_scaled_rmse"),
+            scaled_by_interval=by_interval("age_scaled_rmse"),
+            floor_m_s=self.agitation_floor_m_s,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -311,6 +323,8 @@ class Manifest:
                 "beam_angle_deg": g.beam_angle_deg,
                 "matrix": [list(row) for row in g.matrix],
             }
+        if self.agitation_floor_m_s is not None:
+            out["agitation_floor_m_s"] = self.agitation_floor_m_s
         out |= {"training": dict(self.training), "provenance": dict(self.provenance)}
         out["stages"] = {
             name: e.to_json() for name, e in self.stages.items() if isinstance(e, StageEntry)
@@ -333,6 +347,9 @@ class Manifest:
             geometry = _geometry(data.get("geometry"))
             training = _mapping(data.get("training", {}), "training")
             provenance = _mapping(data.get("provenance", {}), "provenance")
+            floor = data.get("agitation_floor_m_s")
+            if floor is not None and not _positive(floor):
+                raise ValueError(f"invalid agitation_floor_m_s {floor!r}")
         except (TypeError, ValueError, KeyError) as err:
             raise ModelError(f"{where}: {err}") from err
         return cls(
@@ -342,6 +359,7 @@ class Manifest:
             stages={str(name): _entry(entry) for name, entry in stages.items()},
             training=training,
             provenance=provenance,
+            agitation_floor_m_s=floor,
         )
 
 
@@ -369,6 +387,16 @@ def _entry(data: object) -> StageEntry | ModelError:
         return StageEntry.from_json(data)
     except ModelError as err:
         return err
+
+
+def _age_tables(data: Mapping[str, Any], names: tuple[str, ...]) -> dict[str, Mapping[str, Any]]:
+    """Each age table of a stage entry and its per-interval twin, as tables (empty: absent)."""
+    out: dict[str, Mapping[str, Any]] = {}
+    for name in names:
+        out[name] = _mapping(data.get(name, {}), name)
+        key = f"{name}_by_interval"
+        out[key] = {i: _mapping(a, key) for i, a in _mapping(data.get(key, {}), key).items()}
+    return out
 
 
 def _geometry(data: object) -> ManifestGeometry | None:

@@ -18,9 +18,9 @@ scores follow the vehicle, the bottom and the sea state.
 **Priors.** Each stage may come with its validation beam RMSE per age bucket
 (``priors``: the manifest's ``age_beam_rmse``, the same quantity the cells hold,
 measured on the validation recordings). Until a cell holds
-:attr:`ShadowSettings.prior_samples` shadow samples, a stage's error there is that
-prior (or, without one, its age-blind ``beam_sigma``). The priors may also come per
-sampling interval (:class:`ShadowPriors`, the manifest's
+:attr:`ShadowSettings.prior_samples` shadow samples, a stage's error there in the trust
+rule is that prior (or, without one, its age-blind ``beam_sigma``). The priors may also
+come per sampling interval (:class:`ShadowPriors`, the manifest's
 ``age_beam_rmse_by_interval``): a network degrades per sample while the buckets are
 in seconds, so a stage's error at an age depends on how often the vehicle samples.
 Once the scorer knows the vehicle's interval (the median of the last
@@ -51,8 +51,11 @@ A stage worse than one of the later trusted stages is untrusted.
 request's cell scaled by the request's agitation: each cell also keeps every
 sample's squared error over ``f^2 + a`` (:func:`agitation`: the mean square change
 per sample of the velocity the two measured beams show; ``f``
-:attr:`ShadowSettings.agitation_floor_m_s`), and the sigma is the square root of that
-mean times the request's own ``f^2 + a``.
+:attr:`ShadowSettings.agitation_floor_m_s`), and the sigma's square is that mean
+times the request's own ``f^2 + a``, as a Student predictive: the prior (the
+manifest's ``age_scaled_rmse``, the same quantity on the validation recordings)
+counts as :attr:`ShadowSettings.prior_dof` samples beside the cell's independent
+ones, and the estimate is widened by how few they are.
 
 The scorer never times anything and owns no thread: :meth:`ShadowScorer.observe`
 returns a :class:`ShadowRound`, one stage call per :meth:`ShadowRound.step` (the
@@ -101,13 +104,26 @@ INTERVALS_KEPT = 9
 _PAPER = paper_geometry()
 
 
+#: Priors of each stage: one value per age bucket (stage -> values).
+PriorTable = Mapping[str, Sequence[float]]
+
+
 @dataclass(frozen=True)
 class ShadowPriors:
     """Each stage's validation beam RMSE per age bucket (stage -> one value per bucket):
-    every sampling interval pooled, and per sampling interval measured (seconds -> ...)."""
+    every sampling interval pooled, and per sampling interval measured (seconds -> ...).
 
-    pooled: Mapping[str, Sequence[float]] = field(default_factory=dict)
-    by_interval: Mapping[float, Mapping[str, Sequence[float]]] = field(default_factory=dict)
+    ``scaled`` and ``scaled_by_interval`` (optional) hold the same per unit of agitation: the
+    root of the mean of each squared error over its request's ``f^2 + a``
+    (:meth:`ShadowScorer.scale`), measured with the agitation floor ``floor_m_s``. A scorer
+    with another floor, or none, cannot scale them and uses the RMSE instead, as it does at
+    an interval (one of ``by_interval``) that ``scaled_by_interval`` lacks."""
+
+    pooled: PriorTable = field(default_factory=dict)
+    by_interval: Mapping[float, PriorTable] = field(default_factory=dict)
+    scaled: PriorTable = field(default_factory=dict)
+    scaled_by_interval: Mapping[float, PriorTable] = field(default_factory=dict)
+    floor_m_s: float | None = None
 
     def nearest(self, interval_s: float) -> float | None:
         """The measured interval nearest to ``interval_s`` on a log scale (None: the pooled
@@ -116,8 +132,11 @@ class ShadowPriors:
             return None
         return min(self.by_interval, key=lambda k: abs(math.log(k / interval_s)))
 
-    def at(self, key: float | None) -> Mapping[str, Sequence[float]]:
+    def at(self, key: float | None) -> PriorTable:
         return self.pooled if key is None else self.by_interval[key]
+
+    def scaled_at(self, key: float | None) -> PriorTable:
+        return self.scaled if key is None else self.scaled_by_interval.get(key, {})
 
 
 @dataclass(frozen=True)
@@ -136,6 +155,12 @@ class ShadowSettings:
     # sample of the velocity the measured beams show (None: the cell's RMSE alone; chosen by
     # leave-one-recording-out)
     agitation_floor_m_s: float | None = 0.006
+    # degrees of freedom the prior is worth in the sigma (Student predictive: more than 2)
+    prior_dof: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not self.prior_dof > 2.0:
+            raise ValueError(f"prior_dof must be more than 2, not {self.prior_dof}")
 
 
 @dataclass(eq=False)
@@ -161,6 +186,12 @@ class _Means:
         ok = np.isfinite(x)
         self.w += ok
         self.s1 += np.where(ok, x, 0.0)
+
+
+#: The largest lag-one autocorrelation an effective count is deflated for.
+_MAX_RHO = 0.99
+#: A variance below this times the mean squared is rounding (of equal values), not a spread.
+_RESOLVED = 1e-9
 
 
 @dataclass(eq=False)
@@ -202,9 +233,24 @@ class _Moments(_Means):
             var = np.maximum(self.s2 / self.w - mean * mean, 0.0)
             n = self.w * self.w / self.w2
             rho = (self.lag / self.lag_w - mean * mean) / var
-            rho = np.clip(np.where(np.isnan(rho), 0.0, rho), 0.0, 0.99)
+            rho = np.clip(np.where(np.isnan(rho), 0.0, rho), 0.0, _MAX_RHO)
             se = np.sqrt(var / (n * (1.0 - rho) / (1.0 + rho)))
         return mean, se, np.where(np.isnan(n), 0.0, n)
+
+    def independent(self, i: int) -> tuple[float, float]:
+        """(mean, independent samples) of entry ``i``: the effective count deflated for the
+        lag-one autocorrelation, ``n (1 - rho) / (1 + rho)`` (0 without a sample). Plain
+        floats: it runs on every repair's path."""
+        w, w2, s1, s2 = (float(a[i]) for a in (self.w, self.w2, self.s1, self.s2))
+        if w <= 0.0:
+            return 0.0, 0.0
+        mean = s1 / w
+        var = max(s2 / w - mean * mean, 0.0)
+        lag_w = float(self.lag_w[i])
+        rho = 0.0
+        if var > _RESOLVED * mean * mean and lag_w > 0.0:  # else rounding, not a variance
+            rho = min(max((float(self.lag[i]) / lag_w - mean * mean) / var, 0.0), _MAX_RHO)
+        return mean, w * w / w2 * (1.0 - rho) / (1.0 + rho)
 
 
 @dataclass(eq=False)
@@ -215,25 +261,25 @@ class _Cell:
     time_s: float | None = None
     squared: _Means = field(init=False)  # mean squared error of the two estimated beams
     paired: _Moments = field(init=False)  # d[i, j] = e_i^2 - e_j^2
-    #: Weighted sum of the squared error over its request's agitation (weights: squared's).
-    scaled: Array = field(init=False)
+    scaled: _Moments = field(init=False)  # the squared error over its request's agitation
+    #: The moments, in what several cells pool.
+    MOMENTS: ClassVar[tuple[str, ...]] = ("squared", "paired", "scaled")
 
     def __post_init__(self) -> None:
         self.squared = _Means((self.stages,))
         self.paired = _Moments((self.stages, self.stages))
-        self.scaled = np.zeros(self.stages)
+        self.scaled = _Moments((self.stages,))
 
     def add(self, time_s: float, squared: Array, forget_s: float, scale: float) -> None:
         """One target's squared errors (one per stage), ``scale`` its request's agitation."""
         if self.time_s is not None:
             f = math.exp(-max(0.0, time_s - self.time_s) / forget_s)
-            self.squared.decay(f)
-            self.paired.decay(f)
-            self.scaled *= f
+            for name in self.MOMENTS:
+                getattr(self, name).decay(f)
         self.time_s = time_s
         self.squared.add(squared)
         self.paired.add(squared[:, None] - squared[None, :])
-        self.scaled += np.where(np.isfinite(squared), squared / scale, 0.0)
+        self.scaled.add(squared / scale)
 
 
 #: How a round asks one stage all its requests: (n, 4) answers, in order.
@@ -370,9 +416,12 @@ class ShadowScorer:
         self._stages = tuple(stages)
         self.names = tuple(s.name for s in self._stages)
         self._priors = priors if isinstance(priors, ShadowPriors) else ShadowPriors(priors or {})
-        self._prior_tables = {
-            key: _prior_table(self.names, self._priors.at(key))
-            for key in (None, *self._priors.by_interval)
+        keys = (None, *self._priors.by_interval)
+        self._prior_tables = {k: _prior_table(self.names, self._priors.at(k)) for k in keys}
+        floor = self.settings.agitation_floor_m_s
+        scalable = floor is not None and self._priors.floor_m_s == floor
+        self._scaled_tables = {
+            k: _prior_table(self.names, self._priors.scaled_at(k) if scalable else {}) for k in keys
         }
         self._sigma = np.array([[s.beam_sigma] for s in self._stages], dtype=np.float64)
         #: The sampling interval whose priors are in use (None: the pooled priors).
@@ -381,6 +430,8 @@ class ShadowScorer:
         self._prior_rmse = self._prior_tables[None]
         #: (stage, bucket): the error until the shadow has samples: the prior, else beam_sigma.
         self._prior_mse = _prior_mse(self._prior_rmse, self._sigma)
+        #: (stage, bucket): the validation RMSE per unit of agitation, NaN where unknown.
+        self._prior_scaled = self._scaled_tables[None]
         self._call = call
         # [pair][bucket]
         self._cells = [[_Cell(len(self._stages)) for _ in BUCKET_LABELS] for _ in PAIRS]
@@ -466,6 +517,7 @@ class ShadowScorer:
         self.prior_interval_s = key
         self._prior_rmse = self._prior_tables[key]
         self._prior_mse = _prior_mse(self._prior_rmse, self._sigma)
+        self._prior_scaled = self._scaled_tables[key]
         self._verdicts.clear()
 
     def _outage_targets(
@@ -562,16 +614,31 @@ class ShadowScorer:
         return 1.0 if floor is None else floor * floor + agitation(request)
 
     def sigma(self, stage: str, request: RepairRequest, age_s: float) -> float:
-        """The beam sigma of ``stage``'s answer to ``request``: its :meth:`rmse`, or with an
-        agitation floor and once the cell has ``prior_samples`` samples, the cell's mean
-        squared error per unit of agitation times the request's."""
+        """The beam sigma of ``stage``'s answer to ``request``, a Student predictive: the
+        prior worth ``prior_dof`` (nu0) samples and the cell's ``nu`` independent samples of
+        the squared error per unit of agitation (mean m), times the request's agitation s,
+
+            sigma^2 = (nu0 p + nu m s) / (nu0 + nu - 2),
+
+        the prior p being the stage's scaled prior times s, else (no scaled prior, or another
+        floor) its prior RMSE squared, else its ``beam_sigma`` squared. Without a floor, s is
+        1 and m the cell's mean squared error. The ``- 2`` is what a variance estimated from
+        few samples needs to be right on average in the normalised error: a cell early in a
+        recording, or holding a handful of shadow outages, widens the covariance."""
         bucket = age_bucket(age_s)
         cell = self._cells[PAIRS.index(request.missing)][bucket]
         i = self.names.index(stage)
-        weight = cell.squared.w[i]
-        if self.settings.agitation_floor_m_s is None or weight < self.settings.prior_samples:
-            return self.rmse(stage, request.missing, age_s)
-        return math.sqrt(float(cell.scaled[i] / weight) * self.scale(request))
+        s = self.scale(request)
+        scaled = float(self._prior_scaled[i, bucket])
+        prior = scaled * scaled * s if math.isfinite(scaled) else float(self._prior_mse[i, bucket])
+        mean, nu = cell.scaled.independent(i)
+        nu0 = self.settings.prior_dof
+        return math.sqrt((nu0 * prior + nu * mean * s) / (nu0 + nu - 2.0))
+
+    def sigma_samples(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
+        """The independent shadow samples (``nu``) behind :meth:`sigma` for this pair and age."""
+        cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
+        return cell.scaled.independent(self.names.index(stage))[1]
 
     def rmse(self, stage: str, pair: tuple[int, int], age_s: float) -> float:
         """The stage's estimated-beam RMSE for this pair and outage age (or its prior)."""
@@ -584,12 +651,14 @@ class ShadowScorer:
         cell = self._cells[PAIRS.index(pair)][age_bucket(age_s)]
         return float(cell.squared.w[self.names.index(stage)])
 
-    def pooled_rmse(self, stage: str) -> tuple[float, ...]:
-        """The stage's shadow RMSE in each age bucket, every pair pooled (NaN: no sample)."""
+    def pooled_rmse(self, stage: str, *, scaled: bool = False) -> tuple[float, ...]:
+        """The stage's shadow RMSE in each age bucket, every pair pooled (NaN: no sample);
+        ``scaled``: its root mean squared error per unit of agitation (:meth:`scale`)."""
         i = self.names.index(stage)
         out = []
         for bucket in range(len(BUCKET_LABELS)):
-            moments = self._pooled_at(bucket).squared
+            cell = self._pooled_at(bucket)
+            moments = cell.scaled if scaled else cell.squared
             out.append(math.sqrt(moments.s1[i] / moments.w[i]) if moments.w[i] > 0 else math.nan)
         return tuple(out)
 
@@ -656,7 +725,7 @@ def _prior_mse(prior_rmse: Array, sigma: Array) -> Array:
     return out
 
 
-def _prior_table(names: Sequence[str], priors: Mapping[str, Sequence[float]]) -> Array:
+def _prior_table(names: Sequence[str], priors: PriorTable) -> Array:
     """(stage, bucket) prior RMSE from ``priors`` (stage -> one value per age bucket)."""
     out = np.full((len(names), len(BUCKET_LABELS)), np.nan)
     for i, name in enumerate(names):
@@ -673,7 +742,7 @@ def _prior_table(names: Sequence[str], priors: Mapping[str, Sequence[float]]) ->
 def _pooled(cells: Sequence[_Cell]) -> _Cell:
     """The cells' moments summed (the evidence of several pairs together)."""
     out = _Cell(cells[0].stages)
-    for moments in ("squared", "paired"):
+    for moments in _Cell.MOMENTS:
         target = getattr(out, moments)
         for name in target.TOTALS:
             setattr(target, name, sum(getattr(getattr(c, moments), name) for c in cells))

@@ -449,6 +449,11 @@ def _plot(
 
 def run(args: argparse.Namespace) -> int:
     logs.configure("auto", "warning")  # stderr: stdout carries the result
+    try:
+        _settings(args)
+    except ValueError as err:
+        sys.stderr.write(f"--shadow: {err}\n")
+        return 2
     names = [n for n in args.estimators.split(",") if n]
     if args.validation:
         return _validation(args, names)

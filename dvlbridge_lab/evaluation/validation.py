@@ -38,7 +38,7 @@ from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
 from dvlbridge_lab.evaluation.chain import CHAIN, chain_factory, evaluate_chain
 from dvlbridge_lab.evaluation.protocols import PROTOCOLS, StageReport, evaluate_stage
 from dvlbridge_lab.evaluation.uncertainty import LEVEL, Interval, outside, ratio_interval
-from dvlbridge_lab.training.priors import Tail, shadow_priors, tail_rmse
+from dvlbridge_lab.training.priors import Tail, shadow_priors, tail_errors
 
 Priors = Literal["loro", "none"]
 #: The chain's target: at most this times the best single stage, per recording.
@@ -58,10 +58,15 @@ def calibration(report: StageReport) -> dict[str, float | None]:
 
 
 def loro_priors(
-    stages: Sequence[Estimator], tails: Sequence[Tail], geometry: BeamGeometry
+    stages: Sequence[Estimator],
+    tails: Sequence[Tail],
+    geometry: BeamGeometry,
+    settings: ShadowSettings,
 ) -> list[ShadowPriors]:
-    """For each tail, the priors measured on the tails of the other trajectories."""
-    per_tail = [tail_rmse(stages, tail, geometry) for tail in tails]
+    """For each tail, the priors measured on the tails of the other trajectories (with the
+    agitation floor of ``settings``)."""
+    floor = settings.agitation_floor_m_s
+    per_tail = [tail_errors(stages, tail, geometry, floor) for tail in tails]
     out = []
     for t in tails:
         others = [(o, r) for o, r in zip(tails, per_tail, strict=True) if o.number != t.number]
@@ -81,7 +86,8 @@ def held_out(
     with networks that never saw ``number``)."""
     held = [t for t in tails if t.number == number]
     others = [t for t in tails if t.number != number]
-    priors = shadow_priors(others, [tail_rmse(stages, t, geometry) for t in others])
+    floor = settings.agitation_floor_m_s
+    priors = shadow_priors(others, [tail_errors(stages, t, geometry, floor) for t in others])
     return _scored(stages, stages, held, geometry, settings=settings, priors=[priors] * len(held))
 
 
@@ -249,7 +255,7 @@ def validate(
 ) -> list[TailScores]:
     """Every tail's scores: the chain of ``chain_stages`` against each of ``stages``."""
     tail_priors = (
-        loro_priors(chain_stages, tails, geometry)
+        loro_priors(chain_stages, tails, geometry, settings)
         if priors == "loro"
         else [ShadowPriors() for _ in tails]
     )

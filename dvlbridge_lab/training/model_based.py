@@ -131,6 +131,8 @@ def write_model_based(
                 entry,
                 age_beam_rmse=old.age_beam_rmse,
                 age_beam_rmse_by_interval=old.age_beam_rmse_by_interval,
+                age_scaled_rmse=old.age_scaled_rmse,
+                age_scaled_rmse_by_interval=old.age_scaled_rmse_by_interval,
             )
             if isinstance(old, StageEntry)
             else entry

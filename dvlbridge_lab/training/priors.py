@@ -9,11 +9,13 @@ A stage's prior in a bucket is the geometric mean over the tails of that RMSE (a
 with no sample in the bucket is left out): every recording weighs the same, as in
 the epoch-selection score, and the ratio of two stages' priors is the geometric mean
 of their ratios on the recordings. The priors are taken over every tail, and over
-the tails of each sampling interval (:func:`shadow_priors`).
+the tails of each sampling interval (:func:`shadow_priors`). The same is measured per
+unit of agitation (the root mean of each squared error over its request's ``f^2 + a``,
+as the cells keep it for the sigma), with the scorer's agitation floor.
 
-:func:`write_age_priors` stores them in the manifest (``age_beam_rmse`` and
-``age_beam_rmse_by_interval``), leaving the model files and every other field as
-they are.
+:func:`write_age_priors` stores them in the manifest (``age_beam_rmse``,
+``age_scaled_rmse``, their ``_by_interval`` twins, and the floor), leaving the model
+files and every other field as they are.
 """
 
 from __future__ import annotations
@@ -32,7 +34,13 @@ from dvlbridge.repair.base import HISTORY, Array, Estimator
 from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
 from dvlbridge.repair.registry import REGISTRY
-from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowPriors, ShadowScorer, ShadowSettings
+from dvlbridge.repair.shadow import (
+    BUCKET_LABELS,
+    PriorTable,
+    ShadowPriors,
+    ShadowScorer,
+    ShadowSettings,
+)
 from dvlbridge.snapir import TRAIN_TRAJECTORIES, BeamModel
 from dvlbridge_lab.evaluation.protocols import heave_means
 from dvlbridge_lab.training.dataset import (
@@ -52,9 +60,26 @@ DESCRIPTION = (
     "the six pairs pooled; age_beam_rmse_by_interval: the same over the tails of each "
     "sampling interval"
 )
+#: The manifest's ``training.age_scaled_rmse``.
+SCALED_DESCRIPTION = (
+    "the same, of the squared estimated-beam error over its request's agitation "
+    "(agitation_floor_m_s squared plus the mean square change per sample of the velocity the "
+    "two measured beams show): the root of its mean"
+)
 
 #: One stage's RMSE per age bucket (NaN: no sample in that bucket).
 BucketRmse = tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class TailErrors:
+    """One tail's shadow errors per stage and age bucket, every pair pooled: the RMSE, and
+    the same per unit of agitation measured with the floor ``floor_m_s`` (none: not scaled,
+    and ``scaled`` empty)."""
+
+    rmse: dict[str, BucketRmse]
+    scaled: dict[str, BucketRmse]
+    floor_m_s: float | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,18 +130,28 @@ def validation_tails(
     return out
 
 
-def tail_rmse(
-    stages: Sequence[Estimator], tail: Tail, geometry: BeamGeometry | None = None
-) -> dict[str, BucketRmse]:
-    """Each stage's shadow RMSE per age bucket on one validation tail (beams of ``geometry``,
-    by default the paper's), without forgetting; the mean heave over the whole recording
-    before each sample, as the daemon's scorer would have it."""
+def tail_errors(
+    stages: Sequence[Estimator],
+    tail: Tail,
+    geometry: BeamGeometry | None = None,
+    floor_m_s: float | None = ShadowSettings.agitation_floor_m_s,
+) -> TailErrors:
+    """Each stage's shadow errors per age bucket on one validation tail (beams of
+    ``geometry``, by default the paper's), without forgetting; the mean heave over the
+    whole recording before each sample, as the daemon's scorer would have it."""
     geometry = geometry or paper_geometry()
-    scorer = ShadowScorer(stages, ShadowSettings(forget_s=math.inf))
+    settings = ShadowSettings(forget_s=math.inf, agitation_floor_m_s=floor_m_s)
+    scorer = ShadowScorer(stages, settings)
     heave = heave_means(tail.recording, geometry, tail.interval_s)[tail.cut :]
     for k, beams in enumerate(tail.tail.beams):
         scorer.observe(k * tail.interval_s, beams, heave_m_s=heave[k]).run()
-    return {s.name: scorer.pooled_rmse(s.name) for s in stages}
+    return TailErrors(
+        rmse={s.name: scorer.pooled_rmse(s.name) for s in stages},
+        scaled={}
+        if floor_m_s is None
+        else {s.name: scorer.pooled_rmse(s.name, scaled=True) for s in stages},
+        floor_m_s=floor_m_s,
+    )
 
 
 def age_priors(per_tail: Sequence[Mapping[str, BucketRmse]]) -> dict[str, BucketRmse]:
@@ -143,12 +178,26 @@ def _geometric_means(per_tail: Sequence[Mapping[str, BucketRmse]]) -> dict[str, 
     return out
 
 
-def shadow_priors(
+def shadow_priors(tails: Sequence[Tail], per_tail: Sequence[TailErrors]) -> ShadowPriors:
+    """The priors over every tail, and over the tails of each sampling interval, plain and
+    per unit of agitation (the tails measured with one floor)."""
+    floors = {e.floor_m_s for e in per_tail}
+    if len(floors) > 1:
+        raise ValueError(f"tails measured with different agitation floors: {floors}")
+    floor = floors.pop() if floors else None
+    pooled, by_interval = _tables(tails, [e.rmse for e in per_tail])
+    if floor is None:
+        return ShadowPriors(pooled=pooled, by_interval=by_interval)
+    scaled, scaled_by_interval = _tables(tails, [e.scaled for e in per_tail])
+    return ShadowPriors(pooled, by_interval, scaled, scaled_by_interval, floor)
+
+
+def _tables(
     tails: Sequence[Tail], per_tail: Sequence[Mapping[str, BucketRmse]]
-) -> ShadowPriors:
-    """The priors over every tail, and over the tails of each sampling interval. A bucket
-    that no tail of an interval reaches (at 2 s, no sample is 1 s old) takes the pooled
-    prior: the vehicle does not meet that age either."""
+) -> tuple[dict[str, BucketRmse], dict[float, dict[str, BucketRmse]]]:
+    """(over every tail, over the tails of each interval). A bucket that no tail of an
+    interval reaches (at 2 s, no sample is 1 s old) takes the pooled prior: the vehicle
+    does not meet that age either."""
     pooled = age_priors(per_tail)
     by_interval: dict[float, dict[str, BucketRmse]] = {}
     for interval in sorted({t.interval_s for t in tails}):
@@ -158,36 +207,47 @@ def shadow_priors(
             for name, row in _geometric_means(rows).items()
             if name in pooled
         }
-    return ShadowPriors(pooled=pooled, by_interval=by_interval)
+    return pooled, by_interval
 
 
 def with_age_priors(manifest: Manifest, priors: ShadowPriors) -> Manifest:
-    """``manifest`` with each stage's ``age_beam_rmse`` and ``age_beam_rmse_by_interval``
-    set from ``priors``."""
+    """``manifest`` with each stage's ``age_beam_rmse``, ``age_scaled_rmse`` and their
+    ``_by_interval`` twins set from ``priors``, and the floor the scaled ones were measured
+    with (a stage ``priors`` does not hold keeps its tables)."""
 
     def by_bucket(values: Sequence[float]) -> dict[str, float]:
         return dict(zip(BUCKET_LABELS, values, strict=True))
 
+    def tables(
+        name: str, pooled: PriorTable, by_interval: Mapping[float, PriorTable]
+    ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+        return by_bucket(pooled[name]) if name in pooled else {}, {
+            f"{interval:g}": by_bucket(table[name])
+            for interval, table in by_interval.items()
+            if name in table
+        }
+
     def entry_with(name: str, entry: StageEntry) -> StageEntry:
-        pooled = priors.pooled.get(name)
+        if name not in priors.pooled:
+            return entry
+        rmse, rmse_by_interval = tables(name, priors.pooled, priors.by_interval)
+        scaled, scaled_by_interval = tables(name, priors.scaled, priors.scaled_by_interval)
         return replace(
             entry,
-            age_beam_rmse=entry.age_beam_rmse if pooled is None else by_bucket(pooled),
-            age_beam_rmse_by_interval={
-                f"{interval:g}": by_bucket(table[name])
-                for interval, table in priors.by_interval.items()
-                if name in table
-            }
-            or entry.age_beam_rmse_by_interval,
+            age_beam_rmse=rmse,
+            age_beam_rmse_by_interval=rmse_by_interval,
+            age_scaled_rmse=scaled,
+            age_scaled_rmse_by_interval=scaled_by_interval,
         )
 
     stages = {
         name: entry_with(name, entry) if isinstance(entry, StageEntry) else entry
         for name, entry in manifest.stages.items()
     }
-    return replace(
-        manifest, stages=stages, training={**manifest.training, "age_beam_rmse": DESCRIPTION}
-    )
+    training = {**manifest.training, "age_beam_rmse": DESCRIPTION}
+    if priors.floor_m_s is not None:
+        training["age_scaled_rmse"] = SCALED_DESCRIPTION
+    return replace(manifest, stages=stages, training=training, agitation_floor_m_s=priors.floor_m_s)
 
 
 def write_age_priors(
@@ -202,7 +262,7 @@ def write_age_priors(
     stages = [s for s in load_stages(names, directory) if not isinstance(s, UnavailableStage)]
     per_tail = []
     for tail in tails:
-        per_tail.append(tail_rmse(stages, tail))
+        per_tail.append(tail_errors(stages, tail))
         progress.write(f"age priors: trajectory {tail.number} at {tail.variant} done\n")
         progress.flush()
     priors = shadow_priors(tails, per_tail)
@@ -210,6 +270,9 @@ def write_age_priors(
     write_manifest(directory, updated)
     tables = {"every interval": priors.pooled} | {
         f"{i:g} s": table for i, table in priors.by_interval.items()
+    }
+    tables |= {"every interval, per unit of agitation": priors.scaled} | {
+        f"{i:g} s, per unit of agitation": table for i, table in priors.scaled_by_interval.items()
     }
     for label, table in tables.items():
         for name, values in table.items():

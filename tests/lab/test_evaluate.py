@@ -57,7 +57,7 @@ from dvlbridge_lab.training.priors import (
     Tail,
     age_priors,
     shadow_priors,
-    tail_rmse,
+    tail_errors,
     validation_tails,
 )
 
@@ -283,10 +283,20 @@ def test_age_priors_are_geometric_means_over_the_tails_that_have_samples() -> No
 
 def test_a_drifting_stage_has_a_larger_prior_in_longer_outages() -> None:
     stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
-    rmse = tail_rmse(stages, _tail(1, 300, 1.0))
-    assert set(rmse) == {"constrained", "average"}
-    constrained = rmse["constrained"]
-    assert all(np.isfinite(constrained)) and constrained[3] > 2 * constrained[0]
+    errors = tail_errors(stages, _tail(1, 300, 1.0))
+    assert set(errors.rmse) == set(errors.scaled) == {"constrained", "average"}
+    for table in (errors.rmse, errors.scaled):
+        constrained = table["constrained"]
+        assert all(np.isfinite(constrained)) and constrained[3] > 2 * constrained[0]
+    assert errors.floor_m_s == ShadowSettings().agitation_floor_m_s
+    # per unit of agitation: the RMSE over the floor at least (the agitation is never below it)
+    floor = ShadowSettings().agitation_floor_m_s
+    assert floor is not None
+    assert all(
+        s < r / floor for s, r in zip(errors.scaled["constrained"], constrained, strict=True)
+    )
+    unscaled = tail_errors(stages, _tail(1, 300, 1.0), floor_m_s=None)
+    assert unscaled.rmse == errors.rmse and unscaled.scaled == {}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -307,7 +317,7 @@ def test_a_tails_prior_is_scored_with_the_mean_heave_of_the_whole_recording() ->
     tail = _tail(1, 200, 1.0)
     geometry = paper_geometry()
     stage = AskedHeave(geometry, 0.01)
-    tail_rmse([stage], tail, geometry)
+    tail_errors([stage], tail, geometry)
     asked = stage.asked
     means = heave_means(tail.recording, geometry, 1.0)
     first_round = tail.cut + 3  # the first sample with a measured history before it
@@ -321,9 +331,12 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     (1 mm/s: it runs inside the pipeline, on the ensembles the DVL would send)."""
     tails = [_tail(1, 200, 1.0), _tail(2, 200, 1.0)]
     stages: list[Estimator] = [ConstrainedEstimator(paper_geometry(), 1.0), AverageEstimator(1.0)]
-    priors = loro_priors(stages, tails, paper_geometry())
-    other = age_priors([tail_rmse(stages, tails[1])])  # only the other trajectory's
-    assert priors[0] == ShadowPriors(other, {1.0: other})
+    settings = ShadowSettings()
+    priors = loro_priors(stages, tails, paper_geometry(), settings)
+    other = tail_errors(stages, tails[1])  # only the other trajectory's
+    rmse, scaled = age_priors([other.rmse]), age_priors([other.scaled])
+    floor = settings.agitation_floor_m_s
+    assert priors[0] == ShadowPriors(rmse, {1.0: rmse}, scaled, {1.0: scaled}, floor)
     scores = validate(
         stages[:1], stages, tails, paper_geometry(), settings=ShadowSettings(), priors="loro"
     )
@@ -466,6 +479,11 @@ def test_validation_of_the_chain_alone_says_what_it_needs(
     assert "needs a single stage besides the chain" in capsys.readouterr().err
 
 
+def test_a_shadow_setting_out_of_its_range_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "--validation", "--shadow", "prior_dof=2"]) == 2
+    assert "--shadow: prior_dof must be more than 2" in capsys.readouterr().err
+
+
 def test_shadow_settings_reach_the_chain(
     recording_csv: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -539,7 +557,7 @@ def test_a_fold_scored_whole_is_its_recording_from_the_first_sample_with_the_sam
     )
     *_, (tail,) = score_fold(fold, {}, geometry, settings=settings, order=order, intervals=[2.0])
     others = validation_tails([1, 3], geometry=geometry)
-    priors = shadow_priors(others, [tail_rmse(stages, t, geometry) for t in others])
+    priors = shadow_priors(others, [tail_errors(stages, t, geometry) for t in others])
     (held,) = validation_tails([2], geometry=geometry, intervals=[2.0], fraction=1.0)
     assert held.cut == 0
     chain = evaluate_chain(

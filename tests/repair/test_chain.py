@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -375,13 +376,22 @@ def test_model_based_fallback_answers_inline_after_an_overrun() -> None:
 
 def test_the_manifests_age_priors_reach_the_trust_rule_and_the_sigma(tmp_path: Path) -> None:
     """By its priors, constrained drifts in long outages where the average holds: before any
-    shadow sample, the chain skips it there (counted untrusted) and keeps it one step ahead."""
+    shadow sample, the chain skips it there (counted untrusted) and keeps it one step ahead.
+    The sigma is the prior worth three samples (widened by sqrt(3)): the average's per unit
+    of agitation, times the request's, constrained's, which has none, as it is."""
     priors = {"constrained": (0.01, 0.02, 0.04, 0.08), "average": (0.05, 0.05, 0.05, 0.05)}
+    scaled = {"average": dict.fromkeys(BUCKET_LABELS, 2.0)}
     stages: dict[str, StageEntry | ModelError] = {
-        name: StageEntry(beam_sigma=0.03, age_beam_rmse=dict(zip(BUCKET_LABELS, p, strict=True)))
+        name: StageEntry(
+            beam_sigma=0.03,
+            age_beam_rmse=dict(zip(BUCKET_LABELS, p, strict=True)),
+            age_scaled_rmse=scaled.get(name, {}),
+        )
         for name, p in priors.items()
     }
-    write_manifest(tmp_path, Manifest(history=3, pairs=PAIRS, geometry=None, stages=stages))
+    floor = ShadowSettings().agitation_floor_m_s
+    manifest = Manifest(3, PAIRS, None, stages, agitation_floor_m_s=floor)
+    write_manifest(tmp_path, manifest)
     chain = build_chain(
         ["constrained", "average"], BUDGET, InlineStageRunner(), tmp_path, shadow=ShadowSettings()
     )
@@ -389,11 +399,12 @@ def test_the_manifests_age_priors_reach_the_trust_rule_and_the_sigma(tmp_path: P
     chain.shadow.observe(0.0, np.array([0.5, 0.4, -0.3, -0.2])).run()  # measured at 0 s
     one_step = chain.repair(make_request(), 1.0)
     assert isinstance(one_step, RepairResult) and one_step.stage == "constrained"
-    assert one_step.beam_sigma == pytest.approx(0.01)  # its prior one step ahead
+    assert one_step.beam_sigma == pytest.approx(0.01 * math.sqrt(3.0))  # its prior, 1 step
     late = chain.repair(make_request(), 20.0)
     assert isinstance(late, RepairResult)
     assert outcomes(late) == [("constrained", "untrusted"), ("average", "ok")]
-    assert late.beam_sigma == pytest.approx(0.05)
+    agitated = math.sqrt(chain.shadow.scale(make_request()))
+    assert late.beam_sigma == pytest.approx(2.0 * agitated * math.sqrt(3.0))
     assert chain.counts[("constrained", Outcome.UNTRUSTED)] == 1
     fresh = chain.with_shadow(ShadowSettings()).repair(make_request(), 5.0)  # nothing measured
     assert isinstance(fresh, RepairResult) and fresh.stage == "average"

@@ -129,3 +129,32 @@ def test_age_priors_by_sampling_interval_round_trip_and_are_checked(tmp_path: Pa
         data["stages"]["constrained"]["age_beam_rmse_by_interval"] = bad
         with pytest.raises(ModelError, match="age_beam_rmse_by_interval"):
             Manifest.from_json(data).stage("constrained")
+
+
+def test_age_priors_per_unit_of_agitation_round_trip_with_their_floor(tmp_path: Path) -> None:
+    data = shipped()
+    ages = {"1": 0.1, "2-5": 0.2, "6-10": 0.3, "11-30": 0.4}
+    for entry in data["stages"].values():
+        for key in ("age_beam_rmse_by_interval", "age_scaled_rmse", "age_scaled_rmse_by_interval"):
+            entry.pop(key, None)
+    data["stages"]["constrained"]["age_beam_rmse_by_interval"] = {"2": ages, "0.5": ages}
+    data["stages"]["constrained"]["age_scaled_rmse"] = {**ages, "1": 5.0}
+    data["stages"]["constrained"]["age_scaled_rmse_by_interval"] = {"2": ages, "0.5": ages}
+    data["agitation_floor_m_s"] = 0.006
+    manifest = Manifest.from_json(data)
+    priors = manifest.shadow_priors()
+    assert priors.scaled == {"constrained": (5.0, 0.2, 0.3, 0.4)}
+    assert priors.scaled_by_interval == {
+        0.5: {"constrained": (0.1, 0.2, 0.3, 0.4)},
+        2.0: {"constrained": (0.1, 0.2, 0.3, 0.4)},
+    }
+    assert priors.floor_m_s == manifest.agitation_floor_m_s == 0.006
+    write_manifest(tmp_path, manifest)
+    assert read_manifest(tmp_path).shadow_priors() == priors
+    for bad in ({"fast": ages}, {"2": {"1": 0.1}}):
+        data["stages"]["constrained"]["age_scaled_rmse_by_interval"] = bad
+        with pytest.raises(ModelError, match="age_scaled_rmse_by_interval"):
+            Manifest.from_json(data).stage("constrained")
+    data["agitation_floor_m_s"] = -1.0
+    with pytest.raises(ModelError, match="agitation_floor_m_s"):
+        Manifest.from_json(data)

@@ -369,7 +369,7 @@ def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() ->
     request = RepairRequest(np.tile(BEAMS, (3, 1)), np.array([np.nan, np.nan, -0.5, -1.0]), (0, 1))
     first = chain.repair(request, 1.0)
     assert isinstance(first, RepairResult) and first.stage == "bad"
-    assert first.beam_sigma == pytest.approx(0.05)  # the prior
+    assert first.beam_sigma == pytest.approx(0.05 * math.sqrt(3.0))  # the prior, widened
     feed(chain.shadow, 200)
     result = chain.repair(request, 200.0)
     assert isinstance(result, RepairResult)
@@ -377,11 +377,21 @@ def test_chain_skips_an_untrusted_stage_and_takes_its_sigma_from_the_shadow() ->
         ("bad", Outcome.UNTRUSTED),
         ("good", Outcome.OK),
     ]
-    assert result.beam_sigma == pytest.approx(0.01)
+    assert result.beam_sigma == pytest.approx(_student(chain.shadow, "good", 0.05, 0.01))
+    assert 0.01 < result.beam_sigma < 0.02  # the shadow's error, widened a little
     assert chain.counts[("bad", Outcome.UNTRUSTED)] == 1
     # without a time the chain does not consult the shadow: every stage trusted
     plain = chain.repair(request)
     assert isinstance(plain, RepairResult) and plain.stage == "bad"
+
+
+def _student(
+    shadow: ShadowScorer, stage: str, prior: float, error: float, pair: tuple[int, int] = PAIRS[0]
+) -> float:
+    """The sigma of a stage whose shadow error is ``error`` on steady beams, its prior (no
+    scaled one) ``prior``: a Student predictive with the prior worth three samples."""
+    nu = shadow.sigma_samples(stage, pair, 1.0)
+    return math.sqrt((3.0 * prior**2 + nu * error**2) / (nu + 1.0))
 
 
 def _ensemble(n: int, drop: tuple[int, ...] = ()) -> Ensemble:
@@ -410,7 +420,10 @@ def test_pipeline_hands_out_shadow_rounds_and_repairs_with_their_trust() -> None
     assert isinstance(repaired.repair, RepairResult)
     assert [a.outcome for a in repaired.repair.attempts] == [Outcome.UNTRUSTED, Outcome.OK]
     assert repaired.estimate is not None
-    assert repaired.estimate.body.beam_sigma == pytest.approx(0.01)  # good's shadow RMSE
+    # good's shadow RMSE, with the prior worth three of its samples
+    shadow = chain.shadow
+    sigma = _student(shadow, "good", 0.05, 0.01, (0, 3))
+    assert repaired.estimate.body.beam_sigma == pytest.approx(sigma, rel=1e-4)
     verdict = pipeline.shadow_round()
     assert verdict is not None and verdict.pending == 1  # the next repair's verdict
     pipeline.mark_discontinuity()  # the shadows restart with the history
@@ -511,7 +524,10 @@ def _heaving(rng: np.random.Generator, n: int) -> list[Array]:
 
 @pytest.mark.parametrize("floor", [None, 0.0003])
 def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | None) -> None:
-    scorer = ShadowScorer([Offset("hold", 0.0)], ShadowSettings(agitation_floor_m_s=floor))
+    # the hold's error per unit of agitation, about what its shadow finds (its prior)
+    priors = ShadowPriors(scaled={"hold": (1.25,) * 4}, floor_m_s=0.0003)
+    settings = ShadowSettings(agitation_floor_m_s=floor)
+    scorer = ShadowScorer([Offset("hold", 0.0)], settings, priors=priors)
     beams = _heaving(np.random.default_rng(5), 400)
     for k, b in enumerate(beams):
         scorer.observe(float(k), b, PAPER).run()
@@ -520,8 +536,8 @@ def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | No
     agitated = RepairRequest.masking(np.array(beams[-4:-1]), beams[-1], pair, PAPER)
     assert agitation(agitated) / agitation(calm) == pytest.approx(400.0)
     low, high = (scorer.sigma("hold", r, 1.0) for r in (calm, agitated))
-    if floor is None:  # the cell's RMSE, whatever the request
-        assert low == high == scorer.rmse("hold", pair, 1.0)
+    if floor is None:  # the cell's RMSE and the unscaled prior, whatever the request
+        assert low == high > scorer.rmse("hold", pair, 1.0)
     else:  # the hold's error is the beams' step (both steps well above the floor)
         assert low == pytest.approx(0.001 * COS_BEAM, rel=0.2)
         assert high == pytest.approx(0.02 * COS_BEAM, rel=0.2)
@@ -624,3 +640,51 @@ def test_a_shadow_outage_keeps_the_mean_heave_it_began_with_as_a_real_one_does()
         assert one_step == pytest.approx(0.01 * k)
         assert len(outages) == len(PAIRS)
         assert outages == pytest.approx([0.01 * first] * len(PAIRS))
+
+
+def test_a_cold_start_widens_the_prior_and_the_shadow_takes_over_as_its_samples_grow() -> None:
+    floor = 0.006
+    priors = ShadowPriors(scaled={"a": (2.0,) * 4}, floor_m_s=floor)
+    scorer = ShadowScorer(
+        [Offset("a", 0.003)], ShadowSettings(agitation_floor_m_s=floor), priors=priors
+    )
+    request = RepairRequest(np.tile(BEAMS, (3, 1)), np.array([np.nan, np.nan, -0.5, -1.0]), (0, 1))
+    assert scorer.scale(request) == pytest.approx(floor**2)  # steady beams: the floor alone
+    # no sample: the scaled prior at the request's agitation, worth three samples: sqrt(3 / 1)
+    assert scorer.sigma("a", request, 1.0) == pytest.approx(2.0 * floor * math.sqrt(3.0))
+    sigmas = []
+    for block in range(10):
+        feed(scorer, 100, start=100.0 * block)
+        sigmas.append(scorer.sigma("a", request, 1.0))
+    assert sigmas == sorted(sigmas, reverse=True)
+    nu = scorer.sigma_samples("a", PAIRS[0], 1.0)
+    assert nu > 50
+    prior = (2.0 * floor) ** 2
+    assert sigmas[-1] == pytest.approx(math.sqrt((3.0 * prior + nu * 0.003**2) / (nu + 1.0)))
+    assert 0.003 < sigmas[-1] < 0.0035  # the shadow's error, the prior still weighing a little
+    # a scorer with another floor cannot scale these priors: the stage's beam_sigma instead
+    other = ShadowScorer(
+        [Offset("a", 0.003)], ShadowSettings(agitation_floor_m_s=0.003), priors=priors
+    )
+    assert other.sigma("a", request, 1.0) == pytest.approx(0.05 * math.sqrt(3.0))
+
+
+def test_correlated_shadow_errors_count_as_fewer_samples() -> None:
+    """The same errors, in runs of twenty or alternating: in runs, each tells little that the
+    one before did not, and the sigma has fewer independent samples behind it."""
+    small, large = np.array([0.001, 0.001, -0.001, -0.001]), np.array([0.02, 0.02, -0.02, -0.02])
+    counts = []
+    for run in (20, 1):
+        scorer = ShadowScorer([Offset("hold", 0.0)], ShadowSettings(agitation_floor_m_s=None))
+        beams = BEAMS.copy()
+        for k in range(600):
+            beams = beams + (small if (k // run) % 2 == 0 else large) * (-1) ** k
+            scorer.observe(float(k), beams.copy()).run()
+        counts.append(scorer.sigma_samples("hold", PAIRS[0], 1.0))
+    in_runs, alternating = counts
+    assert alternating > 2 * in_runs > 0
+
+
+def test_a_prior_worth_two_samples_or_fewer_is_refused() -> None:
+    with pytest.raises(ValueError, match="prior_dof"):
+        ShadowSettings(prior_dof=2.0)
