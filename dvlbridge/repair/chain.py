@@ -369,7 +369,7 @@ def load_chain_stages(
     order: Sequence[str], models_dir: Path | None = None, geometry: BeamGeometry | None = None
 ) -> tuple[list[Estimator | UnavailableStage], ShadowPriors]:
     """(:func:`load_stages`, the shadow priors of the manifest: its ``age_beam_rmse`` and
-    ``age_beam_rmse_by_interval``)."""
+    ``age_scaled_rmse`` tables, pooled and by interval, and their agitation floor)."""
     if problems := order_problems(order):
         raise ConfigError(problems)
     directory = shipped_models_dir() if models_dir is None else models_dir

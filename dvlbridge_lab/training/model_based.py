@@ -129,10 +129,11 @@ def write_model_based(
         stages[name] = (
             replace(
                 entry,
-                age_beam_rmse=old.age_beam_rmse,
-                age_beam_rmse_by_interval=old.age_beam_rmse_by_interval,
-                age_scaled_rmse=old.age_scaled_rmse,
-                age_scaled_rmse_by_interval=old.age_scaled_rmse_by_interval,
+                **{
+                    key: getattr(old, key)
+                    for name in StageEntry.AGE_TABLES
+                    for key in (name, f"{name}_by_interval")
+                },
             )
             if isinstance(old, StageEntry)
             else entry

@@ -29,7 +29,7 @@ from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.protocols import evaluate_stage
 from dvlbridge_lab.training.dataset import VALIDATION_FRACTION, snapir_recordings, split
-from dvlbridge_lab.training.model_based import model_based_stages
+from dvlbridge_lab.training.model_based import model_based_stages, write_model_based
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
@@ -188,6 +188,25 @@ def test_update_trains_only_the_named_networks_and_keeps_the_others(tmp_path: Pa
     assert "update" in after.provenance
     chain = build_chain(["libeamsnet", "outagenet"], 1.0, InlineStageRunner(), out)
     assert chain.unavailable == ()
+
+
+def test_validating_the_model_based_stages_again_keeps_their_shadow_priors(tmp_path: Path) -> None:
+    ages = dict.fromkeys(BUCKET_LABELS, 0.1)
+    tables = {
+        "age_beam_rmse": ages,
+        "age_beam_rmse_by_interval": {"1": ages},
+        "age_scaled_rmse": dict.fromkeys(BUCKET_LABELS, 2.0),
+        "age_scaled_rmse_by_interval": {"1": dict.fromkeys(BUCKET_LABELS, 3.0)},
+    }
+    old = StageEntry(beam_sigma=0.1, **tables)  # type: ignore[arg-type]
+    stages: dict[str, StageEntry | ModelError] = {"constrained": old}
+    write_manifest(tmp_path, Manifest(history=3, pairs=PAIRS, geometry=None, stages=stages))
+    geometry = paper_geometry()
+    _, validation = split(snapir_recordings([1], geometry, BeamModel(), 0)[0], VALIDATION_FRACTION)
+    entry = write_model_based(tmp_path, [validation], geometry).stage("constrained")
+    assert entry.beam_sigma != old.beam_sigma  # validated again
+    for key, table in tables.items():
+        assert getattr(entry, key) == table
 
 
 def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
