@@ -74,8 +74,9 @@ LOAD_PROCESSES = 2
 #: The DVL's serial line: 115200 baud, 8N1 (ten bit times per byte).
 BAUD = 115_200
 BITS_PER_BYTE = 10
-#: The process a loaded run competes with.
-CPU_HOG = "while True:\n    pass\n"
+#: The process a loaded run competes with, given the process id of the one that starts it: it
+#: ends when that process is gone (a benchmark killed outright leaves no loop behind).
+CPU_HOG = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    pass\n"
 #: The kernel's share: writes of one ensemble's size to a bare pty, and the time between them.
 PTY_WRITES, PTY_INTERVAL_S = 300, 0.02
 
@@ -128,7 +129,8 @@ def pty_wakeup_s(nbytes: int, writes: int = PTY_WRITES) -> list[float]:
 @contextlib.contextmanager
 def cpu_load(processes: int) -> Iterator[None]:
     """``processes`` busy loops at normal priority for the duration of the block."""
-    hogs = [subprocess.Popen([sys.executable, "-c", CPU_HOG]) for _ in range(processes)]
+    command = [sys.executable, "-c", CPU_HOG, str(os.getpid())]
+    hogs = [subprocess.Popen(command) for _ in range(processes)]
     try:
         yield
     finally:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -47,9 +48,20 @@ def stage_order(text: str) -> tuple[str, ...]:
     return order
 
 
+def exit_on_sigterm() -> None:
+    """Make SIGTERM end the benchmark as an exception does, so that the daemon, the simulator
+    and the load processes it started are stopped on the way out (exit code 143)."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+
+
 def run(args: argparse.Namespace) -> int:
     from dvlbridge_lab.bench import BenchError, run_bench, targets_table  # noqa: PLC0415
 
+    exit_on_sigterm()
     logs.configure("auto", "warning")  # stderr: stdout carries the result
     try:
         result = run_bench(

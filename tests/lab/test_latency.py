@@ -17,7 +17,15 @@ import pytest
 from dvlbridge.pd0 import decode_all
 from dvlbridge_lab.bench import BenchError
 from dvlbridge_lab.harness import _kv_line
-from dvlbridge_lab.latency import BAUD, ClockOffset, daemon_us, match, pty_wakeup_s, wire_ms
+from dvlbridge_lab.latency import (
+    BAUD,
+    CPU_HOG,
+    ClockOffset,
+    daemon_us,
+    match,
+    pty_wakeup_s,
+    wire_ms,
+)
 
 
 def test_wire_time_of_an_ensemble() -> None:
@@ -101,3 +109,49 @@ def test_daemon_steps_are_summarised_per_kind_of_ensemble() -> None:
     assert out["measured"]["e2e_us"]["max"] == 1000.0
     assert out["measured"]["outside_us"]["p50"] == 450.0
     assert out["repaired"]["outside_us"]["p50"] == 290.0
+
+
+#: Starts a process that starts a load process and exits at once, leaving it behind; being the
+#: subreaper, it then waits for the load process to end and says so.
+ORPHANED_LOAD = """
+import ctypes, os, subprocess, sys
+ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
+starter = (
+    "import os, subprocess, sys; "
+    "print(subprocess.Popen([sys.executable, '-c', sys.argv[1], str(os.getpid())]).pid)"
+)
+out = subprocess.run(
+    [sys.executable, "-c", starter, sys.argv[1]], stdout=subprocess.PIPE, text=True, check=True
+)
+os.waitpid(int(out.stdout), 0)
+print("ended")
+"""
+
+
+def test_a_load_process_ends_when_the_process_that_started_it_is_gone() -> None:
+    done = subprocess.run(
+        [sys.executable, "-c", ORPHANED_LOAD, CPU_HOG],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == "ended\n"
+
+
+def test_sigterm_ends_the_benchmark_through_its_clean_up() -> None:
+    script = (
+        "import os, signal\n"
+        "from dvlbridge_lab.commands.bench import exit_on_sigterm\n"
+        "exit_on_sigterm()\n"
+        "try:\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    signal.pause()\n"
+        "finally:\n"
+        "    print('stopped what it started')\n"
+    )
+    command = [sys.executable, "-c", script]
+    done = subprocess.run(command, check=False, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 143, done.stderr
+    assert done.stdout == "stopped what it started\n"
