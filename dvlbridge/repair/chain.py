@@ -20,7 +20,8 @@ With shadow scoring (:mod:`dvlbridge.repair.shadow`), a stage worse than a
 later one for the request's pair and outage age (by its shadow error where
 that is significant, else by its validation prior for that age) is skipped
 (``untrusted``), and the answer's ``beam_sigma`` is its shadow error there,
-scaled by the request's agitation
+scaled by the request's agitation: how fast its measured beams change, and how far
+they have drifted since the last measured ensemble
 (:meth:`~dvlbridge.repair.shadow.ShadowScorer.sigma`).
 """
 

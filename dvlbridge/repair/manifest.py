@@ -29,7 +29,9 @@ per sampling interval of the validation recordings, keyed by the interval in sec
 (``{"0.5": {"1": ..., ...}, "1": {...}, "2": {...}}``). ``age_scaled_rmse`` and
 ``age_scaled_rmse_by_interval`` (optional) hold the same per unit of agitation, the
 priors of the shadow sigma (:class:`~dvlbridge.repair.shadow.ShadowPriors`), measured
-with the agitation floor of the top-level ``agitation_floor_m_s``. All were added
+with the agitation floor of the top-level ``agitation_floor_m_s`` and per unit of the
+agitation the top-level ``agitation`` names (tables without it, or of another, are not
+scaled). All were added
 within format 2: a reader that does not know them ignores them, and a manifest without
 them still parses.
 
@@ -274,6 +276,7 @@ class Manifest:
     training: Mapping[str, Any] = field(default_factory=dict)
     provenance: Mapping[str, Any] = field(default_factory=dict)
     agitation_floor_m_s: float | None = None  # the floor of the age_scaled_rmse tables
+    agitation: str | None = None  # the agitation they are per unit of
 
     def stage(self, name: str) -> StageEntry:
         """Stage ``name``'s entry; :class:`ModelError` if it is absent or did not parse."""
@@ -305,6 +308,7 @@ class Manifest:
             scaled=pooled("age_scaled_rmse"),
             scaled_by_interval=by_interval("age_scaled_rmse"),
             floor_m_s=self.agitation_floor_m_s,
+            agitation=self.agitation,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -325,6 +329,8 @@ class Manifest:
             }
         if self.agitation_floor_m_s is not None:
             out["agitation_floor_m_s"] = self.agitation_floor_m_s
+        if self.agitation is not None:
+            out["agitation"] = self.agitation
         out |= {"training": dict(self.training), "provenance": dict(self.provenance)}
         out["stages"] = {
             name: e.to_json() for name, e in self.stages.items() if isinstance(e, StageEntry)
@@ -350,6 +356,9 @@ class Manifest:
             floor = data.get("agitation_floor_m_s")
             if floor is not None and not _positive(floor):
                 raise ValueError(f"invalid agitation_floor_m_s {floor!r}")
+            agitation = data.get("agitation")
+            if agitation is not None and not isinstance(agitation, str):
+                raise ValueError(f"invalid agitation {agitation!r}")
         except (TypeError, ValueError, KeyError) as err:
             raise ModelError(f"{where}: {err}") from err
         return cls(
@@ -360,6 +369,7 @@ class Manifest:
             training=training,
             provenance=provenance,
             agitation_floor_m_s=floor,
+            agitation=agitation,
         )
 
 

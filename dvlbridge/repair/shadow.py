@@ -49,10 +49,12 @@ A stage worse than one of the later trusted stages is untrusted.
 
 **The sigma** (:meth:`ShadowScorer.sigma`) of a stage's answer is its error in the
 request's cell scaled by the request's agitation: each cell also keeps every
-sample's squared error over ``f^2 + a`` (:func:`agitation`: the mean square change
-per sample of the velocity the two measured beams show; ``f``
-:attr:`ShadowSettings.agitation_floor_m_s`), and the sigma's square is that mean
-times the request's own ``f^2 + a``, as a Student predictive: the prior (the
+sample's squared error over ``f^2 + a``, and the sigma's square is that mean
+times the request's own ``f^2 + a`` (:meth:`ShadowScorer.scale`: ``a`` is the
+:func:`agitation` of the last rows, the mean square change per sample of the velocity
+the two measured beams show, plus their :func:`drift` since the last measured
+ensemble, the one the outage's age runs from; ``f``
+:attr:`ShadowSettings.agitation_floor_m_s`), as a Student predictive: the prior (the
 manifest's ``age_scaled_rmse``, the same quantity on the validation recordings)
 counts as :attr:`ShadowSettings.prior_dof` samples beside the cell's independent
 ones, and the estimate is widened by how few they are.
@@ -106,6 +108,12 @@ _PAPER = paper_geometry()
 
 #: Priors of each stage: one value per age bucket (stage -> values).
 PriorTable = Mapping[str, Sequence[float]]
+#: Four beam velocities as plain floats.
+Beams = tuple[float, ...]
+#: The agitation the scaled priors are per unit of (:class:`ShadowPriors`, the manifest's
+#: ``agitation``): :func:`agitation` plus :func:`drift` (:meth:`ShadowScorer.scale`).
+#: Tables measured per unit of another are not scaled.
+AGITATION = "steps+drift"
 
 
 @dataclass(frozen=True)
@@ -115,15 +123,18 @@ class ShadowPriors:
 
     ``scaled`` and ``scaled_by_interval`` (optional) hold the same per unit of agitation: the
     root of the mean of each squared error over its request's ``f^2 + a``
-    (:meth:`ShadowScorer.scale`), measured with the agitation floor ``floor_m_s``. A scorer
-    with another floor, or none, cannot scale them and uses the RMSE instead, as it does at
-    an interval (one of ``by_interval``) that ``scaled_by_interval`` lacks."""
+    (:meth:`ShadowScorer.scale`), measured with the agitation floor ``floor_m_s`` and the
+    agitation named ``agitation``. A scorer with another floor, or none, or tables per unit
+    of another agitation than :data:`AGITATION`, cannot scale them and uses the RMSE
+    instead, as it does at an interval (one of ``by_interval``) that ``scaled_by_interval``
+    lacks."""
 
     pooled: PriorTable = field(default_factory=dict)
     by_interval: Mapping[float, PriorTable] = field(default_factory=dict)
     scaled: PriorTable = field(default_factory=dict)
     scaled_by_interval: Mapping[float, PriorTable] = field(default_factory=dict)
     floor_m_s: float | None = None
+    agitation: str | None = None
 
     def nearest(self, interval_s: float) -> float | None:
         """The measured interval nearest to ``interval_s`` on a log scale (None: the pooled
@@ -151,9 +162,8 @@ class ShadowSettings:
     # the same for the shadow RMSE where its evidence is significant (leave-one-recording-out)
     shadow_margin: float = 1.1
     max_gap_s: float = 5.0  # a longer gap between measured ensembles restarts the shadows
-    # sigma scaled by each request's agitation, this floor (m/s) under the RMS change per
-    # sample of the velocity the measured beams show (None: the cell's RMSE alone; chosen by
-    # leave-one-recording-out)
+    # sigma scaled by each request's agitation (ShadowScorer.scale), this floor (m/s) under
+    # it (None: the cell's RMSE alone; chosen by leave-one-recording-out)
     agitation_floor_m_s: float | None = 0.006
     # degrees of freedom the prior is worth in the sigma (Student predictive: more than 2)
     prior_dof: float = 3.0
@@ -294,6 +304,7 @@ class _Target:
     age_s: float  # outage age of the request
     outage: int | None  # the shadow outage it steps (its pair index), None for a one-step
     heave_m_s: float | None  # the mean measured heave its request carries
+    reference: Beams  # the beams last measured before its pair was masked (its drift's start)
 
 
 @dataclass(eq=False)
@@ -303,6 +314,7 @@ class _ShadowOutage:
     start_s: float  # when the pair was last measured
     histories: list[deque[Array]]
     heave_m_s: float | None  # the mean measured heave then: a real outage's stays as it was
+    reference: Beams  # the beams measured then
 
 
 class ShadowRound:
@@ -377,7 +389,8 @@ class ShadowRound:
             for target, histories in zip(self.targets, self._histories, strict=True)
         ]
         if self.scales is None:
-            self.scales = np.array([self._scorer.scale(r) for r in requests])
+            targets = zip(requests, self.targets, strict=True)
+            self.scales = np.array([self._scorer.scale(r, t.reference) for r, t in targets])
         out, usable = self._scorer.call(stage, requests, self._estimated)
         repaired = np.where(self._estimated, out, self.beams)
         # the mean of the two estimated beams' squared errors
@@ -419,7 +432,11 @@ class ShadowScorer:
         keys = (None, *self._priors.by_interval)
         self._prior_tables = {k: _prior_table(self.names, self._priors.at(k)) for k in keys}
         floor = self.settings.agitation_floor_m_s
-        scalable = floor is not None and self._priors.floor_m_s == floor
+        scalable = (
+            floor is not None
+            and self._priors.floor_m_s == floor
+            and self._priors.agitation == AGITATION
+        )
         self._scaled_tables = {
             k: _prior_table(self.names, self._priors.scaled_at(k) if scalable else {}) for k in keys
         }
@@ -437,8 +454,10 @@ class ShadowScorer:
         self._cells = [[_Cell(len(self._stages)) for _ in BUCKET_LABELS] for _ in PAIRS]
         self._measured: deque[Array] = deque(maxlen=HISTORY)
         self._last_time: float | None = None
-        #: When the last measured ensemble came (kept across interruptions: outage ages).
+        #: When the last measured ensemble came, and its beams (kept across interruptions:
+        #: outage ages, and the drift of a repair's measured beams since).
         self.last_measured_s: float | None = None
+        self.last_measured: Beams | None = None
         self._turn = 0  # round-robin position of the one-step pair
         self._outages: list[_ShadowOutage | None] = [None] * len(PAIRS)
         self._open: ShadowRound | None = None
@@ -478,18 +497,19 @@ class ShadowScorer:
             self.interrupt()
             previous = None
         self._last_time = self.last_measured_s = time_s
+        reference, self.last_measured = self.last_measured, tuple(beams.tolist())
         targets: list[tuple[_Target, Sequence[Iterable[Array]]]] = []
         if previous is not None:
             self._intervals.append(time_s - previous)
             self._interval_s = statistics.median(self._intervals)
             self._use_priors(self._priors.nearest(self._interval_s))
-        if len(self._measured) == HISTORY and previous is not None:
+        if len(self._measured) == HISTORY and previous is not None and reference is not None:
             pair = self._turn % len(PAIRS)
             self._turn += 1
             measured = np.array(self._measured)
-            one_step = _Target(pair, time_s - previous, None, heave_m_s)
+            one_step = _Target(pair, time_s - previous, None, heave_m_s, reference)
             targets.append((one_step, [measured] * len(self._stages)))
-            targets += self._outage_targets(time_s, previous, heave_m_s)
+            targets += self._outage_targets(time_s, previous, heave_m_s, reference)
         self._measured.append(beams.copy())
         # a dropout starting with the next ensemble: its age would be the last interval
         verdicts = [(pair, self._interval_s) for pair in PAIRS] if targets else []
@@ -521,10 +541,11 @@ class ShadowScorer:
         self._verdicts.clear()
 
     def _outage_targets(
-        self, time_s: float, previous: float, heave_m_s: float | None
+        self, time_s: float, previous: float, heave_m_s: float | None, reference: Beams
     ) -> list[tuple[_Target, Sequence[Iterable[Array]]]]:
-        """One step of each pair's shadow outage (restarting those that have run their length):
-        the target and each stage's history."""
+        """One step of each pair's shadow outage (restarting those that have run their length,
+        from the ensemble measured at ``previous``, whose beams are ``reference``): the target
+        and each stage's history."""
         out: list[tuple[_Target, Sequence[Iterable[Array]]]] = []
         for p, running in enumerate(self._outages):
             outage = running
@@ -533,9 +554,10 @@ class ShadowScorer:
                     previous,
                     [deque(self._measured, maxlen=HISTORY) for _ in self._stages],
                     heave_m_s,
+                    reference,
                 )
                 self._outages[p] = outage
-            target = _Target(p, time_s - outage.start_s, p, outage.heave_m_s)
+            target = _Target(p, time_s - outage.start_s, p, outage.heave_m_s, outage.reference)
             out.append((target, outage.histories))
         return out
 
@@ -607,11 +629,18 @@ class ShadowScorer:
         out: Array = np.where(moments.w >= self.settings.prior_samples, shadow, prior)
         return out
 
-    def scale(self, request: RepairRequest) -> float:
-        """The request's agitation, the square of the floor plus :func:`agitation` (1 without
-        a floor: no scaling)."""
+    def scale(self, request: RepairRequest, reference: Beams | None = None) -> float:
+        """The request's agitation, the square of the floor plus its :func:`agitation` and
+        its :func:`drift` since ``reference``, by default the last measured ensemble's beams
+        (a real repair's outage runs from it); 1 without a floor: no scaling. Either alone
+        can miss what the other sees: the drift, a vehicle whose measured beams have come
+        back to where they were while it is still turning; the change per sample, how far a
+        long outage has gone."""
         floor = self.settings.agitation_floor_m_s
-        return 1.0 if floor is None else floor * floor + agitation(request)
+        if floor is None:
+            return 1.0
+        start = self.last_measured if reference is None else reference
+        return floor * floor + agitation(request) + drift(request, start)
 
     def sigma(self, stage: str, request: RepairRequest, age_s: float) -> float:
         """The beam sigma of ``stage``'s answer to ``request``, a Student predictive: the
@@ -769,3 +798,29 @@ def agitation(request: RepairRequest) -> float:
     steps = [(q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows)]
     total = math.fsum(g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db for da, db in steps)
     return total / (2 * len(steps))
+
+
+def drift(request: RepairRequest, reference: Beams | None) -> float:
+    """The mean square per component (m²/s²) of the velocity change that the two measured
+    beams show between ``reference`` (the beams of the ensemble the outage's age runs from;
+    without one, the request's oldest history row, and 0 without a history) and the
+    request: the smallest velocity change that explains the two beams' change
+    (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_metric` of the request's geometry,
+    else the paper layout's), over the two components of their plane.
+
+    A repair's error grows with how far the vehicle has gone from the motion last measured,
+    which the measured beams show in part: on a steady vehicle they stay put however long
+    the outage, on a turning one they move with its age. In beam units a change would count
+    by how the beams see it: heave almost in full, a horizontal change through the sine of
+    the beam angle, though both move the free component alike. Plain floats: it runs on
+    every repair's path, and numpy's per-call cost on eight numbers is many times the
+    arithmetic."""
+    a, b = request.measured
+    if reference is None:
+        if not len(request.history):
+            return 0.0
+        reference = tuple(request.history[0].tolist())
+    beams: list[float] = request.beams.tolist()
+    da, db = beams[a] - reference[a], beams[b] - reference[b]
+    g_aa, g_ab, g_bb = (request.geometry or _PAPER).velocity_metric(a, b)
+    return (g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db) / 2.0

@@ -35,6 +35,7 @@ from dvlbridge.repair.chain import UnavailableStage, load_stages
 from dvlbridge.repair.manifest import Manifest, StageEntry, read_manifest, write_manifest
 from dvlbridge.repair.registry import REGISTRY
 from dvlbridge.repair.shadow import (
+    AGITATION,
     BUCKET_LABELS,
     PriorTable,
     ShadowPriors,
@@ -63,8 +64,9 @@ DESCRIPTION = (
 #: The manifest's ``training.age_scaled_rmse``.
 SCALED_DESCRIPTION = (
     "the same, of the squared estimated-beam error over its request's agitation "
-    "(agitation_floor_m_s squared plus the mean square change per sample of the velocity the "
-    "two measured beams show): the root of its mean"
+    "(agitation_floor_m_s squared, plus the mean square change per sample of the velocity the "
+    "two measured beams show, plus its mean square change since the last measured ensemble): "
+    "the root of its mean"
 )
 
 #: One stage's RMSE per age bucket (NaN: no sample in that bucket).
@@ -189,7 +191,7 @@ def shadow_priors(tails: Sequence[Tail], per_tail: Sequence[TailErrors]) -> Shad
     if floor is None:
         return ShadowPriors(pooled=pooled, by_interval=by_interval)
     scaled, scaled_by_interval = _tables(tails, [e.scaled for e in per_tail])
-    return ShadowPriors(pooled, by_interval, scaled, scaled_by_interval, floor)
+    return ShadowPriors(pooled, by_interval, scaled, scaled_by_interval, floor, AGITATION)
 
 
 def _tables(
@@ -247,7 +249,13 @@ def with_age_priors(manifest: Manifest, priors: ShadowPriors) -> Manifest:
     training = {**manifest.training, "age_beam_rmse": DESCRIPTION}
     if priors.floor_m_s is not None:
         training["age_scaled_rmse"] = SCALED_DESCRIPTION
-    return replace(manifest, stages=stages, training=training, agitation_floor_m_s=priors.floor_m_s)
+    return replace(
+        manifest,
+        stages=stages,
+        training=training,
+        agitation_floor_m_s=priors.floor_m_s,
+        agitation=priors.agitation,
+    )
 
 
 def write_age_priors(

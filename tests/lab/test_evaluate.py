@@ -15,7 +15,7 @@ from dvlbridge.errors import ModelError
 from dvlbridge.geometry import paper_geometry
 from dvlbridge.repair.base import Array, Estimator, RepairRequest
 from dvlbridge.repair.registry import REGISTRY, STAGE_NAMES, Kind
-from dvlbridge.repair.shadow import ShadowPriors, ShadowSettings
+from dvlbridge.repair.shadow import AGITATION, ShadowPriors, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import (
     ConstrainedEstimator,
@@ -336,7 +336,7 @@ def test_validation_scores_the_chain_on_the_single_stages_samples() -> None:
     other = tail_errors(stages, tails[1])  # only the other trajectory's
     rmse, scaled = age_priors([other.rmse]), age_priors([other.scaled])
     floor = settings.agitation_floor_m_s
-    assert priors[0] == ShadowPriors(rmse, {1.0: rmse}, scaled, {1.0: scaled}, floor)
+    assert priors[0] == ShadowPriors(rmse, {1.0: rmse}, scaled, {1.0: scaled}, floor, AGITATION)
     scores = validate(
         stages[:1], stages, tails, paper_geometry(), settings=ShadowSettings(), priors="loro"
     )

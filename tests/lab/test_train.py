@@ -25,7 +25,7 @@ from dvlbridge.repair.manifest import (
 )
 from dvlbridge.repair.registry import DEFAULT_ORDER, NETWORKS
 from dvlbridge.repair.registry import SEED_AVERAGED as SEED_AVERAGED_STAGES
-from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
+from dvlbridge.repair.shadow import AGITATION, BUCKET_LABELS, ShadowSettings
 from dvlbridge.snapir import BeamModel
 from dvlbridge_lab.evaluation.protocols import evaluate_stage
 from dvlbridge_lab.training.dataset import VALIDATION_FRACTION, snapir_recordings, split
@@ -233,9 +233,11 @@ def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
         expected = evaluate_stage(stage, [validation], geometry).beam_rmse
         assert entry.beam_sigma == expected == entry.validation["beam_rmse"]
         assert set(entry.age_beam_rmse) == set(entry.age_scaled_rmse) == set(BUCKET_LABELS)
-    assert replace(after, stages=stages, training={}, agitation_floor_m_s=None) == before
+    unscaled = replace(after, stages=stages, training={}, agitation_floor_m_s=None, agitation=None)
+    assert unscaled == before
     assert {"age_beam_rmse", "age_scaled_rmse"} <= set(after.training)
     assert after.agitation_floor_m_s == ShadowSettings().agitation_floor_m_s
+    assert after.agitation == AGITATION
     priors = after.shadow_priors()
     constrained = priors.pooled["constrained"]
     assert len(constrained) == len(BUCKET_LABELS)
@@ -248,6 +250,7 @@ def test_priors_only_validates_the_model_based_stages_and_changes_nothing_else(
     assert set(priors.scaled_by_interval) == {0.5, 1.0, 2.0}
     assert priors.scaled["constrained"] != constrained  # per unit of agitation
     assert priors.floor_m_s == after.agitation_floor_m_s
+    assert priors.agitation == AGITATION
 
 
 def test_leave_one_out_scores_the_chain_on_every_held_out_trajectory(

@@ -35,7 +35,7 @@ from dvlbridge.repair.chain import (
 )
 from dvlbridge.repair.manifest import Manifest, StageEntry, write_manifest
 from dvlbridge.repair.registry import STAGE_NAMES
-from dvlbridge.repair.shadow import BUCKET_LABELS, ShadowSettings
+from dvlbridge.repair.shadow import AGITATION, BUCKET_LABELS, ShadowSettings
 from dvlbridge.repair.stages.average import AverageEstimator
 from dvlbridge.repair.stages.constrained import DampedNetworkEstimator
 from dvlbridge.runtime.threads import ThreadedStageRunner, Watchdog
@@ -390,7 +390,7 @@ def test_the_manifests_age_priors_reach_the_trust_rule_and_the_sigma(tmp_path: P
         for name, p in priors.items()
     }
     floor = ShadowSettings().agitation_floor_m_s
-    manifest = Manifest(3, PAIRS, None, stages, agitation_floor_m_s=floor)
+    manifest = Manifest(3, PAIRS, None, stages, agitation_floor_m_s=floor, agitation=AGITATION)
     write_manifest(tmp_path, manifest)
     chain = build_chain(
         ["constrained", "average"], BUDGET, InlineStageRunner(), tmp_path, shadow=ShadowSettings()

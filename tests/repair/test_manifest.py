@@ -141,6 +141,7 @@ def test_age_priors_per_unit_of_agitation_round_trip_with_their_floor(tmp_path: 
     data["stages"]["constrained"]["age_scaled_rmse"] = {**ages, "1": 5.0}
     data["stages"]["constrained"]["age_scaled_rmse_by_interval"] = {"2": ages, "0.5": ages}
     data["agitation_floor_m_s"] = 0.006
+    data["agitation"] = "drift"
     manifest = Manifest.from_json(data)
     priors = manifest.shadow_priors()
     assert priors.scaled == {"constrained": (5.0, 0.2, 0.3, 0.4)}
@@ -149,12 +150,17 @@ def test_age_priors_per_unit_of_agitation_round_trip_with_their_floor(tmp_path: 
         2.0: {"constrained": (0.1, 0.2, 0.3, 0.4)},
     }
     assert priors.floor_m_s == manifest.agitation_floor_m_s == 0.006
+    assert priors.agitation == manifest.agitation == "drift"
     write_manifest(tmp_path, manifest)
     assert read_manifest(tmp_path).shadow_priors() == priors
     for bad in ({"fast": ages}, {"2": {"1": 0.1}}):
         data["stages"]["constrained"]["age_scaled_rmse_by_interval"] = bad
         with pytest.raises(ModelError, match="age_scaled_rmse_by_interval"):
             Manifest.from_json(data).stage("constrained")
+    data["agitation"] = 1.0
+    with pytest.raises(ModelError, match=r"invalid agitation 1\.0"):
+        Manifest.from_json(data)
+    data["agitation"] = "drift"
     data["agitation_floor_m_s"] = -1.0
     with pytest.raises(ModelError, match="agitation_floor_m_s"):
         Manifest.from_json(data)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -27,12 +27,14 @@ from dvlbridge.repair.base import (
 )
 from dvlbridge.repair.chain import InlineStageRunner, RepairChain, RepairResult
 from dvlbridge.repair.shadow import (
+    AGITATION,
     BUCKET_LABELS,
     ShadowPriors,
     ShadowScorer,
     ShadowSettings,
     age_bucket,
     agitation,
+    drift,
 )
 
 
@@ -485,6 +487,42 @@ def test_agitation_is_the_mean_square_change_of_the_velocity_the_measured_beams_
     assert agitation(RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), PAPER)) == 0.0
 
 
+def test_the_drift_is_the_mean_square_velocity_change_the_measured_beams_show_since() -> None:
+    rows = PAPER.matrix[[1, 2]]  # beams 1 and 2 measured: their plane is spanned by these
+    steps = [rows.T @ c for c in ([0.1, 0.0], [0.0, -0.2], [0.3, 0.1])]  # velocity changes
+    velocities = np.cumsum([np.array([1.5, 0.2, 0.05]), *steps], axis=0)
+    beams = [PAPER.beams(v) for v in velocities]
+    request = RepairRequest.masking(np.array(beams[1:-1]), beams[-1], (0, 3), PAPER)
+    # in the measured beams' plane the smallest velocity change is the change itself, from
+    # the reference on, however the steps went between
+    change = velocities[-1] - velocities[0]
+    assert drift(request, tuple(beams[0])) == pytest.approx(float(change @ change) / 2)
+    since_first_row = velocities[-1] - velocities[1]  # no reference: the oldest history row
+    assert drift(request, None) == pytest.approx(float(since_first_row @ since_first_row) / 2)
+    alone = RepairRequest.masking(np.zeros((0, 4)), beams[-1], (0, 3), PAPER)
+    assert drift(alone, None) == 0.0
+    # a reference with the same measured beams: no drift, whatever its masked ones were
+    assert drift(request, tuple(np.where([1, 0, 0, 1], 9.0, beams[-1]))) == 0.0
+
+
+def test_the_agitation_is_the_change_per_sample_plus_the_drift_since_the_last_measurement() -> None:
+    floor = 0.006
+    scorer = ShadowScorer([Offset("a", 0.0)], ShadowSettings(agitation_floor_m_s=floor))
+    reference = PAPER.beams(np.array([1.5, 0.2, 0.05]))
+    scorer.observe(0.0, reference, PAPER).run()
+    turning = [PAPER.beams(np.array([1.5, 0.2 + 0.1 * k, 0.05])) for k in (1, 2, 1)]
+    # the measured beams have come back to where they were: no drift, the turn still shows
+    back = RepairRequest.masking(np.array(turning), reference, (0, 1), PAPER)
+    assert drift(back, scorer.last_measured) == 0.0
+    assert agitation(back) > 0.0
+    assert scorer.scale(back) == pytest.approx(floor**2 + agitation(back))
+    # a steady drift away: each part counts
+    away = RepairRequest.masking(np.array(turning), turning[-1], (0, 1), PAPER)
+    both = agitation(away) + drift(away, scorer.last_measured)
+    assert scorer.scale(away) == pytest.approx(floor**2 + both)
+    assert drift(away, scorer.last_measured) > 0.0
+
+
 @pytest.mark.parametrize(
     ("layout", "angle", "missing"),
     # the two measured beams are opposite: their plane holds the vertical
@@ -498,15 +536,15 @@ def test_a_heave_and_a_horizontal_change_of_one_size_are_one_agitation(
     normal = np.cross(geometry.matrix[measured[0]], geometry.matrix[measured[1]])
     horizontal = np.cross(normal, [0.0, 0.0, 1.0])
     horizontal /= np.linalg.norm(horizontal)
-    agitations, beam_changes = [], []
+    measures, beam_changes = [], []
     for direction in (np.array([0.0, 0.0, 1.0]), horizontal):
         velocities = [np.array([1.5, 0.2, 0.05]) + 0.01 * k * direction for k in range(4)]
         beams = [geometry.beams(v) for v in velocities]
         request = RepairRequest.masking(np.array(beams[:-1]), beams[-1], missing, geometry)
-        agitations.append(agitation(request))
+        measures.append((agitation(request), drift(request, tuple(beams[0]))))
         beam_changes.append(float(np.sum(np.square(beams[1] - beams[0])[measured])))
-    assert agitations[0] == pytest.approx(agitations[1])
-    assert agitations[0] == pytest.approx(0.01**2 / 2)
+    assert measures[0] == pytest.approx(measures[1])
+    assert measures[0] == pytest.approx((0.01**2 / 2, 0.03**2 / 2))  # three steps of 1 cm/s
     # the beams themselves see the heave cos² / sin² of the beam angle as strongly (7.5 at 20°)
     assert beam_changes[0] / beam_changes[1] == pytest.approx(1 / np.tan(np.radians(angle)) ** 2)
 
@@ -525,19 +563,23 @@ def _heaving(rng: np.random.Generator, n: int) -> list[Array]:
 @pytest.mark.parametrize("floor", [None, 0.0003])
 def test_the_sigma_follows_the_requests_agitation_with_a_floor(floor: float | None) -> None:
     # the hold's error per unit of agitation, about what its shadow finds (its prior)
-    priors = ShadowPriors(scaled={"hold": (1.25,) * 4}, floor_m_s=0.0003)
+    priors = ShadowPriors(scaled={"hold": (1.25,) * 4}, floor_m_s=0.0003, agitation=AGITATION)
     settings = ShadowSettings(agitation_floor_m_s=floor)
-    scorer = ShadowScorer([Offset("hold", 0.0)], settings, priors=priors)
     beams = _heaving(np.random.default_rng(5), 400)
-    for k, b in enumerate(beams):
-        scorer.observe(float(k), b, PAPER).run()
-    pair = PAIRS[0]
-    calm = RepairRequest.masking(np.array(beams[-24:-21]), beams[-21], pair, PAPER)
-    agitated = RepairRequest.masking(np.array(beams[-4:-1]), beams[-1], pair, PAPER)
-    assert agitation(agitated) / agitation(calm) == pytest.approx(400.0)
-    low, high = (scorer.sigma("hold", r, 1.0) for r in (calm, agitated))
+    pair, sigmas, drifts, requests = PAIRS[0], [], [], []
+    for end in (379, 399):  # a dropout at the last step of a calm, then an agitated, stretch
+        scorer = ShadowScorer([Offset("hold", 0.0)], settings, priors=priors)
+        for k, b in enumerate(beams[:end]):
+            scorer.observe(float(k), b, PAPER).run()
+        request = RepairRequest.masking(np.array(beams[end - 3 : end]), beams[end], pair, PAPER)
+        requests.append(request)
+        sigmas.append(scorer.sigma("hold", request, 1.0))
+        drifts.append(drift(request, tuple(beams[end - 1])))
+    assert drifts[1] / drifts[0] == pytest.approx(400.0)
+    low, high = sigmas
     if floor is None:  # the cell's RMSE and the unscaled prior, whatever the request
-        assert low == high > scorer.rmse("hold", pair, 1.0)
+        calm, agitated = (scorer.sigma("hold", r, 1.0) for r in requests)
+        assert calm == agitated > scorer.rmse("hold", pair, 1.0)
     else:  # the hold's error is the beams' step (both steps well above the floor)
         assert low == pytest.approx(0.001 * COS_BEAM, rel=0.2)
         assert high == pytest.approx(0.02 * COS_BEAM, rel=0.2)
@@ -644,7 +686,7 @@ def test_a_shadow_outage_keeps_the_mean_heave_it_began_with_as_a_real_one_does()
 
 def test_a_cold_start_widens_the_prior_and_the_shadow_takes_over_as_its_samples_grow() -> None:
     floor = 0.006
-    priors = ShadowPriors(scaled={"a": (2.0,) * 4}, floor_m_s=floor)
+    priors = ShadowPriors(scaled={"a": (2.0,) * 4}, floor_m_s=floor, agitation=AGITATION)
     scorer = ShadowScorer(
         [Offset("a", 0.003)], ShadowSettings(agitation_floor_m_s=floor), priors=priors
     )
@@ -662,11 +704,15 @@ def test_a_cold_start_widens_the_prior_and_the_shadow_takes_over_as_its_samples_
     prior = (2.0 * floor) ** 2
     assert sigmas[-1] == pytest.approx(math.sqrt((3.0 * prior + nu * 0.003**2) / (nu + 1.0)))
     assert 0.003 < sigmas[-1] < 0.0035  # the shadow's error, the prior still weighing a little
-    # a scorer with another floor cannot scale these priors: the stage's beam_sigma instead
-    other = ShadowScorer(
-        [Offset("a", 0.003)], ShadowSettings(agitation_floor_m_s=0.003), priors=priors
-    )
-    assert other.sigma("a", request, 1.0) == pytest.approx(0.05 * math.sqrt(3.0))
+    # a scorer with another floor, or priors per unit of another agitation, cannot scale
+    # these priors: the stage's beam_sigma instead
+    for settings, table in (
+        (ShadowSettings(agitation_floor_m_s=0.003), priors),
+        (ShadowSettings(agitation_floor_m_s=floor), replace(priors, agitation="steps")),
+        (ShadowSettings(agitation_floor_m_s=floor), replace(priors, agitation=None)),
+    ):
+        other = ShadowScorer([Offset("a", 0.003)], settings, priors=table)
+        assert other.sigma("a", request, 1.0) == pytest.approx(0.05 * math.sqrt(3.0))
 
 
 def test_correlated_shadow_errors_count_as_fewer_samples() -> None:
