@@ -152,19 +152,22 @@ class BeamGeometry:
             pinv = self._pinv[key] = np.linalg.pinv(self.matrix[list(key)]).astype(np.float64)
         return pinv
 
-    def velocity_metric(self, a: int, b: int) -> tuple[float, float, float]:
-        """``(g_aa, g_ab, g_bb)`` such that the smallest velocity change that changes beams
-        ``a`` and ``b`` by ``da`` and ``db`` has the squared norm
-        ``g_aa da² + 2 g_ab da db + g_bb db²`` (the inverse of the two rows' Gram matrix),
-        cached. Two near-vertical beams see heave almost in full and a horizontal change only
-        through the sine of the beam angle; this metric counts both alike."""
+    def velocity_change_sq(self, a: int, b: int, da: float, db: float) -> float:
+        """The squared norm of the smallest velocity change that changes beams ``a`` and ``b``
+        by ``da`` and ``db``: ``g_aa da² + 2 g_ab da db + g_bb db²``, ``g`` the inverse of
+        the two rows' Gram matrix (cached per pair). Two near-vertical beams see heave almost
+        in full and a horizontal change only through the sine of the beam angle; in beam
+        units a heave would count many times a horizontal change of the same size, here
+        both count alike. Plain floats: it runs on every repair's path, and numpy's per-call
+        cost on a few numbers is many times the arithmetic."""
         metric = self._metrics.get((a, b))
         if metric is None:
             rows = self.matrix[[a, b]]
             inverse = np.linalg.inv(rows @ rows.T)
             metric = float(inverse[0, 0]), float(inverse[0, 1]), float(inverse[1, 1])
             self._metrics[(a, b)] = metric
-        return metric
+        g_aa, g_ab, g_bb = metric
+        return g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db
 
     def complete_three_beam(self, beams: Array) -> Array:
         """Fill one missing beam so that the error velocity is zero (RDI's 3-beam rule)."""

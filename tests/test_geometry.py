@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from dvlbridge.geometry import (
     janus_beam_matrix,
     mat_vec,
     paper_beam_matrix,
+    paper_geometry,
     rdi_instrument_matrix,
     rotation_rpy,
     rotation_rpy_deg,
@@ -218,3 +220,16 @@ def test_plain_float_products_are_numpys_and_covariances_exactly_symmetric(seed:
 def test_rotation_rows_are_the_rotation() -> None:
     angles = (0.3, -0.7, 2.9)
     assert np.array_equal(np.array(rotation_rpy_rows(*angles)), rotation_rpy(*angles))
+
+
+@pytest.mark.parametrize("geometry", [paper_geometry(), BeamGeometry.create("janus", 30.0)])
+def test_velocity_change_sq_is_the_smallest_change_that_explains_two_beams(
+    geometry: BeamGeometry,
+) -> None:
+    rng = np.random.default_rng(3)
+    for a, b in itertools.combinations(range(4), 2):
+        da, db = rng.normal(size=2)
+        rows = geometry.matrix[[a, b]]
+        smallest = np.linalg.pinv(rows) @ np.array([da, db])  # the minimum-norm velocity
+        assert rows @ smallest == pytest.approx([da, db])
+        assert geometry.velocity_change_sq(a, b, da, db) == pytest.approx(smallest @ smallest)

@@ -782,22 +782,16 @@ def agitation(request: RepairRequest) -> float:
     """The mean square change per sample and component (m²/s²) of the velocity that the two
     measured beams show, over the request's last :data:`HISTORY` rows and its current one
     (0 without a history): the smallest velocity change that explains each step of the two
-    beams (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_metric` of the request's
-    geometry, else the paper layout's), over the two components of their plane.
-
-    In beam units a change would count by how the beams see it: heave almost in full, a
-    horizontal change through the sine of the beam angle, though both move the free
-    component alike. Plain floats: it runs on every repair's path, and numpy's per-call
-    cost on eight numbers is many times the arithmetic."""
+    beams (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_change_sq` of the request's
+    geometry, else the paper layout's), over the two components of their plane."""
     a, b = request.measured
     rows = request.history[-HISTORY:].tolist()
     if not rows:
         return 0.0
     rows.append(request.beams.tolist())
-    g_aa, g_ab, g_bb = (request.geometry or _PAPER).velocity_metric(a, b)
-    steps = [(q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows)]
-    total = math.fsum(g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db for da, db in steps)
-    return total / (2 * len(steps))
+    change = (request.geometry or _PAPER).velocity_change_sq
+    steps = [change(a, b, q[a] - p[a], q[b] - p[b]) for p, q in itertools.pairwise(rows)]
+    return math.fsum(steps) / (2 * len(steps))
 
 
 def drift(request: RepairRequest, reference: Beams | None) -> float:
@@ -805,22 +799,17 @@ def drift(request: RepairRequest, reference: Beams | None) -> float:
     beams show between ``reference`` (the beams of the ensemble the outage's age runs from;
     without one, the request's oldest history row, and 0 without a history) and the
     request: the smallest velocity change that explains the two beams' change
-    (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_metric` of the request's geometry,
-    else the paper layout's), over the two components of their plane.
+    (:meth:`~dvlbridge.geometry.BeamGeometry.velocity_change_sq`, as in :func:`agitation`),
+    over the two components of their plane.
 
     A repair's error grows with how far the vehicle has gone from the motion last measured,
     which the measured beams show in part: on a steady vehicle they stay put however long
-    the outage, on a turning one they move with its age. In beam units a change would count
-    by how the beams see it: heave almost in full, a horizontal change through the sine of
-    the beam angle, though both move the free component alike. Plain floats: it runs on
-    every repair's path, and numpy's per-call cost on eight numbers is many times the
-    arithmetic."""
+    the outage, on a turning one they move with its age."""
     a, b = request.measured
     if reference is None:
         if not len(request.history):
             return 0.0
         reference = tuple(request.history[0].tolist())
     beams: list[float] = request.beams.tolist()
-    da, db = beams[a] - reference[a], beams[b] - reference[b]
-    g_aa, g_ab, g_bb = (request.geometry or _PAPER).velocity_metric(a, b)
-    return (g_aa * da * da + 2.0 * g_ab * da * db + g_bb * db * db) / 2.0
+    change = (request.geometry or _PAPER).velocity_change_sq
+    return change(a, b, beams[a] - reference[a], beams[b] - reference[b]) / 2.0
