@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import math
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from support.sim_log import log_events
 
 from dvlbridge.frames import BAD_VELOCITY, CoordinateSystem, Ensemble
 from dvlbridge.geometry import BeamGeometry, rotation_rpy_deg
@@ -63,15 +63,6 @@ def start_sim(*args: str) -> subprocess.Popen[str]:
         stderr=subprocess.PIPE,
         text=True,
     )
-
-
-def log_events(stderr: str, event: str) -> list[dict[str, str]]:
-    """The key=value fields of every log line with this event name."""
-    out = []
-    for line in stderr.splitlines():
-        if f"event='{event}'" in line:
-            out.append({k: v.strip("'") for k, v in re.findall(r"(\w+)=('[^']*'|\S+)", line)})
-    return out
 
 
 def expected_samples(trajectory: int, seed: int, count: int | None = None) -> list[Sample]:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sim_log import log_events
 from test_hil import (
     LOCK_REGAINED,
     MEASURED_TOLERANCE,
@@ -204,10 +205,14 @@ def test_replayed_real_file_gives_one_message_per_usable_ensemble(
     first = min(order.index(n) for n in decoded)
     assert first < 10, first
     expected = {n: v for n, v in recorded_speeds(path).items() if order.index(n) >= first}
-    assert set(numbers) == set(expected), (
-        sorted(set(expected) - set(numbers))[:10],
-        sorted(set(numbers) - set(expected))[:10],
-    )
+    assert set(numbers) <= set(expected), sorted(set(numbers) - set(expected))[:10]
+    # An ensemble the simulator could write only in part (the pty's buffer full while the
+    # bridge was busy) is damaged on the line: the bridge must count it, and lose no other.
+    (stopped,) = log_events((tmp_path / "sim.log").read_text(), "sim.stopped")
+    (final,) = run.logged("stats.final")
+    missing = sorted(set(expected) - set(numbers))
+    assert len(missing) <= int(stopped["pty_writes_short"]), (missing[:10], stopped)
+    assert len(missing) <= final["checksum_errors"] + final["decode_errors"], (missing, final)
     for m in vse:
         e = sent[m.usec]
         speed = expected[e["ensemble"]]
