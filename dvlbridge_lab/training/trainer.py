@@ -426,6 +426,22 @@ def rollout_description(config: TrainConfig) -> dict[str, Any]:
     }
 
 
+def host_record() -> dict[str, str]:
+    """The machine's processor and the instruction set torch's kernels use on it. The same
+    code, seed and torch make the same networks on one machine, but another processor's
+    floating-point paths round differently, and a long training ends on other weights."""
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        names = [
+            line.split(":", 1)[1].strip()
+            for line in cpuinfo.read_text().splitlines()
+            if line.startswith("model name")
+        ]
+        model = names[0] if names else model
+    return {"cpu": model, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def _training_record(config: TrainConfig, windows: int) -> dict[str, Any]:
     """The manifest's ``training`` table: the data and settings the networks were trained with."""
     return {
@@ -584,6 +600,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             "torch_version": torch.__version__,
             "onnx_opset": OPSET,
             "python": platform.python_version(),
+            **host_record(),
             "wall_time_s": round(time.perf_counter() - started, 1),
         },
     )

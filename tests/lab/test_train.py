@@ -31,7 +31,7 @@ from dvlbridge_lab.evaluation.protocols import evaluate_stage
 from dvlbridge_lab.training.dataset import VALIDATION_FRACTION, snapir_recordings, split
 from dvlbridge_lab.training.model_based import model_based_stages, write_model_based
 
-pytest.importorskip("torch")
+torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 
@@ -46,6 +46,9 @@ def test_smoke_training_exports_loadable_models(tmp_path: Path) -> None:
     manifest = read_manifest(out)
     assert manifest.training["trajectories"] == [1, 2]
     assert manifest.history == 3
+    # the host is recorded: another processor's rounding makes other networks
+    assert manifest.provenance["cpu"]
+    assert manifest.provenance["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     for name in NETWORKS:
         entry = manifest.stage(name)
         assert entry.details["steps"] == 3
@@ -120,7 +123,6 @@ def test_bad_arguments_are_refused(tmp_path: Path) -> None:
 
 
 def test_seed_average_is_the_mean_of_its_members() -> None:
-    torch = pytest.importorskip("torch")
     from dvlbridge_lab.training.networks import SeedAverage, libeamsnet  # noqa: PLC0415
 
     norm = Normalisation(beam_mean=(0.5, 0.4, -0.3, -0.2), beam_std=0.3, step_std=0.02)
