@@ -426,7 +426,7 @@ def rollout_description(config: TrainConfig) -> dict[str, Any]:
     }
 
 
-def host_record() -> dict[str, str]:
+def _host_record() -> dict[str, str]:
     """The machine's processor and the instruction set torch's kernels use on it. The same
     code, seed and torch make the same networks on one machine, but another processor's
     floating-point paths round differently, and a long training ends on other weights."""
@@ -600,7 +600,7 @@ def train(config: TrainConfig, progress: TextIO = sys.stderr) -> Manifest:
             "torch_version": torch.__version__,
             "onnx_opset": OPSET,
             "python": platform.python_version(),
-            **host_record(),
+            **_host_record(),
             "wall_time_s": round(time.perf_counter() - started, 1),
         },
     )
